@@ -1,0 +1,205 @@
+"""The model directory format, ``models/<name>/<version>/``: safetensors weights, a JSON manifest, a card.
+
+Nothing here ever unpickles: weights are safetensors, everything else JSON validated by pydantic. Loading
+checks that the directory holds exactly the files the manifest lists, that each file's sha256 matches,
+and that every tensor has the shape the manifest's architecture implies; any failure raises
+``ModelLoadError`` naming the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+from pathlib import Path
+from typing import Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from compdiffuser.networks import DenoiserConfig, InverseDynamicsConfig, MonolithicConfig
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+PLANNER_WEIGHTS = "planner.safetensors"
+INVDYN_WEIGHTS = "invdyn.safetensors"
+CARD = "card.md"
+
+
+class ModelLoadError(RuntimeError):
+    """A model directory cannot be served; the message names the file and what is wrong with it."""
+
+
+class GeometryInfo(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    horizon: int = Field(ge=2, description="frames per chunk")
+    overlap: int = Field(ge=1, description="frames shared by neighbouring chunks")
+    stride: int = Field(ge=1, description="environment steps between planner frames")
+    pad: int = Field(ge=0, description="copies of the first state prepended to each training episode")
+
+
+class DiffusionInfo(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    steps: int = 512
+    schedule: Literal["cosine"] = "cosine"
+    prediction: Literal["x0"] = "x0"
+
+
+class NormalizerInfo(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    low: list[float]
+    high: list[float]
+
+
+class PlanningDefaults(BaseModel):
+    """Defaults and caps a Planner applies to ``plan`` arguments."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    default_mode: str = "autoregressive"
+    default_num_chunks: int = Field(3, ge=1)
+    max_num_chunks: int = Field(16, ge=1)
+    num_candidates: int = Field(10, ge=1)
+    max_candidates: int = Field(64, ge=1)
+    denoise_steps: int = Field(20, ge=1)
+    guidance_weight: float = 2.0
+    blend_beta: float = 2.0
+    input_margin: float = Field(0.1, ge=0.0, description="allowed excess beyond the data range, as a fraction of it")
+
+
+class DataInfo(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    maze: str
+    kind: str
+    seed: int
+    episodes: int
+
+
+class Manifest(BaseModel):
+    """Schema of ``manifest.json``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    format_version: Literal[1] = FORMAT_VERSION
+    name: str
+    version: str
+    architecture: Literal["chunk", "monolithic"]
+    state_dim: int = Field(ge=1)
+    action_dim: int = Field(ge=1)
+    geometry: GeometryInfo
+    diffusion: DiffusionInfo = DiffusionInfo()
+    denoiser: dict
+    invdyn: InverseDynamicsConfig
+    normalizer: NormalizerInfo
+    planning: PlanningDefaults
+    data: DataInfo
+    parameters: dict[str, int]
+    training: dict
+    training_steps: dict[str, int]
+    code_commit: str
+    files: dict[str, str] = Field(description="sha256 of every other file in the directory")
+
+    def denoiser_config(self) -> DenoiserConfig | MonolithicConfig:
+        cls = DenoiserConfig if self.architecture == "chunk" else MonolithicConfig
+        return cls.model_validate(self.denoiser)
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def code_commit(repo: Path | None = None) -> str:
+    """``git describe``-style commit of the code that produced a model ("unknown" outside a checkout)."""
+    cwd = repo or Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=cwd, capture_output=True, text=True,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return commit + ("-dirty" if dirty else "")
+
+
+def save_weights(path: Path, module: torch.nn.Module) -> None:
+    save_file({k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}, str(path))
+
+
+def write_model_dir(
+    directory: Path,
+    manifest_fields: dict,
+    planner: torch.nn.Module,
+    invdyn: torch.nn.Module,
+    card: str,
+) -> Manifest:
+    """Write weights, card and a manifest with the files' hashes; returns the validated manifest."""
+    directory.mkdir(parents=True, exist_ok=True)
+    save_weights(directory / PLANNER_WEIGHTS, planner)
+    save_weights(directory / INVDYN_WEIGHTS, invdyn)
+    (directory / CARD).write_text(card)
+    files = {name: sha256_file(directory / name) for name in (PLANNER_WEIGHTS, INVDYN_WEIGHTS, CARD)}
+    manifest = Manifest.model_validate({**manifest_fields, "files": files})
+    (directory / MANIFEST).write_text(manifest.model_dump_json(indent=2) + "\n")
+    return manifest
+
+
+def read_manifest(directory: Path) -> Manifest:
+    path = directory / MANIFEST
+    if not path.is_file():
+        raise ModelLoadError(f"{path}: no manifest.json; not a model directory")
+    try:
+        return Manifest.model_validate_json(path.read_text())
+    except ValidationError as error:
+        raise ModelLoadError(f"{path}: manifest does not match format {FORMAT_VERSION}: {error}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ModelLoadError(f"{path}: unreadable manifest: {error}") from None
+
+
+def verify_files(directory: Path, manifest: Manifest) -> None:
+    """Exactly the listed files are present and each one's sha256 matches the manifest."""
+    present = {p.name for p in directory.iterdir() if p.name != MANIFEST}
+    unexpected = sorted(present - set(manifest.files))
+    if unexpected:
+        raise ModelLoadError(
+            f"{directory / unexpected[0]}: file not listed in the manifest; only safetensors and JSON listed "
+            f"there are loaded, so remove it (unexpected: {unexpected})"
+        )
+    for name, expected in manifest.files.items():
+        path = directory / name
+        if not path.is_file():
+            raise ModelLoadError(f"{path}: listed in the manifest but missing")
+        actual = sha256_file(path)
+        if actual != expected:
+            raise ModelLoadError(f"{path}: sha256 mismatch, manifest says {expected}, file has {actual}")
+
+
+def load_weights(path: Path, module: torch.nn.Module) -> None:
+    """Load safetensors into ``module``, refusing missing, extra or mis-shaped tensors by name."""
+    try:
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as error:
+        raise ModelLoadError(f"{path}: not a readable safetensors file: {error}") from None
+    expected = module.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    extra = sorted(set(tensors) - set(expected))
+    if missing or extra:
+        raise ModelLoadError(f"{path}: tensors do not match the architecture: missing {missing[:5]}, extra {extra[:5]}")
+    for key, value in expected.items():
+        if tuple(tensors[key].shape) != tuple(value.shape):
+            raise ModelLoadError(
+                f"{path}: tensor {key} has shape {tuple(tensors[key].shape)}, expected {tuple(value.shape)}"
+            )
+    module.load_state_dict(tensors, strict=True)

@@ -1,0 +1,204 @@
+"""Composing several chunks into one long plan (method.md §4.3-4.6, §6.1-6.2).
+
+Chunk k of n covers plan frames ``[k (H - L), k (H - L) + H)``, so neighbours share L frames. At every
+denoising step each chunk is conditioned on its neighbours' *current noisy* overlaps; the modes differ in
+which version of a neighbour a chunk sees:
+
+- ``parallel``: every chunk sees its neighbours from the previous step; one batched network call per step.
+- ``autoregressive`` (forward, the reference's default): chunks are updated 0 → n-1 in place, so chunk k
+  sees chunk k-1 already updated this step (labelled t - 1) and chunk k+1 not yet (labelled t).
+- ``backward_autoregressive``: the mirror image, n-1 → 0.
+- ``gsc``: no overlap conditioning; before each step the two copies of every junction are averaged
+  (only for n > 2, as the reference does), then each chunk is denoised unguided.
+
+All tensors are normalized; rows of one call may belong to different problems (different starts and
+goals), which is how the service batches requests.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+
+from compdiffuser.diffusion import DDIMSampler, guided_x0
+from compdiffuser.networks import ChunkConditions, ChunkDenoiser, MonolithicDenoiser
+
+MODES = ("parallel", "autoregressive", "backward_autoregressive", "gsc")
+MONOLITHIC_MODE = "monolithic"
+
+StepHook = Callable[[int, int], None]
+"""Called as ``hook(step_index, total_steps)`` before every denoising step; raise to abort sampling."""
+
+
+def _chunk_conditions(
+    chunks: list[torch.Tensor], k: int, overlap: int, start_level: int, end_level: int, use_overlaps: bool
+) -> ChunkConditions:
+    """Conditions of chunk k: inpainted start (k = 0) or the previous chunk's tail, inpainted goal
+    (k = n-1) or the next chunk's head. With ``use_overlaps=False`` middle sides stay unconditioned."""
+    n = len(chunks)
+    rows, horizon, dim = chunks[k].shape
+    first, last = k == 0, k == n - 1
+    zeros = torch.zeros(rows, overlap, dim)
+    start_overlap = zeros if first else chunks[k - 1][:, horizon - overlap :]
+    end_overlap = zeros if last else chunks[k + 1][:, :overlap]
+    return ChunkConditions(
+        start_overlap=start_overlap,
+        start_t=torch.full((rows,), start_level, dtype=torch.long),
+        use_start=torch.full((rows,), use_overlaps and not first),
+        end_overlap=end_overlap,
+        end_t=torch.full((rows,), end_level, dtype=torch.long),
+        use_end=torch.full((rows,), use_overlaps and not last),
+        start_inpainted=torch.full((rows,), first),
+        end_inpainted=torch.full((rows,), last),
+    )
+
+
+def compose(
+    model: ChunkDenoiser,
+    sampler: DDIMSampler,
+    starts: torch.Tensor,
+    goals: torch.Tensor,
+    num_chunks: int,
+    mode: str,
+    denoise_steps: int,
+    noise: torch.Tensor,
+    guidance_weight: float = 2.0,
+    on_step: StepHook | None = None,
+) -> torch.Tensor:
+    """Sample ``num_chunks`` mutually conditioned chunks for every row.
+
+    starts, goals: (rows, dim) normalized; noise: (num_chunks, rows, horizon, dim) initial samples.
+    Returns (num_chunks, rows, horizon, dim) normalized, with the start and goal written exactly at the
+    first frame of chunk 0 and the last frame of chunk n-1.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode: expected one of {list(MODES)}, got {mode!r}")
+    n = num_chunks
+    if noise.shape[:2] != (n, starts.shape[0]):
+        raise ValueError(f"noise: expected shape ({n}, {starts.shape[0]}, H, D), got {tuple(noise.shape)}")
+    overlap = model.overlap
+    chunks = [noise[k].clone() for k in range(n)]
+    schedule_pairs = sampler.timesteps(denoise_steps)
+
+    def inpaint(k: int, x: torch.Tensor) -> torch.Tensor:
+        if k == 0:
+            x[:, 0] = starts
+        if k == n - 1:
+            x[:, -1] = goals
+        return x
+
+    def update(indices: list[int], conditions: list[ChunkConditions], t: int, t_prev: int, guided: bool):
+        x_in = torch.cat([inpaint(k, chunks[k]) for k in indices])
+        cond = ChunkConditions.cat(conditions)
+        t_vec = torch.full((x_in.shape[0],), t, dtype=torch.long)
+        if guided:
+            x0 = guided_x0(model, x_in, t_vec, cond, guidance_weight)
+        else:
+            x0 = model(x_in, t_vec, cond).clamp(-1.0, 1.0)
+        updated = sampler.step(x_in, x0, t, t_prev).split(starts.shape[0])
+        for k, x in zip(indices, updated, strict=True):
+            chunks[k] = x
+
+    for index, (t, t_prev) in enumerate(schedule_pairs):
+        if on_step is not None:
+            on_step(index, len(schedule_pairs))
+        fresh_label = max(t - 1, 0)  # an already-updated neighbour is labelled t - 1 (method.md §8.4)
+        if mode == "parallel":
+            conds = [_chunk_conditions(chunks, k, overlap, t, t, True) for k in range(n)]
+            update(list(range(n)), conds, t, t_prev, guided=True)
+        elif mode == "autoregressive":
+            for k in range(n):
+                update([k], [_chunk_conditions(chunks, k, overlap, fresh_label, t, True)], t, t_prev, guided=True)
+        elif mode == "backward_autoregressive":
+            for k in reversed(range(n)):
+                update([k], [_chunk_conditions(chunks, k, overlap, t, fresh_label, True)], t, t_prev, guided=True)
+        else:  # gsc
+            if n > 2:
+                for k in range(n - 1):
+                    mean = 0.5 * (chunks[k][:, -overlap:] + chunks[k + 1][:, :overlap])
+                    chunks[k][:, -overlap:] = mean
+                    chunks[k + 1][:, :overlap] = mean
+            conds = [_chunk_conditions(chunks, k, overlap, t, t, False) for k in range(n)]
+            update(list(range(n)), conds, t, t_prev, guided=False)
+
+    out = torch.stack(chunks)
+    out[0, :, 0] = starts
+    out[-1, :, -1] = goals
+    return out
+
+
+def sample_monolithic(
+    model: MonolithicDenoiser,
+    sampler: DDIMSampler,
+    starts: torch.Tensor,
+    goals: torch.Tensor,
+    denoise_steps: int,
+    noise: torch.Tensor,
+    on_step: StepHook | None = None,
+) -> torch.Tensor:
+    """Decision-Diffuser baseline: one sample at the full horizon of ``noise`` (rows, horizon, dim), start
+    and goal inpainted before every step and once more at the end (method.md §6.1)."""
+    x = noise.clone()
+    pairs = sampler.timesteps(denoise_steps)
+    for index, (t, t_prev) in enumerate(pairs):
+        if on_step is not None:
+            on_step(index, len(pairs))
+        x[:, 0], x[:, -1] = starts, goals
+        t_vec = torch.full((x.shape[0],), t, dtype=torch.long)
+        x = sampler.step(x, model(x, t_vec).clamp(-1.0, 1.0), t, t_prev)
+    x[:, 0], x[:, -1] = starts, goals
+    return x
+
+
+def junction_scores(chunks: torch.Tensor, overlap: int) -> torch.Tensor:
+    """Overlap inconsistency of every candidate: the sum over junctions of the mean squared difference
+    between the two chunks' copies of the shared frames (world units). chunks: (n, rows, H, D) -> (rows,)."""
+    if chunks.shape[0] < 2:
+        return torch.zeros(chunks.shape[1])
+    tails, heads = chunks[:-1, :, -overlap:], chunks[1:, :, :overlap]
+    return ((tails - heads) ** 2).mean(dim=(2, 3)).sum(dim=0)
+
+
+def rank_candidates(scores: torch.Tensor) -> torch.Tensor:
+    """Candidate indices, most consistent (lowest score) first; ties keep the original order."""
+    return torch.sort(scores, stable=True).indices
+
+
+def blend_weights(overlap: int, beta: float = 2.0) -> torch.Tensor:
+    """Weight of the earlier chunk over the L shared frames: 1 at the first, 0 at the last, decaying as
+    ``(exp(-beta tau / (L-1)) - exp(-beta)) / (1 - exp(-beta))``."""
+    if overlap == 1:
+        return torch.ones(1)
+    tau = torch.arange(overlap, dtype=torch.float64)
+    w = (torch.exp(-beta * tau / (overlap - 1)) - math.exp(-beta)) / (1.0 - math.exp(-beta))
+    return w.to(torch.float32)
+
+
+def blend_chunks(chunks: torch.Tensor, overlap: int, beta: float = 2.0) -> torch.Tensor:
+    """Merge chunks (n, ..., H, D) into one trajectory (..., (H - L) n + L, D).
+
+    Unshared frames are copied from their chunk; each junction mixes the earlier chunk's tail and the
+    later chunk's head with ``blend_weights``. Every output frame is written exactly once.
+    """
+    n, horizon = chunks.shape[0], chunks.shape[-2]
+    step = horizon - overlap
+    length = step * n + overlap
+    out = chunks.new_empty((*chunks.shape[1:-2], length, chunks.shape[-1]))
+    w = blend_weights(overlap, beta).to(chunks.dtype)[:, None]
+    covered = 0
+    for k in range(n):
+        lo = 0 if k == 0 else overlap
+        hi = horizon if k == n - 1 else step
+        if k * step + lo != covered:
+            raise AssertionError("blend: output frames not tiled in order")
+        out[..., k * step + lo : k * step + hi, :] = chunks[k, ..., lo:hi, :]
+        covered = k * step + hi
+        if k < n - 1:
+            junction = slice((k + 1) * step, (k + 1) * step + overlap)
+            out[..., junction, :] = w * chunks[k, ..., step:, :] + (1 - w) * chunks[k + 1, ..., :overlap, :]
+            covered = junction.stop
+    if covered != length:
+        raise AssertionError(f"blend: wrote {covered} of {length} frames")
+    return out

@@ -1,0 +1,98 @@
+"""Typed training configuration, read from a TOML file committed beside the model it produces."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from compdiffuser.checkpoint import PlanningDefaults
+from compdiffuser.networks import DenoiserConfig, InverseDynamicsConfig, MonolithicConfig
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class DataConfig(_Strict):
+    maze: Literal["medium", "large", "giant"]
+    kind: Literal["stitch", "navigate"] = "stitch"
+    seed: int = 0
+    episodes: int | None = Field(None, ge=1, description="default: OGBench's count for the kind")
+    path: Path | None = Field(None, description="dataset .npz; generated there when missing")
+
+
+class GeometryConfig(_Strict):
+    """Chunk geometry in planner frames; the reference is horizon 160, overlap 56, stride 1."""
+
+    horizon: int = Field(160, ge=2)
+    overlap: int = Field(56, ge=1)
+    stride: int = Field(1, ge=1)
+    pad: int = Field(64, ge=0, description="environment steps of first-state padding per episode")
+
+
+class PhaseConfig(_Strict):
+    """Adam settings and bookkeeping of one training phase."""
+
+    steps: int = Field(ge=1)
+    batch_size: int = Field(128, ge=1)
+    learning_rate: float = Field(2e-4, gt=0)
+    checkpoint_every: int = Field(1000, ge=1)
+    log_every: int = Field(100, ge=1)
+
+
+class OptimConfig(PhaseConfig):
+    """The planner phase: the reference's Adam 2e-4, batch 128, EMA 0.995 every 10 steps."""
+
+    ema_decay: float = Field(0.995, ge=0, lt=1)
+    ema_every: int = Field(10, ge=1)
+    ema_start: int = Field(2000, ge=0, description="before this step the EMA is reset to the model")
+
+
+class InverseDynamicsTraining(PhaseConfig):
+    """The inverse-dynamics phase (plain weights, no EMA)."""
+
+    network: InverseDynamicsConfig = InverseDynamicsConfig()
+    steps: int = Field(5000, ge=1)
+    batch_size: int = Field(1024, ge=1)
+    learning_rate: float = Field(1e-4, gt=0)
+
+
+class TrainConfig(_Strict):
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9._-]*$")
+    version: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+    architecture: Literal["chunk", "monolithic"] = "chunk"
+    seed: int = 0
+    threads: int | None = Field(None, ge=1, description="torch threads; default: the CPUs this process may use")
+    data: DataConfig
+    geometry: GeometryConfig = GeometryConfig()
+    denoiser: DenoiserConfig = DenoiserConfig()
+    monolithic: MonolithicConfig = MonolithicConfig()
+    planner: OptimConfig
+    invdyn: InverseDynamicsTraining = InverseDynamicsTraining()
+    planning: PlanningDefaults = PlanningDefaults()
+
+    @model_validator(mode="after")
+    def _geometry_fits(self) -> TrainConfig:
+        if self.geometry.horizon < 2 * self.geometry.overlap:
+            raise ValueError("geometry: overlap must be at most half the horizon")
+        mults = self.denoiser.dim_mults if self.architecture == "chunk" else self.monolithic.dim_mults
+        multiple = 2 ** (len(mults) - 1)
+        if self.geometry.horizon % multiple:
+            raise ValueError(f"geometry.horizon: expected a multiple of {multiple}, got {self.geometry.horizon}")
+        return self
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Read and validate a TOML training config; errors name the file and the field."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as error:
+        raise ValueError(f"{path}: cannot read config: {error}") from None
+    try:
+        return TrainConfig.model_validate(raw)
+    except ValidationError as error:
+        raise ValueError(f"{path}: invalid config: {error}") from None

@@ -1,0 +1,347 @@
+"""Networks: the chunk denoiser with its two overlap encoders, the monolithic baseline, inverse dynamics.
+
+Shapes follow the sampler's convention, time-major ``(batch, horizon, state_dim)``; the 1-D convolutions run
+channels-first internally. Layer structure and widths follow method.md §2; ``DenoiserConfig.reference()``
+rebuilds the reference's 92.9M-parameter network, and the tests pin its parameter count.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import nn
+
+GROUPS = 8
+
+
+class SinusoidalEmbedding(nn.Module):
+    """``[sin(t f), cos(t f)]`` with ``f_i = exp(-ln(10000) i / (d/2 - 1))``, sine half first."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        if dim % 2 or dim < 4:
+            raise ValueError(f"embedding dim: expected an even number >= 4, got {dim}")
+        half = dim // 2
+        frequencies = torch.exp(-math.log(10000.0) * torch.arange(half) / (half - 1))
+        self.register_buffer("frequencies", frequencies, persistent=False)
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        angles = t.float()[:, None] * self.frequencies[None, :]
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+class ConvNormMish(nn.Sequential):
+    """Conv1d (same padding) -> GroupNorm(8) -> Mish."""
+
+    def __init__(self, cin: int, cout: int, kernel: int):
+        super().__init__(nn.Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(GROUPS, cout), nn.Mish())
+
+
+class ConditionedResBlock(nn.Module):
+    """Two conv blocks; the conditioning vector, through a two-layer MLP, is added after the first."""
+
+    def __init__(self, cin: int, cout: int, cond_dim: int, cond_hidden: int, kernel: int = 5):
+        super().__init__()
+        self.block1 = ConvNormMish(cin, cout, kernel)
+        self.block2 = ConvNormMish(cout, cout, kernel)
+        self.cond = nn.Sequential(nn.Linear(cond_dim, cond_hidden), nn.Mish(), nn.Linear(cond_hidden, cout))
+        self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        h = self.block1(x) + self.cond(cond)[:, :, None]
+        return self.block2(h) + self.residual(x)
+
+
+def _downsample(channels: int) -> nn.Module:
+    return nn.Conv1d(channels, channels, 3, stride=2, padding=1)
+
+
+def _upsample(channels: int) -> nn.Module:
+    return nn.ConvTranspose1d(channels, channels, 4, stride=2, padding=1)
+
+
+class TemporalUNet(nn.Module):
+    """1-D U-Net trunk (diffuser's temporal U-Net layout), conditioned by one vector shared by all blocks.
+
+    The first level's skip is computed but never used, as in the reference; lengths must be multiples of
+    ``2 ** (levels - 1)``.
+    """
+
+    def __init__(self, state_dim: int, base_dim: int, dim_mults: tuple[int, ...], cond_dim: int, kernel: int = 5):
+        super().__init__()
+        channels = [state_dim, *[base_dim * m for m in dim_mults]]
+        pairs = list(zip(channels[:-1], channels[1:], strict=True))
+        hidden = 2 * cond_dim
+        self.downs = nn.ModuleList()
+        for level, (cin, cout) in enumerate(pairs):
+            last = level == len(pairs) - 1
+            self.downs.append(
+                nn.ModuleList(
+                    [
+                        ConditionedResBlock(cin, cout, cond_dim, hidden, kernel),
+                        ConditionedResBlock(cout, cout, cond_dim, hidden, kernel),
+                        nn.Identity() if last else _downsample(cout),
+                    ]
+                )
+            )
+        width = channels[-1]
+        self.mid = nn.ModuleList(
+            [ConditionedResBlock(width, width, cond_dim, hidden, kernel) for _ in range(2)]
+        )
+        self.ups = nn.ModuleList()
+        for cin, cout in reversed(pairs[1:]):
+            self.ups.append(
+                nn.ModuleList(
+                    [
+                        ConditionedResBlock(2 * cout, cin, cond_dim, hidden, kernel),
+                        ConditionedResBlock(cin, cin, cond_dim, hidden, kernel),
+                        _upsample(cin),
+                    ]
+                )
+            )
+        self.final = nn.Sequential(ConvNormMish(base_dim * dim_mults[0], base_dim * dim_mults[0], kernel),
+                                   nn.Conv1d(base_dim * dim_mults[0], state_dim, 1))
+        self.length_multiple = 2 ** (len(pairs) - 1)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """x: (batch, horizon, state_dim), cond: (batch, cond_dim) -> (batch, horizon, state_dim)."""
+        if x.shape[1] % self.length_multiple:
+            raise ValueError(f"horizon: expected a multiple of {self.length_multiple}, got {x.shape[1]}")
+        h = x.transpose(1, 2)
+        skips = []
+        for first, second, down in self.downs:
+            h = second(first(h, cond), cond)
+            skips.append(h)
+            h = down(h)
+        for block in self.mid:
+            h = block(h, cond)
+        for first, second, up in self.ups:
+            h = torch.cat([h, skips.pop()], dim=1)
+            h = up(second(first(h, cond), cond))
+        return self.final(h).transpose(1, 2)
+
+
+def _time_mlp(embed_dim: int, hidden: int, out_dim: int, depth: int) -> nn.Sequential:
+    layers: list[nn.Module] = [SinusoidalEmbedding(embed_dim), nn.Linear(embed_dim, hidden), nn.Mish()]
+    for _ in range(depth - 2):
+        layers += [nn.Linear(hidden, hidden), nn.Mish()]
+    layers.append(nn.Linear(hidden, out_dim))
+    return nn.Sequential(*layers)
+
+
+class OverlapEncoder(nn.Module):
+    """Encodes a neighbour's noisy overlap (batch, overlap, state_dim) and its noise level into a vector."""
+
+    def __init__(
+        self,
+        state_dim: int,
+        overlap: int,
+        base_dim: int,
+        dim_mults: tuple[int, ...],
+        time_dim: int,
+        out_dim: int,
+        mlp_dims: tuple[int, ...],
+        kernel: int = 5,
+    ):
+        super().__init__()
+        self.time = _time_mlp(time_dim, 4 * time_dim, time_dim, depth=2)
+        channels = [state_dim, *[base_dim * m for m in dim_mults]]
+        pairs = list(zip(channels[:-1], channels[1:], strict=True))
+        self.levels = nn.ModuleList()
+        length = overlap
+        for level, (cin, cout) in enumerate(pairs):
+            last = level == len(pairs) - 1
+            self.levels.append(
+                nn.ModuleList(
+                    [
+                        ConditionedResBlock(cin, cout, time_dim, 2 * time_dim, kernel),
+                        ConditionedResBlock(cout, cout, time_dim, 2 * time_dim, kernel),
+                        nn.Identity() if last else _downsample(cout),
+                    ]
+                )
+            )
+            if not last:
+                length = (length - 1) // 2 + 1
+        width = channels[-1]
+        self.mid = nn.ModuleList(
+            [ConditionedResBlock(width, width, time_dim, 2 * time_dim, kernel) for _ in range(2)]
+        )
+        self.mid_out = nn.Sequential(ConvNormMish(width, width, 3), nn.Conv1d(width, width, 1))
+        dims = [width * length, *mlp_dims, out_dim]
+        head: list[nn.Module] = []
+        for i, (din, dout) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+            head.append(nn.Linear(din, dout))
+            if i < len(dims) - 2:
+                head.append(nn.Mish())
+        self.head = nn.Sequential(*head)
+
+    def forward(self, overlap: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """overlap: (batch, overlap, state_dim), t: (batch,) -> (batch, out_dim)."""
+        temb = self.time(t)
+        h = overlap.transpose(1, 2)
+        for first, second, down in self.levels:
+            h = down(second(first(h, temb), temb))
+        for block in self.mid:
+            h = block(h, temb)
+        h = self.mid_out(h)
+        return self.head(h.transpose(1, 2).flatten(1))  # time-major flattening
+
+
+class DenoiserConfig(BaseModel):
+    """Widths of the chunk denoiser. Defaults are the reference sizes of method.md §2."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    base_dim: int = Field(128, ge=8)
+    dim_mults: tuple[int, ...] = (1, 2, 4, 8)
+    kernel: int = Field(5, ge=1)
+    time_dim: int = Field(96, ge=4)
+    overlap_feature_dim: int = Field(256, ge=1)
+    token_dim: int = Field(32, ge=0)
+    encoder_base_dim: int = Field(32, ge=8)
+    encoder_dim_mults: tuple[int, ...] = (1, 2, 3, 4)
+    encoder_time_dim: int = Field(32, ge=4)
+    encoder_mlp_dims: tuple[int, ...] = (1280, 512)
+
+    @classmethod
+    def reference(cls) -> DenoiserConfig:
+        return cls()
+
+
+@dataclass
+class ChunkConditions:
+    """Per-row conditioning of one denoiser call (method.md §2.1).
+
+    ``start_overlap`` / ``end_overlap``: (batch, overlap, state_dim) noisy neighbour frames, their noise
+    labels ``start_t`` / ``end_t`` (batch,), and ``use_start`` / ``use_end`` (batch,) bool saying which rows
+    are conditioned on them. ``start_inpainted`` / ``end_inpainted`` (batch,) bool flag rows whose first /
+    last frame was overwritten with the clean start / goal.
+    """
+
+    start_overlap: torch.Tensor
+    start_t: torch.Tensor
+    use_start: torch.Tensor
+    end_overlap: torch.Tensor
+    end_t: torch.Tensor
+    use_end: torch.Tensor
+    start_inpainted: torch.Tensor
+    end_inpainted: torch.Tensor
+
+    def __post_init__(self) -> None:
+        if bool((self.use_start & self.start_inpainted).any()) or bool((self.use_end & self.end_inpainted).any()):
+            raise ValueError("conditions: a side cannot be both overlap-conditioned and inpainted")
+
+    @classmethod
+    def cat(cls, parts: list[ChunkConditions]) -> ChunkConditions:
+        return cls(*(torch.cat([getattr(p, f) for p in parts]) for f in cls.__dataclass_fields__))
+
+    def without_overlaps(self) -> ChunkConditions:
+        """The classifier-free-guidance "unconditional" branch: overlap features off, inpainting kept."""
+        off = torch.zeros_like(self.use_start)
+        return ChunkConditions(
+            self.start_overlap, self.start_t, off, self.end_overlap, self.end_t, off,
+            self.start_inpainted, self.end_inpainted,
+        )
+
+
+class ChunkDenoiser(nn.Module):
+    """Predicts the clean chunk x0 from a noisy chunk, its step t and the neighbours' noisy overlaps.
+
+    Conditioning vector = [time embedding, start-overlap features, end-overlap features, start token,
+    end token]; the tokens are constant (not learned) ones/zeros flags for inpainted endpoints.
+    """
+
+    kind = "chunk"
+
+    def __init__(self, state_dim: int, horizon: int, overlap: int, config: DenoiserConfig):
+        super().__init__()
+        self.state_dim, self.horizon, self.overlap, self.config = state_dim, horizon, overlap, config
+        c = config
+        self.time = _time_mlp(c.time_dim, 2 * c.time_dim, c.time_dim, depth=3)
+
+        def encoder() -> OverlapEncoder:
+            return OverlapEncoder(
+                state_dim, overlap, c.encoder_base_dim, c.encoder_dim_mults, c.encoder_time_dim,
+                c.overlap_feature_dim, c.encoder_mlp_dims, c.kernel,
+            )
+
+        self.start_encoder = encoder()
+        self.end_encoder = encoder()
+        self.register_buffer("token_on", torch.ones(c.token_dim), persistent=False)
+        cond_dim = c.time_dim + 2 * c.overlap_feature_dim + 2 * c.token_dim
+        self.unet = TemporalUNet(state_dim, c.base_dim, c.dim_mults, cond_dim, c.kernel)
+        if horizon % self.unet.length_multiple:
+            raise ValueError(f"horizon: expected a multiple of {self.unet.length_multiple}, got {horizon}")
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: ChunkConditions) -> torch.Tensor:
+        """x: (batch, horizon, state_dim) noisy chunk, t: (batch,) -> x0 prediction of the same shape."""
+        start = self.start_encoder(cond.start_overlap, cond.start_t) * cond.use_start[:, None]
+        end = self.end_encoder(cond.end_overlap, cond.end_t) * cond.use_end[:, None]
+        start_token = cond.start_inpainted[:, None] * self.token_on[None, :]
+        end_token = cond.end_inpainted[:, None] * self.token_on[None, :]
+        vector = torch.cat([self.time(t), start, end, start_token, end_token], dim=-1)
+        return self.unet(x, vector)
+
+
+class MonolithicConfig(BaseModel):
+    """The Decision-Diffuser baseline trunk (method.md §6.1): time embedding only, no overlap encoders."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    base_dim: int = Field(128, ge=8)
+    dim_mults: tuple[int, ...] = (1, 2, 4, 8)
+    kernel: int = Field(5, ge=1)
+    time_dim: int = Field(96, ge=4)
+
+
+class MonolithicDenoiser(nn.Module):
+    """x0 predictor conditioned on t only; start and goal enter by inpainting frames 0 and -1."""
+
+    kind = "monolithic"
+
+    def __init__(self, state_dim: int, horizon: int, config: MonolithicConfig):
+        super().__init__()
+        self.state_dim, self.horizon, self.config = state_dim, horizon, config
+        self.time = _time_mlp(config.time_dim, 2 * config.time_dim, config.time_dim, depth=3)
+        self.unet = TemporalUNet(state_dim, config.base_dim, config.dim_mults, config.time_dim, config.kernel)
+        if horizon % self.unet.length_multiple:
+            raise ValueError(f"horizon: expected a multiple of {self.unet.length_multiple}, got {horizon}")
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return self.unet(x, self.time(t))
+
+
+class InverseDynamicsConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    hidden_dim: int = Field(512, ge=1)
+    hidden_layers: int = Field(3, ge=1)
+
+
+class InverseDynamics(nn.Module):
+    """MLP (normalized state, normalized state one planner frame later) -> action in [-1, 1]."""
+
+    def __init__(self, state_dim: int, action_dim: int, config: InverseDynamicsConfig):
+        super().__init__()
+        self.state_dim, self.action_dim, self.config = state_dim, action_dim, config
+        layers: list[nn.Module] = []
+        width = 2 * state_dim
+        for _ in range(config.hidden_layers):
+            layers += [nn.Linear(width, config.hidden_dim), nn.GELU()]
+            width = config.hidden_dim
+        head = nn.Linear(width, action_dim)
+        bound = math.sqrt(0.01 / ((width + action_dim) / 2))
+        nn.init.uniform_(head.weight, -bound, bound)
+        nn.init.zeros_(head.bias)
+        self.net = nn.Sequential(*layers, head)
+
+    def forward(self, state: torch.Tensor, next_state: torch.Tensor) -> torch.Tensor:
+        """state, next_state: (..., state_dim) normalized -> (..., action_dim) raw; callers clip to [-1, 1]."""
+        return self.net(torch.cat([state, next_state], dim=-1))
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())

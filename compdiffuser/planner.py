@@ -1,0 +1,340 @@
+"""``Planner``: a loaded model directory that turns (start, goal) into a merged plan and actions.
+
+This is the library's public entry point and the only object the gRPC service wraps::
+
+    planner = Planner.load("models/pointmaze-medium-stitch/v1")
+    result = planner.plan(start=[0.0, 0.0], goal=[20.0, 20.0], num_chunks=3, seed=0)
+    result.trajectory  # (frames, state_dim) world units
+"""
+
+from __future__ import annotations
+
+import math
+import secrets
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from compdiffuser.checkpoint import (
+    INVDYN_WEIGHTS,
+    PLANNER_WEIGHTS,
+    Manifest,
+    ModelLoadError,
+    load_weights,
+    read_manifest,
+    verify_files,
+)
+from compdiffuser.compose import (
+    MODES,
+    MONOLITHIC_MODE,
+    StepHook,
+    blend_chunks,
+    compose,
+    junction_scores,
+    rank_candidates,
+    sample_monolithic,
+)
+from compdiffuser.diffusion import DDIMSampler, NoiseSchedule
+from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser
+from compdiffuser.windows import Normalizer, WindowGeometry
+
+MAX_SEED = 2**63 - 1
+
+
+class PlanArgumentError(ValueError):
+    """A ``plan`` argument is invalid; carries the field, what was expected and what was given."""
+
+    def __init__(self, field: str, expected: str, given: object):
+        self.field, self.expected, self.given = field, expected, given
+        super().__init__(f"{field}: expected {expected}, got {given}")
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One planning problem of a batch: world-unit start and goal, and the seed of its noise."""
+
+    start: np.ndarray
+    goal: np.ndarray
+    seed: int
+
+
+@dataclass
+class PlanResult:
+    """A merged plan. ``trajectory`` (frames, state_dim) and ``actions`` (frames - 1, action_dim) are in
+    world units; consecutive frames are ``stride`` environment steps apart. ``chunks`` (n, H, state_dim)
+    are the chosen candidate's chunks before blending. ``score`` is its junction inconsistency (lower is
+    better), ``candidate_scores`` those of all candidates in sampling order."""
+
+    trajectory: np.ndarray
+    actions: np.ndarray
+    chunks: np.ndarray | None
+    score: float
+    candidate_scores: np.ndarray
+    num_chunks: int
+    mode: str
+    num_candidates: int
+    denoise_steps: int
+    seed: int
+    stride: int
+    model: str
+    version: str
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PlanSettings:
+    """Validated settings shared by every problem of one (possibly batched) sampling pass."""
+
+    num_chunks: int
+    mode: str
+    num_candidates: int
+    denoise_steps: int
+
+
+class Planner:
+    """A trained model ready to plan. Build with ``Planner.load``; thread-safe for sequential calls."""
+
+    def __init__(
+        self,
+        manifest: Manifest,
+        denoiser: ChunkDenoiser | MonolithicDenoiser,
+        invdyn: InverseDynamics,
+        directory: Path | None = None,
+    ):
+        self.manifest = manifest
+        self.directory = directory
+        self.denoiser = denoiser.eval()
+        self.invdyn = invdyn.eval()
+        self.normalizer = Normalizer(tuple(manifest.normalizer.low), tuple(manifest.normalizer.high))
+        g = manifest.geometry
+        self.geometry = WindowGeometry(g.horizon, g.overlap, g.stride, g.pad)
+        self.sampler = DDIMSampler(NoiseSchedule(manifest.diffusion.steps))
+        self.limits = manifest.planning
+        low, high = np.asarray(self.normalizer.low), np.asarray(self.normalizer.high)
+        margin = self.limits.input_margin * (high - low)
+        self.accepted_low, self.accepted_high = low - margin, high + margin
+
+    # ---------------------------------------------------------------- loading
+    @classmethod
+    def load(cls, directory: str | Path) -> Planner:
+        """Load and verify ``models/<name>/<version>/``; raises ``ModelLoadError`` naming the bad file."""
+        directory = Path(directory)
+        if not directory.is_dir():
+            raise ModelLoadError(f"{directory}: not a directory")
+        manifest = read_manifest(directory)
+        verify_files(directory, manifest)
+        g = manifest.geometry
+        try:
+            config = manifest.denoiser_config()
+            if manifest.architecture == "chunk":
+                denoiser = ChunkDenoiser(manifest.state_dim, g.horizon, g.overlap, config)
+            else:
+                denoiser = MonolithicDenoiser(manifest.state_dim, g.horizon, config)
+        except ValueError as error:
+            raise ModelLoadError(f"{directory / 'manifest.json'}: invalid architecture: {error}") from None
+        invdyn = InverseDynamics(manifest.state_dim, manifest.action_dim, manifest.invdyn)
+        load_weights(directory / PLANNER_WEIGHTS, denoiser)
+        load_weights(directory / INVDYN_WEIGHTS, invdyn)
+        return cls(manifest, denoiser, invdyn, directory)
+
+    # ---------------------------------------------------------------- facts
+    @property
+    def name(self) -> str:
+        return self.manifest.name
+
+    @property
+    def version(self) -> str:
+        return self.manifest.version
+
+    @property
+    def state_dim(self) -> int:
+        return self.manifest.state_dim
+
+    @property
+    def action_dim(self) -> int:
+        return self.manifest.action_dim
+
+    @property
+    def modes(self) -> tuple[str, ...]:
+        return MODES if self.manifest.architecture == "chunk" else (MONOLITHIC_MODE,)
+
+    def plan_length(self, num_chunks: int) -> int:
+        """Frames of the merged plan for ``num_chunks`` chunks."""
+        length = self.geometry.plan_length(num_chunks)
+        if self.manifest.architecture == "monolithic":
+            multiple = self.denoiser.unet.length_multiple
+            length = math.ceil(length / multiple) * multiple
+        return length
+
+    # ---------------------------------------------------------------- validation
+    def _state(self, name: str, value: object) -> np.ndarray:
+        try:
+            array = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise PlanArgumentError(name, f"a sequence of {self.state_dim} numbers", repr(value)) from None
+        if array.shape != (self.state_dim,):
+            raise PlanArgumentError(name, f"{self.state_dim} values", f"shape {array.shape}")
+        if not np.all(np.isfinite(array)):
+            raise PlanArgumentError(name, "finite values", array.tolist())
+        outside = (array < self.accepted_low) | (array > self.accepted_high)
+        if np.any(outside):
+            bounds = [f"[{lo:.3f}, {hi:.3f}]" for lo, hi in zip(self.accepted_low, self.accepted_high, strict=True)]
+            raise PlanArgumentError(name, f"values within {', '.join(bounds)}", array.tolist())
+        return array
+
+    @staticmethod
+    def _integer(name: str, value: object, low: int, high: int) -> int:
+        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+            raise PlanArgumentError(name, f"an integer in [{low}, {high}]", repr(value))
+        if not low <= value <= high:
+            raise PlanArgumentError(name, f"an integer in [{low}, {high}]", int(value))
+        return int(value)
+
+    def settings(
+        self,
+        num_chunks: int | None = None,
+        mode: str | None = None,
+        num_candidates: int | None = None,
+        denoise_steps: int | None = None,
+    ) -> PlanSettings:
+        """Apply defaults and caps; raises ``PlanArgumentError`` for anything out of range."""
+        limits = self.limits
+        default_mode = limits.default_mode if self.manifest.architecture == "chunk" else MONOLITHIC_MODE
+        mode = default_mode if mode is None else mode
+        if mode not in self.modes:
+            raise PlanArgumentError("mode", f"one of {list(self.modes)}", repr(mode))
+        return PlanSettings(
+            num_chunks=self._integer(
+                "num_chunks", limits.default_num_chunks if num_chunks is None else num_chunks, 1,
+                limits.max_num_chunks,
+            ),
+            mode=mode,
+            num_candidates=self._integer(
+                "num_candidates", limits.num_candidates if num_candidates is None else num_candidates, 1,
+                limits.max_candidates,
+            ),
+            denoise_steps=self._integer(
+                "denoise_steps", limits.denoise_steps if denoise_steps is None else denoise_steps, 1,
+                self.sampler.schedule.steps,
+            ),
+        )
+
+    def problem(self, start: object, goal: object, seed: int | None = None) -> Problem:
+        if seed is None:
+            seed = secrets.randbelow(MAX_SEED)
+        seed = self._integer("seed", seed, 0, MAX_SEED)
+        return Problem(self._state("start", start), self._state("goal", goal), seed)
+
+    # ---------------------------------------------------------------- planning
+    def plan(
+        self,
+        start: Sequence[float] | np.ndarray,
+        goal: Sequence[float] | np.ndarray,
+        num_chunks: int | None = None,
+        mode: str | None = None,
+        num_candidates: int | None = None,
+        denoise_steps: int | None = None,
+        seed: int | None = None,
+        return_chunks: bool = True,
+        on_step: StepHook | None = None,
+    ) -> PlanResult:
+        """Plan from ``start`` to ``goal`` (world units). ``None`` arguments take the model's defaults;
+        ``seed=None`` draws one, reported in the result. ``on_step`` is called before each denoising step
+        and may raise to abandon the plan."""
+        settings = self.settings(num_chunks, mode, num_candidates, denoise_steps)
+        problem = self.problem(start, goal, seed)
+        return self.plan_batch([problem], settings, return_chunks=return_chunks, on_step=on_step)[0]
+
+    @torch.inference_mode()
+    def plan_batch(
+        self,
+        problems: list[Problem],
+        settings: PlanSettings,
+        return_chunks: bool = True,
+        on_step: StepHook | None = None,
+    ) -> list[PlanResult]:
+        """Plan several validated problems in one batched sampling pass (their candidates side by side).
+
+        Each problem's noise comes from its own seed, so its plan does not depend on its batch mates.
+        """
+        began = time.perf_counter()
+        n, c = settings.num_chunks, settings.num_candidates
+        dim = self.state_dim
+        starts = torch.as_tensor(np.stack([p.start for p in problems]), dtype=torch.float32)
+        goals = torch.as_tensor(np.stack([p.goal for p in problems]), dtype=torch.float32)
+        starts_n = self.normalizer.normalize(starts).repeat_interleave(c, dim=0)
+        goals_n = self.normalizer.normalize(goals).repeat_interleave(c, dim=0)
+
+        if settings.mode == MONOLITHIC_MODE:
+            horizon = self.plan_length(n)
+            noise = torch.cat([self._noise(p.seed, (c, horizon, dim)) for p in problems])
+            samples = sample_monolithic(
+                self.denoiser, self.sampler, starts_n, goals_n, settings.denoise_steps, noise, on_step
+            )[None]
+        else:
+            horizon = self.geometry.horizon
+            noise = torch.cat([self._noise(p.seed, (n, c, horizon, dim)) for p in problems], dim=1)
+            samples = compose(
+                self.denoiser, self.sampler, starts_n, goals_n, n, settings.mode, settings.denoise_steps,
+                noise, self.limits.guidance_weight, on_step,
+            )
+        sampled = time.perf_counter()
+
+        world = self.normalizer.unnormalize(samples).view(samples.shape[0], len(problems), c, horizon, dim)
+        # The normalize/unnormalize round trip moves the endpoints by float rounding; put them back exactly.
+        world[0, :, :, 0] = starts[:, None]
+        world[-1, :, :, -1] = goals[:, None]
+        results = []
+        for index, problem in enumerate(problems):
+            chunks = world[:, index]  # (n, candidates, H, D)
+            scores = junction_scores(chunks, self.geometry.overlap) if settings.mode != MONOLITHIC_MODE \
+                else torch.zeros(c)
+            best = int(rank_candidates(scores)[0])
+            chosen = chunks[:, best]
+            trajectory = chosen[0] if settings.mode == MONOLITHIC_MODE else blend_chunks(
+                chosen, self.geometry.overlap, self.limits.blend_beta
+            )
+            results.append((problem, chosen, trajectory, scores, best))
+        ranked = time.perf_counter()
+
+        trajectories = torch.stack([r[2] for r in results])
+        normalized = self.normalizer.normalize(trajectories)
+        actions = self.invdyn(normalized[:, :-1], normalized[:, 1:]).clamp(-1.0, 1.0)
+        finished = time.perf_counter()
+
+        timings = {
+            "sample_s": sampled - began,
+            "rank_blend_s": ranked - sampled,
+            "invdyn_s": finished - ranked,
+            "total_s": finished - began,
+        }
+        return [
+            PlanResult(
+                trajectory=trajectory.numpy().astype(np.float32),
+                actions=actions[i].numpy().astype(np.float32),
+                chunks=chosen.numpy().astype(np.float32) if return_chunks else None,
+                score=float(scores[best]),
+                candidate_scores=scores.numpy().astype(np.float32),
+                num_chunks=n,
+                mode=settings.mode,
+                num_candidates=c,
+                denoise_steps=settings.denoise_steps,
+                seed=problem.seed,
+                stride=self.geometry.stride,
+                model=self.name,
+                version=self.version,
+                timings=dict(timings),
+            )
+            for i, (problem, chosen, trajectory, scores, best) in enumerate(results)
+        ]
+
+    @staticmethod
+    def _noise(seed: int, shape: tuple[int, ...]) -> torch.Tensor:
+        return torch.randn(shape, generator=torch.Generator().manual_seed(seed))
+
+
+__all__ = ["ModelLoadError", "PlanArgumentError", "PlanResult", "PlanSettings", "Planner", "Problem"]

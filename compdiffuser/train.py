@@ -1,0 +1,345 @@
+"""Train a planner (chunk denoiser or monolithic baseline) and its inverse dynamics, then export a model dir.
+
+    python -m compdiffuser.train --config configs/pointmaze-medium-stitch.toml
+
+Progress goes to a tqdm bar and to ``<run-dir>/train_log.csv``. The run directory holds one resumable
+checkpoint (``state.safetensors``: weights, EMA, optimizer moments, RNG states, counters in its metadata);
+running the same command again continues from it. ``--time-budget-minutes`` stops cleanly after that much
+training so a long run can be split over several sessions. When both phases are done the EMA planner and
+the inverse dynamics are exported to ``<models-dir>/<name>/<version>/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from compdiffuser import data as datasets
+from compdiffuser.checkpoint import code_commit, write_model_dir
+from compdiffuser.config import TrainConfig, load_config
+from compdiffuser.diffusion import NoiseSchedule, chunk_denoiser_loss, monolithic_loss
+from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser, count_parameters
+from compdiffuser.windows import InverseDynamicsPairs, Normalizer, TrajectoryWindows, WindowGeometry
+
+STATE_FILE = "state.safetensors"
+LOG_FILE = "train_log.csv"
+
+
+def available_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def _optimizer_tensors(optimizer: torch.optim.Optimizer, prefix: str) -> tuple[dict[str, torch.Tensor], list]:
+    state = optimizer.state_dict()
+    tensors = {}
+    for index, slots in state["state"].items():
+        for key, value in slots.items():
+            tensors[f"{prefix}.{index}.{key}"] = torch.as_tensor(value).clone()
+    return tensors, state["param_groups"]
+
+
+def _restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict, prefix: str, groups: list) -> None:
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for name, value in tensors.items():
+        if name.startswith(prefix + "."):
+            index, key = name[len(prefix) + 1 :].split(".", 1)
+            state.setdefault(int(index), {})[key] = value
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+
+
+def _prefixed(module: torch.nn.Module, prefix: str) -> dict[str, torch.Tensor]:
+    return {f"{prefix}.{k}": v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def _unprefixed(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    return {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
+
+
+class Trainer:
+    """Both training phases, the resumable checkpoint and the export."""
+
+    def __init__(self, config: TrainConfig, run_dir: Path, progress: bool = True):
+        self.config, self.run_dir, self.progress = config, run_dir, progress
+        torch.set_num_threads(config.threads or available_cpus())
+        self.dataset_path = config.data.path or datasets.default_dataset_path(
+            config.data.maze, config.data.kind, config.data.seed
+        )
+        arrays = self._dataset()
+        self.normalizer = Normalizer.fit(arrays["observations"])
+        observations = datasets.split_episodes(arrays, "observations")
+        actions = datasets.split_episodes(arrays, "actions")
+        self.episodes = len(observations)
+        g = config.geometry
+        self.geometry = WindowGeometry(g.horizon, g.overlap, g.stride, g.pad)
+        self.windows = TrajectoryWindows(observations, self.geometry, self.normalizer)
+        self.pairs = InverseDynamicsPairs(observations, actions, g.stride, self.normalizer)
+        self.state_dim = arrays["observations"].shape[1]
+        self.action_dim = arrays["actions"].shape[1]
+        self.schedule = NoiseSchedule()
+
+        torch.manual_seed(config.seed)  # initial weights
+        if config.architecture == "chunk":
+            self.model: torch.nn.Module = ChunkDenoiser(self.state_dim, g.horizon, g.overlap, config.denoiser)
+        else:
+            self.model = MonolithicDenoiser(self.state_dim, g.horizon, config.monolithic)
+        self.ema = copy.deepcopy(self.model).requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.planner.learning_rate)
+        self.invdyn = InverseDynamics(self.state_dim, self.action_dim, config.invdyn.network)
+        self.invdyn_optimizer = torch.optim.Adam(self.invdyn.parameters(), lr=config.invdyn.learning_rate)
+        self.generator = torch.Generator().manual_seed(config.seed + 1)
+        self.planner_step = 0
+        self.invdyn_step = 0
+        self.seconds = {"planner": 0.0, "invdyn": 0.0}
+        self._stop_requested = False
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+
+    # ------------------------------------------------------------------ data
+    def _dataset(self) -> dict[str, np.ndarray]:
+        path = Path(self.dataset_path)
+        if not path.exists():
+            d = self.config.data
+            print(f"dataset {path} missing; generating it (maze {d.maze}, {d.kind}, seed {d.seed})", file=sys.stderr)
+            arrays = datasets.generate(d.maze, d.kind, seed=d.seed, episodes=d.episodes, progress=self.progress)
+            datasets.save(path, arrays)
+        return datasets.load(path)
+
+    # ------------------------------------------------------------------ checkpoint
+    def save_state(self) -> None:
+        opt_tensors, opt_groups = _optimizer_tensors(self.optimizer, "optim")
+        inv_tensors, inv_groups = _optimizer_tensors(self.invdyn_optimizer, "invdyn_optim")
+        tensors = {
+            **_prefixed(self.model, "model"),
+            **_prefixed(self.ema, "ema"),
+            **_prefixed(self.invdyn, "invdyn"),
+            **opt_tensors,
+            **inv_tensors,
+            "rng.generator": self.generator.get_state(),
+        }
+        meta = {
+            "planner_step": self.planner_step,
+            "invdyn_step": self.invdyn_step,
+            "seconds": self.seconds,
+            "optim_groups": opt_groups,
+            "invdyn_optim_groups": inv_groups,
+            "config": self.config.model_dump(mode="json"),
+        }
+        tmp = self.run_dir / (STATE_FILE + ".tmp")
+        save_file(tensors, str(tmp), metadata={"trainer": json.dumps(meta)})
+        os.replace(tmp, self.run_dir / STATE_FILE)  # atomic: a crash leaves the previous checkpoint
+
+    def load_state(self) -> bool:
+        path = self.run_dir / STATE_FILE
+        if not path.exists():
+            return False
+        with safe_open(str(path), framework="pt") as handle:
+            meta = json.loads(handle.metadata()["trainer"])
+        saved = TrainConfig.model_validate(meta["config"])
+        if saved.model_dump(exclude={"planner": {"steps"}, "invdyn": {"steps"}}) != self.config.model_dump(
+            exclude={"planner": {"steps"}, "invdyn": {"steps"}}
+        ):
+            raise SystemExit(
+                f"{path}: checkpoint was written with a different config (only the step counts may change); "
+                "use --fresh to start over or another --run-dir"
+            )
+        tensors = load_file(str(path))
+        self.model.load_state_dict(_unprefixed(tensors, "model"))
+        self.ema.load_state_dict(_unprefixed(tensors, "ema"))
+        self.invdyn.load_state_dict(_unprefixed(tensors, "invdyn"))
+        _restore_optimizer(self.optimizer, tensors, "optim", meta["optim_groups"])
+        _restore_optimizer(self.invdyn_optimizer, tensors, "invdyn_optim", meta["invdyn_optim_groups"])
+        self.generator.set_state(tensors["rng.generator"])
+        self.planner_step, self.invdyn_step = meta["planner_step"], meta["invdyn_step"]
+        self.seconds = meta["seconds"]
+        return True
+
+    def _log(self, phase: str, step: int, loss: float, samples_per_s: float) -> None:
+        path = self.run_dir / LOG_FILE
+        new = not path.exists()
+        with open(path, "a") as handle:
+            if new:
+                handle.write("phase,step,loss,samples_per_s,phase_seconds\n")
+            handle.write(f"{phase},{step},{loss:.6f},{samples_per_s:.1f},{self.seconds[phase]:.1f}\n")
+
+    # ------------------------------------------------------------------ training
+    def _update_ema(self) -> None:
+        cfg = self.config.planner
+        with torch.no_grad():
+            if self.planner_step < cfg.ema_start:
+                self.ema.load_state_dict(self.model.state_dict())
+                return
+            for ema_param, param in zip(self.ema.parameters(), self.model.parameters(), strict=True):
+                ema_param.lerp_(param, 1.0 - cfg.ema_decay)
+
+    def _planner_loss(self, x0: torch.Tensor) -> torch.Tensor:
+        if self.config.architecture == "chunk":
+            return chunk_denoiser_loss(self.model, x0, self.schedule, self.generator)
+        return monolithic_loss(self.model, x0, self.schedule, self.generator)
+
+    def _run_phase(self, phase: str, deadline: float) -> bool:
+        """Train one phase until its step count or the deadline; returns whether it finished."""
+        if phase == "planner":
+            cfg, total, module, optimizer = self.config.planner, self.config.planner.steps, self.model, self.optimizer
+        else:
+            cfg, total, module, optimizer = (
+                self.config.invdyn, self.config.invdyn.steps, self.invdyn, self.invdyn_optimizer
+            )
+        step_attr = f"{phase}_step"
+        module.train()
+        bar = tqdm(total=total, initial=getattr(self, step_attr), desc=phase, unit="step", disable=not self.progress,
+                   dynamic_ncols=True)
+        window_start, window_samples, losses = time.perf_counter(), 0, []
+        try:
+            while getattr(self, step_attr) < total:
+                if self._stop_requested or time.time() >= deadline:
+                    return False
+                began = time.perf_counter()
+                if phase == "planner":
+                    loss = self._planner_loss(self.windows.sample(cfg.batch_size, self.generator))
+                else:
+                    inputs, actions = self.pairs.sample(cfg.batch_size, self.generator)
+                    prediction = self.invdyn(inputs[:, : self.state_dim], inputs[:, self.state_dim :])
+                    loss = torch.nn.functional.mse_loss(prediction, actions)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                step = getattr(self, step_attr) + 1
+                setattr(self, step_attr, step)
+                if phase == "planner" and step % cfg.ema_every == 0:
+                    self._update_ema()
+                self.seconds[phase] += time.perf_counter() - began
+                losses.append(loss.item())
+                window_samples += cfg.batch_size
+                bar.update(1)
+                if step % cfg.log_every == 0 or step == total:
+                    rate = window_samples / max(time.perf_counter() - window_start, 1e-9)
+                    mean_loss = float(np.mean(losses))
+                    bar.set_postfix(loss=f"{mean_loss:.4f}", samples_per_s=f"{rate:.0f}")
+                    self._log(phase, step, mean_loss, rate)
+                    window_start, window_samples, losses = time.perf_counter(), 0, []
+                if step % cfg.checkpoint_every == 0:
+                    self.save_state()
+        finally:
+            bar.close()
+            module.eval()
+        return True
+
+    def run(self, time_budget_s: float | None = None) -> bool:
+        """Train what is left; returns True when both phases are complete."""
+        deadline = time.time() + time_budget_s if time_budget_s else float("inf")
+        previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+        def request_stop(signum, frame):  # finish the current step, checkpoint, exit
+            self._stop_requested = True
+
+        for sig in previous:
+            signal.signal(sig, request_stop)
+        try:
+            done = self._run_phase("planner", deadline) and self._run_phase("invdyn", deadline)
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            self.save_state()
+        return done
+
+    # ------------------------------------------------------------------ export
+    def export(self, models_dir: Path) -> Path:
+        cfg = self.config
+        directory = models_dir / cfg.name / cfg.version
+        g = self.geometry
+        manifest_fields = {
+            "name": cfg.name,
+            "version": cfg.version,
+            "architecture": cfg.architecture,
+            "state_dim": self.state_dim,
+            "action_dim": self.action_dim,
+            "geometry": {"horizon": g.horizon, "overlap": g.overlap, "stride": g.stride, "pad": g.pad},
+            "diffusion": {"steps": self.schedule.steps},
+            "denoiser": (cfg.denoiser if cfg.architecture == "chunk" else cfg.monolithic).model_dump(mode="json"),
+            "invdyn": cfg.invdyn.network.model_dump(mode="json"),
+            "normalizer": {"low": list(self.normalizer.low), "high": list(self.normalizer.high)},
+            "planning": cfg.planning.model_dump(mode="json"),
+            "data": {"maze": cfg.data.maze, "kind": cfg.data.kind, "seed": cfg.data.seed, "episodes": self.episodes},
+            "parameters": {"planner": count_parameters(self.ema), "invdyn": count_parameters(self.invdyn)},
+            "training": cfg.model_dump(mode="json"),
+            "training_steps": {"planner": self.planner_step, "invdyn": self.invdyn_step},
+            "code_commit": code_commit(),
+        }
+        write_model_dir(directory, manifest_fields, self.ema, self.invdyn, self.model_card())
+        return directory
+
+    def model_card(self) -> str:
+        cfg = self.config
+        hours = (self.seconds["planner"] + self.seconds["invdyn"]) / 3600
+        return (
+            f"# {cfg.name} {cfg.version}\n\n"
+            f"CompDiffuser {'chunk denoiser' if cfg.architecture == 'chunk' else 'monolithic baseline'} for "
+            f"OGBench pointmaze-{cfg.data.maze}-{cfg.data.kind}, with an inverse-dynamics head.\n\n"
+            "## Training\n\n"
+            f"- data: {self.episodes} episodes regenerated with `python -m compdiffuser.data generate "
+            f"--maze {cfg.data.maze} --kind {cfg.data.kind} --seed {cfg.data.seed}`\n"
+            f"- geometry: chunk {cfg.geometry.horizon} frames, overlap {cfg.geometry.overlap}, "
+            f"stride {cfg.geometry.stride} env steps per frame\n"
+            f"- planner: {count_parameters(self.ema):,} parameters, {self.planner_step:,} steps × batch "
+            f"{cfg.planner.batch_size}, {self.seconds['planner'] / 60:.1f} min\n"
+            f"- inverse dynamics: {count_parameters(self.invdyn):,} parameters, {self.invdyn_step:,} steps × batch "
+            f"{cfg.invdyn.batch_size}, {self.seconds['invdyn'] / 60:.1f} min\n"
+            f"- total training time {hours:.2f} h on {torch.get_num_threads()} CPU threads; "
+            f"training seed {cfg.seed}; code {code_commit()}\n"
+            "- reproduce: `python -m compdiffuser.train --config <this model's config>` "
+            "(the full config is in manifest.json under `training`)\n\n"
+            "## Evaluation\n\n"
+            "Not evaluated at export time; evaluation results are added with the command that produced them.\n"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m compdiffuser.train", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", type=Path, required=True, help="TOML training config")
+    parser.add_argument("--run-dir", type=Path, default=None, help="resumable state (default runs/<name>-<version>)")
+    parser.add_argument("--models-dir", type=Path, default=Path("models"), help="where the model dir is exported")
+    parser.add_argument("--time-budget-minutes", type=float, default=None, help="stop (resumably) after this long")
+    parser.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in the run dir")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+
+    config = load_config(args.config)
+    run_dir = args.run_dir or Path("runs") / f"{config.name}-{config.version}"
+    trainer = Trainer(config, run_dir, progress=not args.no_progress)
+    if not args.fresh and trainer.load_state():
+        print(f"resumed {run_dir / STATE_FILE} at planner step {trainer.planner_step}, "
+              f"inverse-dynamics step {trainer.invdyn_step}", file=sys.stderr)
+    budget = args.time_budget_minutes * 60 if args.time_budget_minutes else None
+    done = trainer.run(budget)
+    for phase in ("planner", "invdyn"):
+        steps = trainer.planner_step if phase == "planner" else trainer.invdyn_step
+        batch = config.planner.batch_size if phase == "planner" else config.invdyn.batch_size
+        seconds = trainer.seconds[phase]
+        if seconds > 0:
+            print(f"{phase}: {steps} steps, {steps * batch / seconds:.0f} samples/s over {seconds / 60:.1f} min",
+                  file=sys.stderr)
+    if not done:
+        print(f"stopped before the end; checkpoint in {run_dir / STATE_FILE}: run the same command to resume",
+              file=sys.stderr)
+        return 0
+    directory = trainer.export(args.models_dir)
+    print(f"exported {directory}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

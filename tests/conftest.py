@@ -1,0 +1,86 @@
+"""Shared fixtures: tiny networks and model directories that build in milliseconds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from compdiffuser.checkpoint import write_model_dir
+from compdiffuser.networks import (
+    ChunkDenoiser,
+    DenoiserConfig,
+    InverseDynamics,
+    InverseDynamicsConfig,
+    MonolithicConfig,
+    MonolithicDenoiser,
+)
+
+torch.set_num_threads(2)
+
+TINY_DENOISER = DenoiserConfig(
+    base_dim=8,
+    dim_mults=(1, 2),
+    time_dim=8,
+    overlap_feature_dim=8,
+    token_dim=4,
+    encoder_base_dim=8,
+    encoder_dim_mults=(1, 2),
+    encoder_time_dim=8,
+    encoder_mlp_dims=(16,),
+)
+TINY_MONOLITHIC = MonolithicConfig(base_dim=8, dim_mults=(1, 2), time_dim=8)
+TINY_INVDYN = InverseDynamicsConfig(hidden_dim=16, hidden_layers=1)
+HORIZON, OVERLAP, STRIDE = 16, 6, 4
+LOW, HIGH = [-1.3, -1.2], [21.3, 21.2]
+
+
+def tiny_denoiser(seed: int = 0) -> ChunkDenoiser:
+    torch.manual_seed(seed)
+    return ChunkDenoiser(2, HORIZON, OVERLAP, TINY_DENOISER).eval()
+
+
+def manifest_fields(name: str, version: str, architecture: str = "chunk") -> dict:
+    denoiser = TINY_DENOISER if architecture == "chunk" else TINY_MONOLITHIC
+    return {
+        "name": name,
+        "version": version,
+        "architecture": architecture,
+        "state_dim": 2,
+        "action_dim": 2,
+        "geometry": {"horizon": HORIZON, "overlap": OVERLAP, "stride": STRIDE, "pad": 64},
+        "denoiser": denoiser.model_dump(mode="json"),
+        "invdyn": TINY_INVDYN.model_dump(mode="json"),
+        "normalizer": {"low": LOW, "high": HIGH},
+        "planning": {"default_num_chunks": 3, "num_candidates": 4, "denoise_steps": 5, "max_num_chunks": 8},
+        "data": {"maze": "medium", "kind": "stitch", "seed": 0, "episodes": 0},
+        "parameters": {},
+        "training": {},
+        "training_steps": {"planner": 0, "invdyn": 0},
+        "code_commit": "test",
+    }
+
+
+def build_model_dir(root: Path, name: str = "tiny", version: str = "v1", architecture: str = "chunk",
+                    seed: int = 0) -> Path:
+    """An untrained but well-formed model directory: real weights, manifest and hashes."""
+    torch.manual_seed(seed)
+    if architecture == "chunk":
+        planner = ChunkDenoiser(2, HORIZON, OVERLAP, TINY_DENOISER)
+    else:
+        planner = MonolithicDenoiser(2, HORIZON, TINY_MONOLITHIC)
+    invdyn = InverseDynamics(2, 2, TINY_INVDYN)
+    directory = root / name / version
+    write_model_dir(directory, manifest_fields(name, version, architecture), planner, invdyn, "# test model\n")
+    return directory
+
+
+@pytest.fixture
+def model_dir(tmp_path: Path) -> Path:
+    return build_model_dir(tmp_path)
+
+
+@pytest.fixture
+def monolithic_dir(tmp_path: Path) -> Path:
+    return build_model_dir(tmp_path, name="tiny-dd", architecture="monolithic")
