@@ -162,7 +162,13 @@ MAZES: dict[str, MazeSpec] = {
             "1000001000100001",
             "1111111111111111",
         ),
-        tasks=(((1, 1), (10, 14)), ((1, 14), (10, 1)), ((8, 14), (1, 1)), ((8, 3), (5, 12)), ((5, 9), (3, 8))),
+        tasks=(
+            ((1, 1), (10, 14)),
+            ((1, 14), (10, 1)),
+            ((8, 14), (1, 1)),
+            ((8, 3), (5, 12)),
+            ((5, 9), (3, 8)),
+        ),
     ),
 }
 
@@ -182,7 +188,6 @@ def make_env(maze: str, *, terminate_at_goal: bool = True, max_episode_steps: in
     practice (OGBench registers 1000 steps).
     """
     import gymnasium
-
     import ogbench.locomaze  # noqa: F401  (registers the pointmaze ids with gymnasium)
 
     spec = get_maze(maze)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from itertools import pairwise
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -73,7 +74,7 @@ class TemporalUNet(nn.Module):
     def __init__(self, state_dim: int, base_dim: int, dim_mults: tuple[int, ...], cond_dim: int, kernel: int = 5):
         super().__init__()
         channels = [state_dim, *[base_dim * m for m in dim_mults]]
-        pairs = list(zip(channels[:-1], channels[1:], strict=True))
+        pairs = list(pairwise(channels))
         hidden = 2 * cond_dim
         self.downs = nn.ModuleList()
         for level, (cin, cout) in enumerate(pairs):
@@ -88,9 +89,7 @@ class TemporalUNet(nn.Module):
                 )
             )
         width = channels[-1]
-        self.mid = nn.ModuleList(
-            [ConditionedResBlock(width, width, cond_dim, hidden, kernel) for _ in range(2)]
-        )
+        self.mid = nn.ModuleList([ConditionedResBlock(width, width, cond_dim, hidden, kernel) for _ in range(2)])
         self.ups = nn.ModuleList()
         for cin, cout in reversed(pairs[1:]):
             self.ups.append(
@@ -102,8 +101,10 @@ class TemporalUNet(nn.Module):
                     ]
                 )
             )
-        self.final = nn.Sequential(ConvNormMish(base_dim * dim_mults[0], base_dim * dim_mults[0], kernel),
-                                   nn.Conv1d(base_dim * dim_mults[0], state_dim, 1))
+        self.final = nn.Sequential(
+            ConvNormMish(base_dim * dim_mults[0], base_dim * dim_mults[0], kernel),
+            nn.Conv1d(base_dim * dim_mults[0], state_dim, 1),
+        )
         self.length_multiple = 2 ** (len(pairs) - 1)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -149,7 +150,7 @@ class OverlapEncoder(nn.Module):
         super().__init__()
         self.time = _time_mlp(time_dim, 4 * time_dim, time_dim, depth=2)
         channels = [state_dim, *[base_dim * m for m in dim_mults]]
-        pairs = list(zip(channels[:-1], channels[1:], strict=True))
+        pairs = list(pairwise(channels))
         self.levels = nn.ModuleList()
         length = overlap
         for level, (cin, cout) in enumerate(pairs):
@@ -166,13 +167,11 @@ class OverlapEncoder(nn.Module):
             if not last:
                 length = (length - 1) // 2 + 1
         width = channels[-1]
-        self.mid = nn.ModuleList(
-            [ConditionedResBlock(width, width, time_dim, 2 * time_dim, kernel) for _ in range(2)]
-        )
+        self.mid = nn.ModuleList([ConditionedResBlock(width, width, time_dim, 2 * time_dim, kernel) for _ in range(2)])
         self.mid_out = nn.Sequential(ConvNormMish(width, width, 3), nn.Conv1d(width, width, 1))
         dims = [width * length, *mlp_dims, out_dim]
         head: list[nn.Module] = []
-        for i, (din, dout) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+        for i, (din, dout) in enumerate(pairwise(dims)):
             head.append(nn.Linear(din, dout))
             if i < len(dims) - 2:
                 head.append(nn.Mish())
@@ -242,8 +241,14 @@ class ChunkConditions:
         """The classifier-free-guidance "unconditional" branch: overlap features off, inpainting kept."""
         off = torch.zeros_like(self.use_start)
         return ChunkConditions(
-            self.start_overlap, self.start_t, off, self.end_overlap, self.end_t, off,
-            self.start_inpainted, self.end_inpainted,
+            self.start_overlap,
+            self.start_t,
+            off,
+            self.end_overlap,
+            self.end_t,
+            off,
+            self.start_inpainted,
+            self.end_inpainted,
         )
 
 
@@ -264,8 +269,14 @@ class ChunkDenoiser(nn.Module):
 
         def encoder() -> OverlapEncoder:
             return OverlapEncoder(
-                state_dim, overlap, c.encoder_base_dim, c.encoder_dim_mults, c.encoder_time_dim,
-                c.overlap_feature_dim, c.encoder_mlp_dims, c.kernel,
+                state_dim,
+                overlap,
+                c.encoder_base_dim,
+                c.encoder_dim_mults,
+                c.encoder_time_dim,
+                c.overlap_feature_dim,
+                c.encoder_mlp_dims,
+                c.kernel,
             )
 
         self.start_encoder = encoder()

@@ -209,16 +209,22 @@ class Planner:
             raise PlanArgumentError("mode", f"one of {list(self.modes)}", repr(mode))
         return PlanSettings(
             num_chunks=self._integer(
-                "num_chunks", limits.default_num_chunks if num_chunks is None else num_chunks, 1,
+                "num_chunks",
+                limits.default_num_chunks if num_chunks is None else num_chunks,
+                1,
                 limits.max_num_chunks,
             ),
             mode=mode,
             num_candidates=self._integer(
-                "num_candidates", limits.num_candidates if num_candidates is None else num_candidates, 1,
+                "num_candidates",
+                limits.num_candidates if num_candidates is None else num_candidates,
+                1,
                 limits.max_candidates,
             ),
             denoise_steps=self._integer(
-                "denoise_steps", limits.denoise_steps if denoise_steps is None else denoise_steps, 1,
+                "denoise_steps",
+                limits.denoise_steps if denoise_steps is None else denoise_steps,
+                1,
                 self.sampler.schedule.steps,
             ),
         )
@@ -279,8 +285,16 @@ class Planner:
             horizon = self.geometry.horizon
             noise = torch.cat([self._noise(p.seed, (n, c, horizon, dim)) for p in problems], dim=1)
             samples = compose(
-                self.denoiser, self.sampler, starts_n, goals_n, n, settings.mode, settings.denoise_steps,
-                noise, self.limits.guidance_weight, on_step,
+                self.denoiser,
+                self.sampler,
+                starts_n,
+                goals_n,
+                n,
+                settings.mode,
+                settings.denoise_steps,
+                noise,
+                self.limits.guidance_weight,
+                on_step,
             )
         sampled = time.perf_counter()
 
@@ -291,12 +305,15 @@ class Planner:
         results = []
         for index, problem in enumerate(problems):
             chunks = world[:, index]  # (n, candidates, H, D)
-            scores = junction_scores(chunks, self.geometry.overlap) if settings.mode != MONOLITHIC_MODE \
-                else torch.zeros(c)
+            scores = (
+                junction_scores(chunks, self.geometry.overlap) if settings.mode != MONOLITHIC_MODE else torch.zeros(c)
+            )
             best = int(rank_candidates(scores)[0])
             chosen = chunks[:, best]
-            trajectory = chosen[0] if settings.mode == MONOLITHIC_MODE else blend_chunks(
-                chosen, self.geometry.overlap, self.limits.blend_beta
+            trajectory = (
+                chosen[0]
+                if settings.mode == MONOLITHIC_MODE
+                else blend_chunks(chosen, self.geometry.overlap, self.limits.blend_beta)
             )
             results.append((problem, chosen, trajectory, scores, best))
         ranked = time.perf_counter()

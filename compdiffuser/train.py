@@ -101,7 +101,9 @@ class Trainer:
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.planner.learning_rate)
         self.invdyn = InverseDynamics(self.state_dim, self.action_dim, config.invdyn.network)
         self.invdyn_optimizer = torch.optim.Adam(self.invdyn.parameters(), lr=config.invdyn.learning_rate)
+        # One generator per phase, so a resumed phase draws exactly what an uninterrupted one would.
         self.generator = torch.Generator().manual_seed(config.seed + 1)
+        self.invdyn_generator = torch.Generator().manual_seed(config.seed + 2)
         self.planner_step = 0
         self.invdyn_step = 0
         self.seconds = {"planner": 0.0, "invdyn": 0.0}
@@ -113,7 +115,10 @@ class Trainer:
         path = Path(self.dataset_path)
         if not path.exists():
             d = self.config.data
-            print(f"dataset {path} missing; generating it (maze {d.maze}, {d.kind}, seed {d.seed})", file=sys.stderr)
+            print(
+                f"dataset {path} missing; generating it (maze {d.maze}, {d.kind}, seed {d.seed})",
+                file=sys.stderr,
+            )
             arrays = datasets.generate(d.maze, d.kind, seed=d.seed, episodes=d.episodes, progress=self.progress)
             datasets.save(path, arrays)
         return datasets.load(path)
@@ -129,6 +134,7 @@ class Trainer:
             **opt_tensors,
             **inv_tensors,
             "rng.generator": self.generator.get_state(),
+            "rng.invdyn_generator": self.invdyn_generator.get_state(),
         }
         meta = {
             "planner_step": self.planner_step,
@@ -163,6 +169,7 @@ class Trainer:
         _restore_optimizer(self.optimizer, tensors, "optim", meta["optim_groups"])
         _restore_optimizer(self.invdyn_optimizer, tensors, "invdyn_optim", meta["invdyn_optim_groups"])
         self.generator.set_state(tensors["rng.generator"])
+        self.invdyn_generator.set_state(tensors["rng.invdyn_generator"])
         self.planner_step, self.invdyn_step = meta["planner_step"], meta["invdyn_step"]
         self.seconds = meta["seconds"]
         return True
@@ -193,15 +200,29 @@ class Trainer:
     def _run_phase(self, phase: str, deadline: float) -> bool:
         """Train one phase until its step count or the deadline; returns whether it finished."""
         if phase == "planner":
-            cfg, total, module, optimizer = self.config.planner, self.config.planner.steps, self.model, self.optimizer
+            cfg, total, module, optimizer = (
+                self.config.planner,
+                self.config.planner.steps,
+                self.model,
+                self.optimizer,
+            )
         else:
             cfg, total, module, optimizer = (
-                self.config.invdyn, self.config.invdyn.steps, self.invdyn, self.invdyn_optimizer
+                self.config.invdyn,
+                self.config.invdyn.steps,
+                self.invdyn,
+                self.invdyn_optimizer,
             )
         step_attr = f"{phase}_step"
         module.train()
-        bar = tqdm(total=total, initial=getattr(self, step_attr), desc=phase, unit="step", disable=not self.progress,
-                   dynamic_ncols=True)
+        bar = tqdm(
+            total=total,
+            initial=getattr(self, step_attr),
+            desc=phase,
+            unit="step",
+            disable=not self.progress,
+            dynamic_ncols=True,
+        )
         window_start, window_samples, losses = time.perf_counter(), 0, []
         try:
             while getattr(self, step_attr) < total:
@@ -211,7 +232,7 @@ class Trainer:
                 if phase == "planner":
                     loss = self._planner_loss(self.windows.sample(cfg.batch_size, self.generator))
                 else:
-                    inputs, actions = self.pairs.sample(cfg.batch_size, self.generator)
+                    inputs, actions = self.pairs.sample(cfg.batch_size, self.invdyn_generator)
                     prediction = self.invdyn(inputs[:, : self.state_dim], inputs[:, self.state_dim :])
                     loss = torch.nn.functional.mse_loss(prediction, actions)
                 optimizer.zero_grad(set_to_none=True)
@@ -273,7 +294,12 @@ class Trainer:
             "invdyn": cfg.invdyn.network.model_dump(mode="json"),
             "normalizer": {"low": list(self.normalizer.low), "high": list(self.normalizer.high)},
             "planning": cfg.planning.model_dump(mode="json"),
-            "data": {"maze": cfg.data.maze, "kind": cfg.data.kind, "seed": cfg.data.seed, "episodes": self.episodes},
+            "data": {
+                "maze": cfg.data.maze,
+                "kind": cfg.data.kind,
+                "seed": cfg.data.seed,
+                "episodes": self.episodes,
+            },
             "parameters": {"planner": count_parameters(self.ema), "invdyn": count_parameters(self.invdyn)},
             "training": cfg.model_dump(mode="json"),
             "training_steps": {"planner": self.planner_step, "invdyn": self.invdyn_step},
@@ -321,8 +347,11 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = args.run_dir or Path("runs") / f"{config.name}-{config.version}"
     trainer = Trainer(config, run_dir, progress=not args.no_progress)
     if not args.fresh and trainer.load_state():
-        print(f"resumed {run_dir / STATE_FILE} at planner step {trainer.planner_step}, "
-              f"inverse-dynamics step {trainer.invdyn_step}", file=sys.stderr)
+        print(
+            f"resumed {run_dir / STATE_FILE} at planner step {trainer.planner_step}, "
+            f"inverse-dynamics step {trainer.invdyn_step}",
+            file=sys.stderr,
+        )
     budget = args.time_budget_minutes * 60 if args.time_budget_minutes else None
     done = trainer.run(budget)
     for phase in ("planner", "invdyn"):
@@ -330,11 +359,15 @@ def main(argv: list[str] | None = None) -> int:
         batch = config.planner.batch_size if phase == "planner" else config.invdyn.batch_size
         seconds = trainer.seconds[phase]
         if seconds > 0:
-            print(f"{phase}: {steps} steps, {steps * batch / seconds:.0f} samples/s over {seconds / 60:.1f} min",
-                  file=sys.stderr)
+            print(
+                f"{phase}: {steps} steps, {steps * batch / seconds:.0f} samples/s over {seconds / 60:.1f} min",
+                file=sys.stderr,
+            )
     if not done:
-        print(f"stopped before the end; checkpoint in {run_dir / STATE_FILE}: run the same command to resume",
-              file=sys.stderr)
+        print(
+            f"stopped before the end; checkpoint in {run_dir / STATE_FILE}: run the same command to resume",
+            file=sys.stderr,
+        )
         return 0
     directory = trainer.export(args.models_dir)
     print(f"exported {directory}", file=sys.stderr)

@@ -106,9 +106,7 @@ class TrajectoryWindows:
         (length,) = lengths
         self.starts_per_episode = length - geometry.span + 1
         if self.starts_per_episode < 1:
-            raise ValueError(
-                f"episodes: a window spans {geometry.span} steps but padded episodes have {length}"
-            )
+            raise ValueError(f"episodes: a window spans {geometry.span} steps but padded episodes have {length}")
         self.frames = torch.from_numpy(normalizer.normalize(np.stack(padded)).astype(np.float32))
         self._offsets = torch.arange(geometry.horizon) * geometry.stride
 

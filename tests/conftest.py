@@ -62,8 +62,9 @@ def manifest_fields(name: str, version: str, architecture: str = "chunk") -> dic
     }
 
 
-def build_model_dir(root: Path, name: str = "tiny", version: str = "v1", architecture: str = "chunk",
-                    seed: int = 0) -> Path:
+def build_model_dir(
+    root: Path, name: str = "tiny", version: str = "v1", architecture: str = "chunk", seed: int = 0
+) -> Path:
     """An untrained but well-formed model directory: real weights, manifest and hashes."""
     torch.manual_seed(seed)
     if architecture == "chunk":

@@ -48,8 +48,9 @@ def test_global_numpy_rng_is_restored():
 
 
 def test_navigate_kind_and_validation_split():
-    arrays = data.generate("medium", "navigate", seed=0, episodes=10, episode_steps=50, include_validation=True,
-                           progress=False)
+    arrays = data.generate(
+        "medium", "navigate", seed=0, episodes=10, episode_steps=50, include_validation=True, progress=False
+    )
     assert arrays["observations"].shape == (500, 2)
     assert arrays["val_observations"].shape == (50, 2)
 

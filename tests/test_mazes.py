@@ -56,7 +56,10 @@ def test_cells_at_distance_and_walls():
     distance = maze.bfs_distances((1, 1))
     for cell in maze.cells_at_distance((1, 1), 4):
         assert distance[cell] == 4
-    assert maze.xy_in_wall(np.array([[8.0, 0.0], [0.0, 0.0]])).tolist() == [True, False]  # cell (1, 3) is a wall
+    assert maze.xy_in_wall(np.array([[8.0, 0.0], [0.0, 0.0]])).tolist() == [
+        True,
+        False,
+    ]  # cell (1, 3) is a wall
 
 
 def test_unknown_maze_is_named():

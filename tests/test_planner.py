@@ -1,0 +1,117 @@
+import numpy as np
+import pytest
+
+from compdiffuser.compose import MODES
+from compdiffuser.planner import PlanArgumentError, Planner
+
+START, GOAL = [0.0, 0.0], [20.0, 20.0]
+
+
+@pytest.fixture
+def planner(model_dir):
+    return Planner.load(model_dir)
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("n", [1, 2, 3, 8])
+def test_plan_shapes_and_exact_endpoints(planner, mode, n):
+    result = planner.plan(START, GOAL, num_chunks=n, mode=mode, num_candidates=3, denoise_steps=3, seed=1)
+    frames = 10 * n + 6  # (H - L) n + L with H = 16, L = 6
+    assert result.trajectory.shape == (frames, 2) and result.trajectory.dtype == np.float32
+    assert result.actions.shape == (frames - 1, 2) and np.abs(result.actions).max() <= 1.0
+    assert result.chunks.shape == (n, 16, 2)
+    assert result.candidate_scores.shape == (3,)
+    assert result.score == pytest.approx(float(result.candidate_scores.min()))
+    np.testing.assert_array_equal(result.trajectory[0], np.float32(START))
+    np.testing.assert_array_equal(result.trajectory[-1], np.float32(GOAL))
+    assert (result.num_chunks, result.mode, result.seed, result.stride) == (n, mode, 1, 4)
+    assert result.timings["total_s"] >= result.timings["sample_s"] > 0
+
+
+def test_same_seed_same_plan_other_seed_other_plan(planner):
+    a = planner.plan(START, GOAL, seed=11)
+    b = planner.plan(START, GOAL, seed=11)
+    c = planner.plan(START, GOAL, seed=12)
+    np.testing.assert_array_equal(a.trajectory, b.trajectory)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    assert not np.array_equal(a.trajectory, c.trajectory)
+
+
+def test_defaults_come_from_the_manifest_and_seed_is_reported(planner):
+    result = planner.plan(START, GOAL, return_chunks=False)
+    assert (result.num_chunks, result.num_candidates, result.denoise_steps, result.mode) == (
+        3,
+        4,
+        5,
+        "autoregressive",
+    )
+    assert result.chunks is None and isinstance(result.seed, int)
+    replay = planner.plan(START, GOAL, seed=result.seed)
+    np.testing.assert_array_equal(result.trajectory, replay.trajectory)
+
+
+def test_batched_problems_match_single_plans(planner):
+    settings = planner.settings(num_chunks=2, mode="parallel", num_candidates=3, denoise_steps=3)
+    problems = [planner.problem(START, GOAL, 5), planner.problem([4.0, 8.0], [12.0, 0.0], 6)]
+    batched = planner.plan_batch(problems, settings)
+    for problem, result in zip(problems, batched, strict=True):
+        single = planner.plan(problem.start, problem.goal, 2, "parallel", 3, 3, seed=problem.seed)
+        np.testing.assert_allclose(result.trajectory, single.trajectory, atol=1e-4)
+        assert result.seed == problem.seed
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field", "fragment"),
+    [
+        ({"start": [0.0, 0.0, 0.0]}, "start", "expected 2 values, got shape (3,)"),
+        ({"goal": [1.0]}, "goal", "expected 2 values, got shape (1,)"),
+        ({"start": [float("nan"), 0.0]}, "start", "expected finite values"),
+        ({"goal": [float("inf"), 0.0]}, "goal", "expected finite values"),
+        ({"goal": [1e6, 0.0]}, "goal", "expected values within"),
+        ({"start": "here"}, "start", "expected a sequence of 2 numbers"),
+        ({"num_chunks": 0}, "num_chunks", "expected an integer in [1, 8], got 0"),
+        ({"num_chunks": 9}, "num_chunks", "expected an integer in [1, 8], got 9"),
+        ({"num_chunks": 2.5}, "num_chunks", "expected an integer in [1, 8], got 2.5"),
+        ({"num_candidates": 0}, "num_candidates", "expected an integer in [1, 64], got 0"),
+        ({"num_candidates": 65}, "num_candidates", "got 65"),
+        ({"denoise_steps": 513}, "denoise_steps", "expected an integer in [1, 512], got 513"),
+        ({"mode": "monolithic"}, "mode", "expected one of ['parallel', 'autoregressive'"),
+        ({"seed": -1}, "seed", "expected an integer in [0, "),
+    ],
+)
+def test_bad_arguments_name_field_expected_and_given(planner, kwargs, field, fragment):
+    arguments = {"start": START, "goal": GOAL, **kwargs}
+    with pytest.raises(PlanArgumentError) as info:
+        planner.plan(**arguments)
+    assert info.value.field == field
+    assert str(info.value).startswith(f"{field}: ") and fragment in str(info.value)
+
+
+def test_margin_accepts_slightly_outside_the_data_range(planner):
+    planner.plan([-2.0, -2.0], [22.0, 22.0], num_chunks=1, num_candidates=1, denoise_steps=1, seed=0)
+
+
+def test_step_hook_can_abort(planner):
+    class Abort(Exception):
+        pass
+
+    seen = []
+
+    def hook(index, total):
+        seen.append((index, total))
+        if index == 2:
+            raise Abort
+
+    with pytest.raises(Abort):
+        planner.plan(START, GOAL, denoise_steps=5, on_step=hook)
+    assert seen == [(0, 5), (1, 5), (2, 5)]
+
+
+def test_monolithic_baseline_plans_the_whole_horizon(monolithic_dir):
+    planner = Planner.load(monolithic_dir)
+    assert planner.modes == ("monolithic",)
+    result = planner.plan(START, GOAL, num_chunks=3, num_candidates=1, denoise_steps=3, seed=0)
+    assert result.trajectory.shape == (planner.plan_length(3), 2) == (36, 2)
+    np.testing.assert_array_equal(result.trajectory[[0, -1]], np.float32([START, GOAL]))
+    with pytest.raises(PlanArgumentError, match="mode: expected one of \\['monolithic'\\]"):
+        planner.plan(START, GOAL, mode="parallel")
