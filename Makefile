@@ -22,7 +22,7 @@ test: lint
 	$(BIN)/python -m pytest
 
 demo: $(STAMP)
-	$(BIN)/python -m compdiffuser.demo
+	$(BIN)/python -m client.demo
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.train_throughput

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import subprocess
 from pathlib import Path
 from typing import Literal
@@ -206,3 +207,17 @@ def load_weights(path: Path, module: torch.nn.Module) -> None:
                 f"{path}: tensor {key} has shape {tuple(tensors[key].shape)}, expected {tuple(value.shape)}"
             )
     module.load_state_dict(tensors, strict=True)
+
+
+def _version_key(version: str) -> tuple:
+    """Natural order: v2 < v10; numbers compare as numbers, the rest as text."""
+    return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", version))
+
+
+def find_model_dirs(root: str | Path) -> dict[str, list[Path]]:
+    """``{name: [version dirs, oldest first]}`` for every ``<root>/<name>/<version>/manifest.json``."""
+    root = Path(root)
+    found: dict[str, list[Path]] = {}
+    for manifest in sorted(root.glob(f"*/*/{MANIFEST}")):
+        found.setdefault(manifest.parent.parent.name, []).append(manifest.parent)
+    return {name: sorted(dirs, key=lambda d: _version_key(d.name)) for name, dirs in sorted(found.items())}
