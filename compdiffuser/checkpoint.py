@@ -148,13 +148,17 @@ def write_model_dir(
     planner: torch.nn.Module,
     invdyn: torch.nn.Module,
     card: str,
+    extra_files: dict[str, str] | None = None,
 ) -> Manifest:
-    """Write weights, card and a manifest with the files' hashes; returns the validated manifest."""
+    """Write weights, card, any extra text files (e.g. the training config) and a manifest with every
+    file's hash; returns the validated manifest."""
     directory.mkdir(parents=True, exist_ok=True)
     save_weights(directory / PLANNER_WEIGHTS, planner)
     save_weights(directory / INVDYN_WEIGHTS, invdyn)
-    (directory / CARD).write_text(card)
-    files = {name: sha256_file(directory / name) for name in (PLANNER_WEIGHTS, INVDYN_WEIGHTS, CARD)}
+    texts = {CARD: card, **(extra_files or {})}
+    for name, text in texts.items():
+        (directory / name).write_text(text)
+    files = {name: sha256_file(directory / name) for name in (PLANNER_WEIGHTS, INVDYN_WEIGHTS, *texts)}
     manifest = Manifest.model_validate({**manifest_fields, "files": files})
     (directory / MANIFEST).write_text(manifest.model_dump_json(indent=2) + "\n")
     return manifest

@@ -14,16 +14,14 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from compdiffuser.mazes import Cell, MazeSpec, get_maze, make_env
+from compdiffuser.mazes import Cell, MazeSpec, get_maze, make_env, seeded_global_numpy
 
 DATASET_KEYS = ("observations", "actions", "terminals", "qpos", "qvel")
 STITCH_GOAL_DISTANCE = 4
@@ -58,17 +56,6 @@ def navigation_goal_cells(maze: MazeSpec) -> list[Cell]:
     return cells
 
 
-@contextlib.contextmanager
-def _seeded_global_numpy(seed: int) -> Iterator[None]:
-    """OGBench's env draws reset noise from NumPy's global RNG; seed it for the run and restore it after."""
-    saved = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        yield
-    finally:
-        np.random.set_state(saved)
-
-
 def generate(
     maze_name: str,
     kind: str = "stitch",
@@ -101,7 +88,7 @@ def generate(
     env.action_space.seed(seed)
     goal_cells = navigation_goal_cells(maze)
     rows: dict[str, list[np.ndarray]] = {key: [] for key in DATASET_KEYS}
-    with _seeded_global_numpy(seed):
+    with seeded_global_numpy(seed):
         env.reset(seed=seed)  # seeds the env's own RNG (initial qvel draw) once
         for _ in tqdm(range(total), desc=f"{maze_name}-{kind}", unit="ep", disable=not progress):
             init = maze.free_cells[np.random.randint(len(maze.free_cells))]

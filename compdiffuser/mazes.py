@@ -7,7 +7,9 @@ silently different maze.
 
 from __future__ import annotations
 
+import contextlib
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -195,3 +197,14 @@ def make_env(maze: str, *, terminate_at_goal: bool = True, max_episode_steps: in
     if max_episode_steps is not None:
         kwargs["max_episode_steps"] = max_episode_steps
     return gymnasium.make(spec.env_id, **kwargs)
+
+
+@contextlib.contextmanager
+def seeded_global_numpy(seed: int) -> Iterator[None]:
+    """OGBench's maze env draws reset noise from NumPy's *global* RNG; seed it for a block, restore it after."""
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(saved)

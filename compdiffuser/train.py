@@ -73,8 +73,9 @@ def _unprefixed(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torc
 class Trainer:
     """Both training phases, the resumable checkpoint and the export."""
 
-    def __init__(self, config: TrainConfig, run_dir: Path, progress: bool = True):
+    def __init__(self, config: TrainConfig, run_dir: Path, progress: bool = True, config_text: str | None = None):
         self.config, self.run_dir, self.progress = config, run_dir, progress
+        self.config_text = config_text  # the TOML as written, exported beside the model
         torch.set_num_threads(config.threads or available_cpus())
         self.dataset_path = config.data.path or datasets.default_dataset_path(
             config.data.maze, config.data.kind, config.data.seed
@@ -305,7 +306,8 @@ class Trainer:
             "training_steps": {"planner": self.planner_step, "invdyn": self.invdyn_step},
             "code_commit": code_commit(),
         }
-        write_model_dir(directory, manifest_fields, self.ema, self.invdyn, self.model_card())
+        extra = {"config.toml": self.config_text} if self.config_text else None
+        write_model_dir(directory, manifest_fields, self.ema, self.invdyn, self.model_card(), extra)
         return directory
 
     def model_card(self) -> str:
@@ -326,8 +328,8 @@ class Trainer:
             f"{cfg.invdyn.batch_size}, {self.seconds['invdyn'] / 60:.1f} min\n"
             f"- total training time {hours:.2f} h on {torch.get_num_threads()} CPU threads; "
             f"training seed {cfg.seed}; code {code_commit()}\n"
-            "- reproduce: `python -m compdiffuser.train --config <this model's config>` "
-            "(the full config is in manifest.json under `training`)\n\n"
+            "- reproduce: `python -m compdiffuser.train --config config.toml` with the config.toml beside "
+            "this card (also in manifest.json under `training`)\n\n"
             "## Evaluation\n\n"
             "Not evaluated at export time; evaluation results are added with the command that produced them.\n"
         )
@@ -345,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
 
     config = load_config(args.config)
     run_dir = args.run_dir or Path("runs") / f"{config.name}-{config.version}"
-    trainer = Trainer(config, run_dir, progress=not args.no_progress)
+    trainer = Trainer(config, run_dir, progress=not args.no_progress, config_text=args.config.read_text())
     if not args.fresh and trainer.load_state():
         print(
             f"resumed {run_dir / STATE_FILE} at planner step {trainer.planner_step}, "

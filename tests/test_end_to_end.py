@@ -95,6 +95,8 @@ def test_exported_model_plans_from_start_to_goal(trained):
     assert manifest["training_steps"] == {"planner": 300, "invdyn": 200}
     assert manifest["data"] == {"maze": "medium", "kind": "stitch", "seed": 0, "episodes": 300}
     assert manifest["training"]["planner"]["steps"] == 300
+    assert (model_dir / "config.toml").read_text().startswith('\nname = "e2e-medium"')
+    assert "config.toml" in manifest["files"]
     planner = Planner.load(model_dir)
     start, goal = get_maze("medium").task_xy(1)
     for mode in ("autoregressive", "parallel"):

@@ -1,0 +1,188 @@
+"""MuJoCo episodes on OGBench point mazes, driven by any planner with ``Planner.plan``'s signature.
+
+The same runner evaluates an in-process ``compdiffuser.Planner`` and (later) the gRPC client. It follows
+the reference's evaluation (method.md §5): 1000 steps on the unwrapped env, success once the point is
+within 1.0 of the goal, 30 more steps after the first success, a plan at step 0 and the distance-based
+replanning rule on the giant maze. Two ways to act:
+
+- ``waypoints``: the P controller ``clip(5 (wp_i - xy), -1, 1)`` toward the plan's i-th waypoint, the plan
+  linearly interpolated to one waypoint per env step (a strided model plans every k-th state);
+- ``actions``: the plan's inverse-dynamics actions, each held for the k env steps between two frames.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from compdiffuser.mazes import get_maze, make_env, seeded_global_numpy
+
+CONTROLS = ("waypoints", "actions")
+P_GAIN = 5.0
+STEPS_AFTER_SUCCESS = 30
+
+
+class PlanLike(Protocol):
+    trajectory: np.ndarray
+    actions: np.ndarray
+    num_chunks: int
+    stride: int
+
+
+class PlannerLike(Protocol):
+    def plan(
+        self, start, goal, num_chunks=None, mode=None, num_candidates=None, denoise_steps=None, seed=None, **kwargs
+    ) -> PlanLike: ...
+
+
+@dataclass(frozen=True)
+class ReplanPolicy:
+    """The reference's ``ada_dist`` replanning (method.md §5.2); ``max_replans = 0`` disables it."""
+
+    max_replans: int = 0
+    distance_threshold: float = 1.0
+    waypoint_discount: int = 10
+    overtime: int = 150
+
+
+REPLAN_POLICIES = {
+    "medium": ReplanPolicy(max_replans=0),
+    "large": ReplanPolicy(max_replans=0),
+    "giant": ReplanPolicy(max_replans=10),
+}
+
+
+@dataclass
+class EpisodeResult:
+    maze: str
+    task_id: int
+    seed: int
+    success: bool
+    success_step: int | None
+    steps: int
+    start: np.ndarray
+    goal: np.ndarray
+    path: np.ndarray
+    plans: list[tuple[int, np.ndarray]] = field(default_factory=list)
+    plan_seconds: list[float] = field(default_factory=list)
+
+    @property
+    def replans(self) -> int:
+        return max(len(self.plans) - 1, 0)
+
+
+def densify(trajectory: np.ndarray, stride: int) -> np.ndarray:
+    """Linear interpolation of a plan whose frames are ``stride`` env steps apart to one frame per step."""
+    if stride == 1:
+        return trajectory
+    frames = np.arange(len(trajectory)) * stride
+    dense_t = np.arange(frames[-1] + 1)
+    return np.stack([np.interp(dense_t, frames, trajectory[:, d]) for d in range(trajectory.shape[1])], axis=1)
+
+
+def episode_seed(seed: int, task_id: int, episode: int) -> int:
+    """A distinct, reproducible seed per (evaluation seed, task, episode)."""
+    return seed * 1_000_003 + task_id * 10_007 + episode
+
+
+def run_episode(
+    planner: PlannerLike,
+    maze: str,
+    task_id: int,
+    seed: int,
+    control: str = "waypoints",
+    num_chunks: int | None = None,
+    mode: str | None = None,
+    num_candidates: int | None = None,
+    denoise_steps: int | None = None,
+    replan: ReplanPolicy | None = None,
+    max_steps: int = 1000,
+    env=None,
+) -> EpisodeResult:
+    """Reset OGBench task ``task_id`` under ``seed`` (start and goal get OGBench's reset noise), plan,
+    and drive the point for up to ``max_steps`` steps."""
+    if control not in CONTROLS:
+        raise ValueError(f"control: expected one of {list(CONTROLS)}, got {control!r}")
+    replan = REPLAN_POLICIES[maze] if replan is None else replan
+    own_env = env is None
+    env = make_env(maze) if own_env else env
+    spec = get_maze(maze)
+    if not 1 <= task_id <= len(spec.tasks):
+        raise ValueError(f"task_id: expected 1..{len(spec.tasks)}, got {task_id}")
+    unwrapped = env.unwrapped
+    env.action_space.seed(seed)
+    with seeded_global_numpy(seed):
+        observation, info = env.reset(seed=seed, options={"task_id": task_id})
+    start = np.asarray(observation, dtype=np.float64).copy()
+    goal = np.asarray(info["goal"], dtype=np.float64).copy()
+
+    plans: list[tuple[int, np.ndarray]] = []
+    plan_seconds: list[float] = []
+
+    def make_plan(step: int, position: np.ndarray, chunks: int | None) -> tuple[np.ndarray, np.ndarray, int, int]:
+        began = time.perf_counter()
+        result = planner.plan(
+            position,
+            goal,
+            num_chunks=chunks,
+            mode=mode,
+            num_candidates=num_candidates,
+            denoise_steps=denoise_steps,
+            seed=seed + len(plans),
+        )
+        plan_seconds.append(time.perf_counter() - began)
+        plans.append((step, result.trajectory))
+        return densify(result.trajectory, result.stride), result.actions, result.stride, result.num_chunks
+
+    waypoints, actions, stride, chunks_used = make_plan(0, start, num_chunks)
+    plan_step, plan_length = 0, len(waypoints)
+    fused = waypoints
+    path = [start]
+    xy = start
+    success_step: int | None = None
+    previous_target = fused[0]
+    steps = 0
+    for step in range(max_steps):
+        if step > 0 and len(plans) - 1 < replan.max_replans:
+            drifted = np.linalg.norm(xy - previous_target) > replan.distance_threshold
+            overdue = (step - plan_step - replan.overtime) > plan_length
+            if drifted or overdue:
+                progress = max(0, step - plan_step - replan.waypoint_discount) / plan_length
+                chunks = max(1, math.ceil((1 - progress) * chunks_used))
+                new_waypoints, actions, stride, chunks_used = make_plan(step, xy, chunks)
+                fused = np.concatenate([fused[:step], new_waypoints])
+                plan_step, plan_length = step, len(new_waypoints)
+        target = fused[min(step, len(fused) - 1)]
+        if control == "waypoints":
+            action = np.clip(P_GAIN * (target - xy), -1.0, 1.0)
+        else:
+            index = min((step - plan_step) // stride, len(actions) - 1)
+            action = np.clip(actions[index], -1.0, 1.0)
+        observation, _, _, _, info = unwrapped.step(action)
+        xy = np.asarray(observation, dtype=np.float64)
+        path.append(xy)
+        previous_target = target
+        steps = step + 1
+        if success_step is None and info["success"]:
+            success_step = steps
+        if success_step is not None and steps >= success_step + STEPS_AFTER_SUCCESS:
+            break
+    if own_env:
+        env.close()
+    return EpisodeResult(
+        maze=maze,
+        task_id=task_id,
+        seed=seed,
+        success=success_step is not None,
+        success_step=success_step,
+        steps=steps,
+        start=start,
+        goal=goal,
+        path=np.stack(path),
+        plans=plans,
+        plan_seconds=plan_seconds,
+    )

@@ -1,0 +1,196 @@
+"""Evaluate a model on OGBench's five tasks of its maze: success per task and seed, latency, figures.
+
+    python -m client.evaluate --model models/pointmaze-giant-stitch --episodes-per-task 20 --seeds 0 1 2 \\
+        --mode autoregressive --json OUT.json --figures DIR
+
+``--model`` is a model name directory (its latest version is used) or a version directory. Each
+(seed, task, episode) gets its own reset seed (``client.episodes.episode_seed``), so runs are
+reproducible and different seeds see different start/goal noise. The table shows success per task as
+the mean over seeds, and the overall success rate as mean ± std over seeds (each seed's rate is the mean
+over its 5 × N episodes). One PNG per task shows the first episode of the first seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from client.episodes import CONTROLS, REPLAN_POLICIES, ReplanPolicy, episode_seed, run_episode
+from client.plots import plot_plan
+from compdiffuser.checkpoint import find_model_dirs
+from compdiffuser.mazes import get_maze, make_env
+from compdiffuser.planner import Planner
+from compdiffuser.train import available_cpus
+
+
+def resolve_model_dir(path: Path) -> Path:
+    """A version directory as given, or the latest version under a model-name directory."""
+    if (path / "manifest.json").is_file():
+        return path
+    versions = find_model_dirs(path.parent).get(path.name)
+    if not versions:
+        raise SystemExit(f"--model {path}: neither a model version directory nor a directory of versions")
+    return versions[-1]
+
+
+def evaluate(
+    planner: Planner,
+    seeds: list[int],
+    episodes_per_task: int,
+    control: str = "waypoints",
+    mode: str | None = None,
+    num_chunks: int | None = None,
+    num_candidates: int | None = None,
+    denoise_steps: int | None = None,
+    replan: ReplanPolicy | None = None,
+    figures: Path | None = None,
+    progress: bool = True,
+) -> dict:
+    maze_name = planner.manifest.data.maze
+    maze = get_maze(maze_name)
+    tasks = range(1, len(maze.tasks) + 1)
+    env = make_env(maze_name)
+    records = []
+    latencies: list[float] = []
+    total = len(seeds) * len(tasks) * episodes_per_task
+    with tqdm(
+        total=total, desc=f"{planner.name} {mode or planner.limits.default_mode}", unit="ep", disable=not progress
+    ) as bar:
+        for seed in seeds:
+            for task in tasks:
+                for episode in range(episodes_per_task):
+                    result = run_episode(
+                        planner,
+                        maze_name,
+                        task,
+                        episode_seed(seed, task, episode),
+                        control=control,
+                        num_chunks=num_chunks,
+                        mode=mode,
+                        num_candidates=num_candidates,
+                        denoise_steps=denoise_steps,
+                        replan=replan,
+                        env=env,
+                    )
+                    latencies.extend(result.plan_seconds)
+                    records.append(
+                        {
+                            "seed": seed,
+                            "task": task,
+                            "episode": episode,
+                            "reset_seed": result.seed,
+                            "success": result.success,
+                            "success_step": result.success_step,
+                            "replans": result.replans,
+                        }
+                    )
+                    if figures is not None and seed == seeds[0] and episode == 0:
+                        plot_plan(
+                            maze,
+                            result.plans[0][1],
+                            result.start,
+                            result.goal,
+                            figures / f"{planner.name}-task{task}.png",
+                            executed=result.path,
+                            title=f"{planner.name} {planner.version} task {task}: "
+                            f"{'success' if result.success else 'failure'} ({control}, seed {result.seed})",
+                        )
+                    bar.update(1)
+                    bar.set_postfix(success=f"{np.mean([r['success'] for r in records]):.0%}")
+    env.close()
+
+    per_seed = {s: 100 * np.mean([r["success"] for r in records if r["seed"] == s]) for s in seeds}
+    per_task = {
+        t: [100 * np.mean([r["success"] for r in records if r["seed"] == s and r["task"] == t]) for s in seeds]
+        for t in tasks
+    }
+    return {
+        "model": planner.name,
+        "version": planner.version,
+        "maze": maze_name,
+        "mode": mode or planner.limits.default_mode,
+        "control": control,
+        "num_chunks": num_chunks or planner.limits.default_num_chunks,
+        "num_candidates": num_candidates or planner.limits.num_candidates,
+        "denoise_steps": denoise_steps or planner.limits.denoise_steps,
+        "seeds": seeds,
+        "episodes_per_task": episodes_per_task,
+        "success_by_task": {str(t): float(np.mean(v)) for t, v in per_task.items()},
+        "success_by_seed": {str(s): float(v) for s, v in per_seed.items()},
+        "success_mean": float(np.mean(list(per_seed.values()))),
+        "success_std": float(np.std(list(per_seed.values()))),
+        "plan_latency_p50_s": float(np.percentile(latencies, 50)),
+        "plan_latency_p95_s": float(np.percentile(latencies, 95)),
+        "plans": len(latencies),
+        "episodes": records,
+    }
+
+
+def print_report(report: dict) -> None:
+    print(
+        f"{report['model']} {report['version']} on pointmaze-{report['maze']}-stitch: mode {report['mode']}, "
+        f"{report['control']} control, n={report['num_chunks']}, {report['num_candidates']} candidates, "
+        f"{report['denoise_steps']} denoising steps; seeds {report['seeds']}, "
+        f"{report['episodes_per_task']} episodes per task"
+    )
+    print(f"{'task':>6} {'success %':>10}")
+    for task, value in report["success_by_task"].items():
+        print(f"{task:>6} {value:>10.1f}")
+    print(
+        f"plan latency p50 {report['plan_latency_p50_s']:.3f} s, p95 {report['plan_latency_p95_s']:.3f} s "
+        f"over {report['plans']} plans"
+    )
+    print(f"overall success {report['success_mean']:.1f} ± {report['success_std']:.1f} % (std over seeds)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m client.evaluate", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", type=Path, required=True, help="models/<name> or models/<name>/<version>")
+    parser.add_argument("--episodes-per-task", type=int, default=20)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--mode", default=None, help="composition mode (default: the model's)")
+    parser.add_argument("--control", default="waypoints", choices=CONTROLS)
+    parser.add_argument("--num-chunks", type=int, default=None)
+    parser.add_argument("--num-candidates", type=int, default=None)
+    parser.add_argument("--denoise-steps", type=int, default=None)
+    parser.add_argument("--max-replans", type=int, default=None, help="default: the maze's reference setting")
+    parser.add_argument("--json", type=Path, default=None, help="write the full report here")
+    parser.add_argument("--figures", type=Path, default=None, help="write one PNG per task here")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(available_cpus())
+
+    planner = Planner.load(resolve_model_dir(args.model))
+    replan = None
+    if args.max_replans is not None:
+        base = REPLAN_POLICIES[planner.manifest.data.maze]
+        replan = ReplanPolicy(args.max_replans, base.distance_threshold, base.waypoint_discount, base.overtime)
+    report = evaluate(
+        planner,
+        args.seeds,
+        args.episodes_per_task,
+        control=args.control,
+        mode=args.mode,
+        num_chunks=args.num_chunks,
+        num_candidates=args.num_candidates,
+        denoise_steps=args.denoise_steps,
+        replan=replan,
+        figures=args.figures,
+        progress=not args.no_progress,
+    )
+    report["command"] = "python -m client.evaluate " + " ".join(argv if argv is not None else sys.argv[1:])
+    print_report(report)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
