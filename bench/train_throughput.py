@@ -6,6 +6,7 @@ Each config's planner and inverse-dynamics training steps are timed on synthetic
 shape (throughput does not depend on the values), in interleaved rounds so that machine noise hits every
 config alike; the table shows medians. The last line is the headline: how many times more samples per
 second the shipped medium recipe trains than the reference's 92.9M-parameter network (method.md §2.8).
+A row with the medium network at stride 1 shows what temporal striding saves on its own.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from compdiffuser.train import available_cpus
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 REFERENCE = "reference (method.md §2.8)"
+UNSTRIDED = "medium net at stride 1"
 
 
 class Workload:
@@ -94,6 +96,13 @@ def reference_config(like: TrainConfig) -> TrainConfig:
     )
 
 
+def unstrided_config(like: TrainConfig) -> TrainConfig:
+    """The same network without temporal striding: 160-frame chunks, 56-frame overlaps (what stride 4 saves)."""
+    return TrainConfig.model_validate(
+        {**like.model_dump(), "name": "unstrided", "geometry": {"horizon": 160, "overlap": 56, "stride": 1, "pad": 64}}
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.train_throughput", description=__doc__.split("\n\n")[0])
     parser.add_argument("--configs", type=Path, nargs="*", default=sorted(CONFIG_DIR.glob("*.toml")))
@@ -109,8 +118,10 @@ def main(argv: list[str] | None = None) -> int:
     workloads = [Workload(path.stem, load_config(path)) for path in args.configs]
     if not workloads:
         raise SystemExit(f"no configs found in {CONFIG_DIR}")
+    medium = next((w for w in workloads if "medium" in w.name), workloads[0])
+    workloads.append(Workload(UNSTRIDED, unstrided_config(medium.config)))
     if not args.no_reference:
-        workloads.append(Workload(REFERENCE, reference_config(workloads[0].config)))
+        workloads.append(Workload(REFERENCE, reference_config(medium.config)))
     for _ in range(args.repeats):
         for workload in workloads:
             workload.measure(1 if workload.name == REFERENCE else args.steps)
@@ -141,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     result = {"threads": threads, "repeats": args.repeats, "steps": args.steps, "rows": rows}
     if not args.no_reference:
-        shipped = next((r for r in rows if "medium" in r["config"]), rows[0])
+        shipped = next(r for r in rows if r["config"] == medium.name)
         reference = rows[-1]
         ratio = shipped["planner_samples_per_s"] / reference["planner_samples_per_s"]
         result["headline_ratio"] = ratio

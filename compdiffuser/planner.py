@@ -265,7 +265,9 @@ class Planner:
     ) -> list[PlanResult]:
         """Plan several validated problems in one batched sampling pass (their candidates side by side).
 
-        Each problem's noise comes from its own seed, so its plan does not depend on its batch mates.
+        Each problem's noise comes from its own seed, so its plan does not depend on its batch mates beyond
+        float32 rounding (batched kernels sum in another order; the guided denoising steps amplify that to
+        about 1e-2 world units after 20 steps; in float64 batched and single plans are bitwise equal).
         """
         began = time.perf_counter()
         n, c = settings.num_chunks, settings.num_candidates

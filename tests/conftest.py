@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -17,7 +18,7 @@ from compdiffuser.networks import (
     MonolithicDenoiser,
 )
 
-torch.set_num_threads(2)
+torch.set_num_threads(int(os.environ.get("COMPDIFFUSER_TEST_THREADS", "2")))
 
 TINY_DENOISER = DenoiserConfig(
     base_dim=8,

@@ -1,0 +1,132 @@
+"""Server lifecycle: load models, warm up, serve gRPC (+ health, reflection, metrics), reload, shut down."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from concurrent import futures
+
+import grpc
+import torch
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from compdiffuser.train import available_cpus
+from compdiffuser_api.v1 import planner_pb2, planner_pb2_grpc
+from server.auth import BearerTokenInterceptor
+from server.batching import Batcher
+from server.metrics import MetricsInterceptor, ServiceMetrics
+from server.repository import ModelRepository
+from server.servicer import PlannerServicer
+from server.settings import ServerSettings
+
+log = logging.getLogger("compdiffuser.server")
+
+SERVICE_NAME = planner_pb2.DESCRIPTOR.services_by_name["Planner"].full_name
+
+
+class PlanningServer:
+    """``start()`` returns once every model is loaded and warm and health says SERVING."""
+
+    def __init__(self, settings: ServerSettings):
+        self.settings = settings
+        self.metrics = ServiceMetrics()
+        self.repository = ModelRepository(settings.models, settings.pins, warmup=settings.warmup)
+        self.health = health.HealthServicer(experimental_non_blocking=True)
+        self.port: int | None = None
+        self.metrics_port: int | None = None
+        self._grpc: grpc.Server | None = None
+        self._metrics_server = None
+        self._batcher: Batcher | None = None
+        self._stopping = threading.Event()
+        self._stopped = threading.Event()
+
+    # ---------------------------------------------------------------- health
+    def _set_health(self, serving: bool) -> None:
+        status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
+        self.health.set("", status)
+        self.health.set(SERVICE_NAME, status)
+        for model in self.repository.models():
+            self.health.set(model.name, status)
+
+    def _after_reload(self) -> None:
+        self.metrics.set_models(self.repository.models())
+        self._set_health(bool(self.repository.models()))
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self) -> PlanningServer:
+        s = self.settings
+        torch.set_num_threads(s.compute_threads or available_cpus())
+        options = [
+            ("grpc.max_send_message_length", s.max_message_bytes),
+            ("grpc.max_receive_message_length", s.max_message_bytes),
+        ]
+        interceptors = [MetricsInterceptor(self.metrics)]
+        if s.auth_token:
+            interceptors.insert(0, BearerTokenInterceptor(s.auth_token, protect_reflection=s.auth_reflection))
+        self._grpc = grpc.server(
+            futures.ThreadPoolExecutor(max_workers=s.handler_threads, thread_name_prefix="rpc"),
+            interceptors=interceptors,
+            options=options,
+            maximum_concurrent_rpcs=s.handler_threads,
+        )
+        self._batcher = Batcher(self.metrics, s.queue_size, s.batch_window_ms / 1000, s.max_batch_requests)
+        servicer = PlannerServicer(self.repository, self._batcher, s, on_reload=self._after_reload)
+        planner_pb2_grpc.add_PlannerServicer_to_server(servicer, self._grpc)
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self._grpc)
+        if s.reflection:
+            names = (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME)
+            reflection.enable_server_reflection(names, self._grpc)
+        address = f"{s.host}:{s.port}"
+        if s.tls_cert is not None:
+            credentials = grpc.ssl_server_credentials([(s.tls_key.read_bytes(), s.tls_cert.read_bytes())])
+            self.port = self._grpc.add_secure_port(address, credentials)
+        else:
+            self.port = self._grpc.add_insecure_port(address)
+        self._set_health(False)
+        self._grpc.start()  # health answers NOT_SERVING while models load
+        if s.metrics:
+            self._metrics_server, _ = self.metrics.serve(s.metrics_host, s.metrics_port)
+            self.metrics_port = self._metrics_server.server_port
+        loaded, failed = self.repository.reload()
+        self._after_reload()
+        log.info(
+            "serving",
+            extra={
+                "port": self.port,
+                "metrics_port": self.metrics_port,
+                "loaded": loaded,
+                "failed": failed,
+                "tls": s.tls_cert is not None,
+                "auth": bool(s.auth_token),
+            },
+        )
+        return self
+
+    def reload(self) -> tuple[list[str], list[str]]:
+        loaded, failed = self.repository.reload()
+        self._after_reload()
+        log.info("reload", extra={"loaded": loaded, "failed": failed})
+        return loaded, failed
+
+    def stop(self, grace: float | None = None) -> None:
+        """NOT_SERVING, refuse new calls, give in-flight ones ``grace`` seconds, then stop computing."""
+        if self._stopping.is_set():
+            self._stopped.wait()
+            return
+        self._stopping.set()
+        grace = self.settings.grace_seconds if grace is None else grace
+        self._set_health(False)
+        log.info("shutting down", extra={"grace_s": grace})
+        if self._grpc is not None:
+            self._grpc.stop(grace).wait()
+        if self._batcher is not None:
+            self._batcher.stop()
+        if self._metrics_server is not None:
+            self._metrics_server.shutdown()
+        log.info("stopped")
+        self._stopped.set()
+
+    def wait(self) -> None:
+        """Block until ``stop()`` has finished."""
+        self._stopped.wait()

@@ -1,0 +1,49 @@
+"""Service errors and the one place that maps any exception to a gRPC status code and message."""
+
+from __future__ import annotations
+
+import grpc
+
+from compdiffuser.checkpoint import ModelLoadError
+from compdiffuser.planner import PlanArgumentError
+
+
+class ServiceError(Exception):
+    """An error with a status code and a message meant for the caller."""
+
+    code = grpc.StatusCode.INTERNAL
+
+
+class ModelNotFound(ServiceError):
+    code = grpc.StatusCode.NOT_FOUND
+
+
+class QueueFull(ServiceError):
+    code = grpc.StatusCode.RESOURCE_EXHAUSTED
+
+
+class DeadlineExceeded(ServiceError):
+    code = grpc.StatusCode.DEADLINE_EXCEEDED
+
+
+class Cancelled(ServiceError):
+    code = grpc.StatusCode.CANCELLED
+
+
+class Unavailable(ServiceError):
+    code = grpc.StatusCode.UNAVAILABLE
+
+
+class InvalidArgument(ServiceError):
+    code = grpc.StatusCode.INVALID_ARGUMENT
+
+
+def status_for(error: BaseException, request_id: str) -> tuple[grpc.StatusCode, str]:
+    """(code, message) for an exception; unexpected ones get a generic message with the request id."""
+    if isinstance(error, ServiceError):
+        return error.code, str(error)
+    if isinstance(error, PlanArgumentError):
+        return grpc.StatusCode.INVALID_ARGUMENT, str(error)
+    if isinstance(error, ModelLoadError):
+        return grpc.StatusCode.UNAVAILABLE, f"model not servable: {error}"
+    return grpc.StatusCode.INTERNAL, f"internal error; see the server log for request id {request_id}"

@@ -1,0 +1,104 @@
+"""Prometheus metrics of the service and the interceptor that counts every RPC.
+
+One registry per server instance (tests run several servers in one process). Labels stay low-cardinality:
+model, mode, gRPC method and code — never anything from a request's payload.
+"""
+
+from __future__ import annotations
+
+import time
+
+import grpc
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+
+LATENCY_BUCKETS = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 20.0, 30.0, 60.0)
+BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64)
+
+
+class ServiceMetrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.handled = Counter(
+            "grpc_server_handled_total",
+            "RPCs completed on the server, by method and status code.",
+            ["grpc_method", "grpc_code"],
+            registry=r,
+        )
+        self.handling = Histogram(
+            "grpc_server_handling_seconds",
+            "Server-side RPC latency, by method.",
+            ["grpc_method"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.plan_seconds = Histogram(
+            "compdiffuser_plan_seconds",
+            "Compute time of the batched plan that served a request.",
+            ["model", "mode"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.queue_wait = Histogram(
+            "compdiffuser_queue_wait_seconds",
+            "Time from admission to the start of the request's batch.",
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.batch_size = Histogram(
+            "compdiffuser_batch_size",
+            "Requests merged into one batched denoising pass.",
+            buckets=BATCH_BUCKETS,
+            registry=r,
+        )
+        self.inflight = Gauge("compdiffuser_inflight_requests", "Plan requests admitted and not finished.", registry=r)
+        self.queue_depth = Gauge("compdiffuser_queue_depth", "Plan requests waiting for a batch.", registry=r)
+        self.model_info = Gauge(
+            "compdiffuser_model_info",
+            "1 for every model version being served (sha256 of its planner weights).",
+            ["model", "version", "sha256"],
+            registry=r,
+        )
+
+    def set_models(self, models) -> None:
+        self.model_info.clear()
+        for model in models:
+            digest = model.planner.manifest.files.get("planner.safetensors", "")
+            self.model_info.labels(model=model.name, version=model.version, sha256=digest).set(1)
+
+    def serve(self, host: str, port: int):
+        """Start the /metrics HTTP endpoint; returns (server, thread) from prometheus_client."""
+        return start_http_server(port, addr=host, registry=self.registry)
+
+
+class MetricsInterceptor(grpc.ServerInterceptor):
+    """Counts and times every unary RPC with the status code it ended with."""
+
+    def __init__(self, metrics: ServiceMetrics):
+        self.metrics = metrics
+
+    def intercept_service(self, continuation, handler_call_details):
+        handler = continuation(handler_call_details)
+        if handler is None or handler.unary_unary is None:
+            return handler
+        method = handler_call_details.method.rsplit("/", 1)[-1]
+        inner = handler.unary_unary
+        metrics = self.metrics
+
+        def timed(request, context):
+            began = time.perf_counter()
+            code = grpc.StatusCode.UNKNOWN
+            try:
+                response = inner(request, context)
+                code = context.code() or grpc.StatusCode.OK
+                return response
+            except Exception:
+                code = context.code() or grpc.StatusCode.UNKNOWN
+                raise
+            finally:
+                metrics.handled.labels(grpc_method=method, grpc_code=code.name).inc()
+                metrics.handling.labels(grpc_method=method).observe(time.perf_counter() - began)
+
+        return grpc.unary_unary_rpc_method_handler(
+            timed, request_deserializer=handler.request_deserializer, response_serializer=handler.response_serializer
+        )

@@ -1,0 +1,120 @@
+"""The model repository: which model versions are loaded, verified and warm, and swapping in new ones.
+
+Each model name serves one version at a time: the newest version directory that loads, or the pinned one.
+``reload()`` loads a newer version beside the serving one, warms it, and swaps the table entry in one
+assignment; a version that fails to load is reported and the old one keeps serving. Requests hold a
+reference to the ``ServedModel`` they started on, so they finish on that version.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+from compdiffuser.checkpoint import ModelLoadError, find_model_dirs
+from compdiffuser.planner import Planner
+from server.errors import ModelNotFound, Unavailable
+
+log = logging.getLogger("compdiffuser.server.repository")
+
+
+@dataclass(frozen=True)
+class ServedModel:
+    planner: Planner
+    directory: Path
+
+    @property
+    def name(self) -> str:
+        return self.planner.name
+
+    @property
+    def version(self) -> str:
+        return self.planner.version
+
+
+def _warm_up(planner: Planner) -> None:
+    """One plan with the model's defaults, so the first real request does not pay for lazy setup."""
+    start = [(lo + hi) / 2 for lo, hi in zip(planner.normalizer.low, planner.normalizer.high, strict=True)]
+    planner.plan(start, start, seed=0)
+
+
+class ModelRepository:
+    def __init__(self, root: Path, pins: dict[str, str] | None = None, warmup: bool = True):
+        self.root = Path(root)
+        self.pins = dict(pins or {})
+        self.warmup = warmup
+        self._served: dict[str, ServedModel] = {}
+        self._failed: dict[str, str] = {}  # "name/version" -> reason, for versions that did not load
+        self._lock = threading.Lock()  # serializes loads; reads of _served need no lock (atomic swap)
+
+    # ---------------------------------------------------------------- loading
+    def _load(self, directory: Path) -> ServedModel:
+        planner = Planner.load(directory)
+        if planner.name != directory.parent.name or planner.version != directory.name:
+            raise ModelLoadError(
+                f"{directory / 'manifest.json'}: names {planner.name}/{planner.version}, but the directory is "
+                f"{directory.parent.name}/{directory.name}"
+            )
+        if self.warmup:
+            _warm_up(planner)
+        return ServedModel(planner, directory)
+
+    def reload(self) -> tuple[list[str], list[str]]:
+        """Load what is newer than what is served (or what a pin asks for); returns (loaded, failed)."""
+        loaded, failed = [], []
+        with self._lock:
+            found = find_model_dirs(self.root) if self.root.is_dir() else {}
+            served = dict(self._served)
+            for name, versions in found.items():
+                if name in self.pins:
+                    candidates = [d for d in versions if d.name == self.pins[name]]
+                    if not candidates:
+                        failed.append(f"{name}/{self.pins[name]}: pinned version not found")
+                        continue
+                else:
+                    candidates = list(reversed(versions))  # newest first; fall back to older ones
+                current = served.get(name)
+                for directory in candidates:
+                    key = f"{name}/{directory.name}"
+                    if current is not None and current.directory == directory:
+                        break  # already serving the best candidate
+                    try:
+                        model = self._load(directory)
+                    except (ModelLoadError, ValueError, RuntimeError, OSError) as error:
+                        self._failed[key] = str(error)
+                        failed.append(f"{key}: {error}")
+                        log.error(
+                            "model load failed", extra={"model": name, "version": directory.name, "error": str(error)}
+                        )
+                        continue
+                    self._failed.pop(key, None)
+                    served[name] = model  # candidates before the served one are newer (or pinned)
+                    loaded.append(key)
+                    log.info("model loaded", extra={"model": name, "version": directory.name})
+                    break
+            self._served = served  # the atomic swap
+        return loaded, failed
+
+    # ---------------------------------------------------------------- lookup
+    def models(self) -> list[ServedModel]:
+        return [self._served[name] for name in sorted(self._served)]
+
+    def failures(self) -> dict[str, str]:
+        return dict(self._failed)
+
+    def get(self, name: str, version: str = "") -> ServedModel:
+        served = self._served
+        if not served:
+            raise Unavailable("no model is loaded; the server is starting or its repository is empty")
+        if not name:
+            if len(served) == 1:
+                return next(iter(served.values()))
+            raise ModelNotFound(f"model: expected one of {sorted(served)}, got an empty name")
+        model = served.get(name)
+        if model is None:
+            raise ModelNotFound(f"model: expected one of {sorted(served)}, got {name!r}")
+        if version and version != model.version:
+            raise ModelNotFound(f"version: model {name} serves version {model.version!r}, got {version!r}")
+        return model

@@ -1,0 +1,167 @@
+"""RPC handlers: validate, admit, wait, convert. No math here; errors map to status codes in one place."""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+
+import grpc
+
+from compdiffuser.planner import PlanArgumentError
+from compdiffuser_api.convert import MODE_TO_NAME, NAME_TO_MODE, to_tensor
+from compdiffuser_api.v1 import planner_pb2 as pb
+from compdiffuser_api.v1 import planner_pb2_grpc
+from server.batching import Batcher, PendingPlan
+from server.errors import InvalidArgument, ServiceError, status_for
+from server.repository import ModelRepository, ServedModel
+from server.settings import ServerSettings
+
+log = logging.getLogger("compdiffuser.server")
+
+
+def model_info(model: ServedModel, settings: ServerSettings) -> pb.ModelInfo:
+    planner, manifest = model.planner, model.planner.manifest
+    limits = planner.limits
+    return pb.ModelInfo(
+        name=model.name,
+        version=model.version,
+        latest=True,
+        architecture=manifest.architecture,
+        state_dim=planner.state_dim,
+        action_dim=planner.action_dim,
+        chunk_frames=planner.geometry.horizon,
+        overlap_frames=planner.geometry.overlap,
+        stride=planner.geometry.stride,
+        default_num_chunks=limits.default_num_chunks,
+        max_num_chunks=_cap(limits.max_num_chunks, settings.max_num_chunks),
+        default_num_candidates=limits.num_candidates,
+        max_num_candidates=_cap(limits.max_candidates, settings.max_num_candidates),
+        default_denoise_steps=limits.denoise_steps,
+        max_denoise_steps=_cap(planner.sampler.schedule.steps, settings.max_denoise_steps),
+        modes=[NAME_TO_MODE[m] for m in planner.modes],
+        default_mode=NAME_TO_MODE[planner.modes[0] if manifest.architecture != "chunk" else limits.default_mode],
+        state_low=list(planner.accepted_low),
+        state_high=list(planner.accepted_high),
+        sha256=dict(manifest.files),
+        maze=manifest.data.maze,
+    )
+
+
+def _cap(model_cap: int, server_cap: int | None) -> int:
+    return model_cap if server_cap is None else min(model_cap, server_cap)
+
+
+class PlannerServicer(planner_pb2_grpc.PlannerServicer):
+    def __init__(self, repository: ModelRepository, batcher: Batcher, settings: ServerSettings, on_reload=None):
+        self.repository, self.batcher, self.settings = repository, batcher, settings
+        self.on_reload = on_reload
+
+    # ---------------------------------------------------------------- helpers
+    def _fail(self, context: grpc.ServicerContext, error: BaseException, request_id: str, method: str):
+        code, message = status_for(error, request_id)
+        if code == grpc.StatusCode.INTERNAL:
+            log.error("unexpected error", exc_info=error, extra={"request_id": request_id, "method": method})
+        else:
+            log.info(
+                "request refused",
+                extra={"request_id": request_id, "method": method, "code": code.name, "detail": message},
+            )
+        context.abort(code, message)
+
+    @staticmethod
+    def _request_id(context: grpc.ServicerContext) -> str:
+        for key, value in context.invocation_metadata() or ():
+            if key == "x-request-id" and value:
+                return str(value)[:64]
+        return uuid.uuid4().hex[:16]
+
+    def _pending(self, request: pb.PlanRequest, request_id: str, deadline: float | None) -> PendingPlan:
+        model = self.repository.get(request.model, request.version)
+        planner = model.planner
+        if request.mode not in MODE_TO_NAME and request.mode != pb.MODE_UNSPECIFIED:
+            raise InvalidArgument(f"mode: expected one of {sorted(NAME_TO_MODE)}, got enum value {request.mode}")
+        mode = MODE_TO_NAME.get(request.mode)
+        for field, value, server_cap in (
+            ("num_chunks", request.num_chunks, self.settings.max_num_chunks),
+            ("num_candidates", request.num_candidates, self.settings.max_num_candidates),
+            ("denoise_steps", request.denoise_steps, self.settings.max_denoise_steps),
+        ):
+            if server_cap is not None and value > server_cap:
+                raise PlanArgumentError(field, f"an integer in [1, {server_cap}] (server limit)", value)
+        settings = planner.settings(
+            num_chunks=request.num_chunks or None,
+            mode=mode,
+            num_candidates=request.num_candidates or None,
+            denoise_steps=request.denoise_steps or None,
+        )
+        seed = request.seed if request.HasField("seed") else None
+        problem = planner.problem(list(request.start), list(request.goal), seed)
+        return PendingPlan(model, problem, settings, request.return_chunks, request_id, deadline=deadline)
+
+    # ---------------------------------------------------------------- RPCs
+    def Plan(self, request: pb.PlanRequest, context: grpc.ServicerContext) -> pb.PlanResponse:
+        request_id = self._request_id(context)
+        context.set_trailing_metadata((("x-request-id", request_id),))
+        remaining = context.time_remaining()
+        deadline = time.monotonic() + remaining if remaining is not None else None
+        try:
+            pending = self._pending(request, request_id, deadline)
+            context.add_callback(pending.cancel)  # runs when the RPC ends, e.g. the caller cancels
+            self.batcher.submit(pending)
+            while not pending.done.wait(0.05):
+                if not context.is_active():  # the caller left or its deadline passed
+                    pending.cancel()
+                    raise pending.gone()
+            if pending.error is not None:
+                raise pending.error
+        except Exception as error:  # every failure is answered with a status code
+            self._fail(context, error, request_id, "Plan")
+        result = pending.result
+        log.info(
+            "plan",
+            extra={
+                "request_id": request_id,
+                "model": result.model,
+                "version": result.version,
+                "mode": result.mode,
+                "num_chunks": result.num_chunks,
+                "batch_size": pending.batch_size,
+                "queue_s": round(pending.started - pending.enqueued, 4),
+                "compute_s": round(pending.finished - pending.started, 4),
+            },
+        )
+        response = pb.PlanResponse(
+            trajectory=to_tensor(result.trajectory),
+            actions=to_tensor(result.actions),
+            score=result.score,
+            model=result.model,
+            version=result.version,
+            seed=result.seed,
+            num_chunks=result.num_chunks,
+            mode=NAME_TO_MODE[result.mode],
+            num_candidates=result.num_candidates,
+            denoise_steps=result.denoise_steps,
+            stride=result.stride,
+            queue_seconds=pending.started - pending.enqueued,
+            compute_seconds=pending.finished - pending.started,
+            batch_size=pending.batch_size,
+        )
+        if result.chunks is not None:
+            response.chunks.CopyFrom(to_tensor(result.chunks))
+        return response
+
+    def ListModels(self, request: pb.ListModelsRequest, context: grpc.ServicerContext) -> pb.ListModelsResponse:
+        return pb.ListModelsResponse(models=[model_info(m, self.settings) for m in self.repository.models()])
+
+    def GetModel(self, request: pb.GetModelRequest, context: grpc.ServicerContext) -> pb.ModelInfo:
+        try:
+            return model_info(self.repository.get(request.model, request.version), self.settings)
+        except ServiceError as error:
+            self._fail(context, error, self._request_id(context), "GetModel")
+
+    def ReloadModels(self, request: pb.ReloadModelsRequest, context: grpc.ServicerContext) -> pb.ReloadModelsResponse:
+        loaded, failed = self.repository.reload()
+        if self.on_reload is not None:
+            self.on_reload()
+        return pb.ReloadModelsResponse(loaded=loaded, failed=failed)

@@ -1,0 +1,85 @@
+"""Server settings: defaults, overridden by ``COMPDIFFUSER_*`` environment variables, overridden by flags.
+
+Every field is a flag of ``python -m server`` (``--metrics-port 9100``) and an environment variable
+(``COMPDIFFUSER_METRICS_PORT=9100``); ``python -m server --help`` lists them with their defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+MIB = 1024 * 1024
+
+
+class ServerSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="COMPDIFFUSER_", extra="forbid")
+
+    models: Path = Field(Path("models"), description="model repository: <models>/<name>/<version>/")
+    pins: dict[str, str] = Field(
+        default_factory=dict, description="serve this version instead of the latest, as name=version"
+    )
+    host: str = Field("127.0.0.1", description="bind address of the gRPC port (0.0.0.0 in a container)")
+    port: int = Field(50051, ge=0, le=65535, description="gRPC port (0 picks a free one)")
+    metrics: bool = Field(True, description="serve Prometheus /metrics on metrics_port")
+    metrics_port: int = Field(9100, ge=0, le=65535, description="Prometheus /metrics port (0 picks a free one)")
+    metrics_host: str = Field("127.0.0.1", description="bind address of the metrics port")
+    handler_threads: int = Field(32, ge=1, description="gRPC handler threads = maximum concurrent RPCs")
+    compute_threads: int | None = Field(None, ge=1, description="torch threads (default: the CPUs available)")
+    queue_size: int = Field(
+        32, ge=1, description="admitted Plan requests waiting or computing; more get RESOURCE_EXHAUSTED"
+    )
+    batch_window_ms: float = Field(5.0, ge=0, description="how long a batch waits for compatible requests")
+    max_batch_requests: int = Field(16, ge=1, description="requests merged into one denoising pass at most")
+    max_num_chunks: int | None = Field(None, ge=1, description="cap below the models' own max_num_chunks")
+    max_num_candidates: int | None = Field(None, ge=1, description="cap below the models' own max_candidates")
+    max_denoise_steps: int | None = Field(None, ge=1, description="cap below the diffusion step count")
+    grace_seconds: float = Field(10.0, ge=0, description="on SIGTERM/SIGINT, time given to in-flight requests")
+    warmup: bool = Field(True, description="plan once with every model before reporting SERVING")
+    reflection: bool = Field(True, description="serve gRPC server reflection")
+    max_message_bytes: int = Field(16 * MIB, ge=MIB, description="gRPC send/receive message limit")
+    tls_cert: Path | None = Field(None, description="PEM server certificate; with tls_key enables TLS")
+    tls_key: Path | None = Field(None, description="PEM private key of tls_cert")
+    auth_token: str | None = Field(None, description="require 'authorization: Bearer <token>' metadata")
+    auth_reflection: bool = Field(True, description="with auth_token, also require it for reflection")
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    log_format: Literal["json", "text"] = "json"
+
+    @model_validator(mode="after")
+    def _tls_pair(self) -> ServerSettings:
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key: expected both or neither")
+        return self
+
+
+def parse_settings(argv: list[str] | None = None) -> ServerSettings:
+    """Flags generated from the settings model; only the flags given override env and defaults."""
+    parser = argparse.ArgumentParser(
+        prog="python -m server",
+        description="CompDiffuser gRPC planning server",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    for name, field in ServerSettings.model_fields.items():
+        flag = "--" + name.replace("_", "-")
+        help_text = f"{field.description or ''} [env COMPDIFFUSER_{name.upper()}]"
+        if name == "pins":
+            parser.add_argument(flag, nargs="*", metavar="NAME=VERSION", default=None, help=help_text)
+        elif field.annotation is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        else:
+            parser.add_argument(flag, default=None, help=help_text)
+    args = vars(parser.parse_args(argv))
+    overrides = {k: v for k, v in args.items() if v is not None}
+    if "pins" in overrides:
+        pins = {}
+        for item in overrides["pins"]:
+            name, sep, version = item.partition("=")
+            if not sep or not name or not version:
+                parser.error(f"--pins: expected NAME=VERSION, got {item!r}")
+            pins[name] = version
+        overrides["pins"] = pins
+    return ServerSettings(**overrides)

@@ -1,0 +1,472 @@
+"""The gRPC service, for real: a server on loopback with tiny models built by the fixtures."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+from conftest import build_model_dir
+from prometheus_client.parser import text_string_to_metric_families
+
+from client.client import (
+    DeadlineExceeded,
+    InvalidArgument,
+    NotFound,
+    PlannerClient,
+    PlannerError,
+    ResourceExhausted,
+    Unauthenticated,
+    Unavailable,
+)
+from client.episodes import run_episode
+from compdiffuser_api.v1 import planner_pb2 as pb
+from compdiffuser_api.v1 import planner_pb2_grpc
+from server.app import PlanningServer
+from server.settings import ServerSettings, parse_settings
+
+ROOT = Path(__file__).resolve().parent.parent
+START, GOAL = [0.0, 0.0], [20.0, 20.0]
+
+
+def start_server(models: Path, **overrides) -> PlanningServer:
+    settings = ServerSettings(models=models, port=0, metrics_port=0, grace_seconds=5, **overrides)
+    return PlanningServer(settings).start()
+
+
+@pytest.fixture
+def repo(tmp_path):
+    build_model_dir(tmp_path, name="tiny", version="v1")
+    build_model_dir(tmp_path, name="tiny-dd", version="v1", architecture="monolithic")
+    return tmp_path
+
+
+@pytest.fixture
+def server(repo):
+    running = start_server(repo)
+    yield running
+    running.stop(grace=0)
+
+
+@pytest.fixture
+def client(server):
+    with PlannerClient(f"127.0.0.1:{server.port}", model="tiny", timeout=30, retries=0) as c:
+        yield c
+
+
+def metrics_text(server: PlanningServer) -> str:
+    with urllib.request.urlopen(f"http://127.0.0.1:{server.metrics_port}/metrics", timeout=5) as response:
+        return response.read().decode()
+
+
+def sample_value(text: str, name: str, labels: dict | None = None) -> float:
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.name == name and all(sample.labels.get(k) == v for k, v in (labels or {}).items()):
+                return sample.value
+    raise KeyError(name)
+
+
+def slow_request(client: PlannerClient, steps: int = 512, candidates: int = 64, chunks: int = 8, **kwargs):
+    return client.plan(START, GOAL, num_chunks=chunks, num_candidates=candidates, denoise_steps=steps, seed=0, **kwargs)
+
+
+# -------------------------------------------------------------------------------- happy paths
+@pytest.mark.parametrize("mode", ["parallel", "autoregressive", "backward_autoregressive", "gsc"])
+def test_plan_in_every_mode(client, mode):
+    result = client.plan(START, GOAL, num_chunks=3, mode=mode, num_candidates=2, denoise_steps=3, seed=4)
+    assert result.trajectory.shape == (36, 2) and result.actions.shape == (35, 2)
+    assert result.chunks.shape == (3, 16, 2)
+    np.testing.assert_array_equal(result.trajectory[[0, -1]], np.float32([START, GOAL]))
+    assert (result.mode, result.seed, result.version, result.stride) == (mode, 4, "v1", 4)
+    assert result.timings["compute_s"] > 0
+
+
+def test_served_plan_equals_the_in_process_plan(server, client):
+    remote = client.plan(START, GOAL, num_chunks=2, mode="parallel", num_candidates=3, denoise_steps=4, seed=9)
+    local = server.repository.get("tiny").planner.plan(START, GOAL, 2, "parallel", 3, 4, seed=9)
+    np.testing.assert_allclose(remote.trajectory, local.trajectory, atol=1e-5)
+    np.testing.assert_allclose(remote.actions, local.actions, atol=1e-5)
+
+
+def test_monolithic_model_and_defaults(client):
+    result = client.plan(START, GOAL, model="tiny-dd", return_chunks=False)
+    assert result.mode == "monolithic" and result.chunks is None
+    assert (result.num_chunks, result.num_candidates, result.denoise_steps) == (3, 4, 5)
+
+
+def test_list_and_get_models(client):
+    models = {m.name: m for m in client.list_models()}
+    assert set(models) == {"tiny", "tiny-dd"}
+    info = client.get_model("tiny")
+    assert (info.version, info.state_dim, info.chunk_frames, info.overlap_frames, info.stride) == ("v1", 2, 16, 6, 4)
+    assert (info.default_num_chunks, info.max_num_chunks, info.max_denoise_steps) == (3, 8, 512)
+    assert pb.AUTOREGRESSIVE in info.modes and info.default_mode == pb.AUTOREGRESSIVE
+    assert set(info.sha256) == {"planner.safetensors", "invdyn.safetensors", "card.md"}
+    assert list(client.get_model("tiny-dd").modes) == [pb.MONOLITHIC]
+
+
+def test_health_overall_and_per_model(client):
+    assert client.health() == "SERVING"
+    assert client.health("compdiffuser.v1.Planner") == "SERVING"
+    assert client.health("tiny") == "SERVING"
+    with pytest.raises(NotFound):
+        client.health("no-such-model")
+
+
+def test_reflection_lists_the_service(server):
+    from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+    with grpc.insecure_channel(f"127.0.0.1:{server.port}") as channel:
+        stub = reflection_pb2_grpc.ServerReflectionStub(channel)
+        responses = stub.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")]))
+        names = {s.name for s in next(responses).list_services_response.service}
+    assert {"compdiffuser.v1.Planner", "grpc.health.v1.Health"} <= names
+
+
+# -------------------------------------------------------------------------------- status codes
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"start": [0.0]}, InvalidArgument, "start: expected 2 values, got shape (1,)"),
+        ({"start": []}, InvalidArgument, "start: expected 2 values, got shape (0,)"),
+        ({"goal": [float("nan"), 1.0]}, InvalidArgument, "goal: expected finite values"),
+        ({"goal": [1e9, 1.0]}, InvalidArgument, "goal: expected values within"),
+        ({"num_chunks": 9}, InvalidArgument, "num_chunks: expected an integer in [1, 8], got 9"),
+        ({"num_candidates": 65}, InvalidArgument, "num_candidates: expected an integer in [1, 64], got 65"),
+        ({"denoise_steps": 513}, InvalidArgument, "denoise_steps: expected an integer in [1, 512], got 513"),
+        ({"mode": "monolithic"}, InvalidArgument, "mode: expected one of ['parallel'"),
+        ({"model": "nope"}, NotFound, "model: expected one of ['tiny', 'tiny-dd'], got 'nope'"),
+        ({"version": "v7"}, NotFound, "version: model tiny serves version 'v1', got 'v7'"),
+    ],
+)
+def test_bad_requests_get_their_status_and_message(client, kwargs, error, message):
+    arguments = {"start": START, "goal": GOAL, **kwargs}
+    with pytest.raises(error) as info:
+        client.plan(**arguments)
+    assert message in info.value.details
+    assert client.health() == "SERVING"
+
+
+def test_unknown_mode_enum_value_is_invalid(server):
+    with grpc.insecure_channel(f"127.0.0.1:{server.port}") as channel:
+        stub = planner_pb2_grpc.PlannerStub(channel)
+        with pytest.raises(grpc.RpcError) as info:
+            stub.Plan(pb.PlanRequest(model="tiny", start=START, goal=GOAL, mode=42))
+    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "mode: expected one of" in info.value.details()
+
+
+def test_unexpected_errors_are_internal_with_a_request_id(server, client, monkeypatch):
+    planner = server.repository.get("tiny").planner
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("secret detail")
+
+    monkeypatch.setattr(planner, "plan_batch", broken)
+    with pytest.raises(PlannerError) as info:
+        client.plan(START, GOAL)
+    assert info.value.code == grpc.StatusCode.INTERNAL
+    assert "request id" in info.value.details and "secret" not in info.value.details
+    monkeypatch.undo()
+    client.plan(START, GOAL, denoise_steps=1)  # the compute thread survived
+
+
+def test_empty_repository_is_unavailable(tmp_path):
+    running = start_server(tmp_path)
+    try:
+        with PlannerClient(f"127.0.0.1:{running.port}", model="tiny", retries=0) as c:
+            assert c.health() == "NOT_SERVING"
+            with pytest.raises(Unavailable, match="no model is loaded"):
+                c.plan(START, GOAL)
+    finally:
+        running.stop(grace=0)
+
+
+def occupy(client: PlannerClient) -> None:
+    """Keep the compute thread busy for a while; how the call ends does not matter."""
+    with contextlib.suppress(PlannerError):
+        slow_request(client, timeout=3)
+
+
+def test_queue_overflow_is_refused_at_once(repo):
+    running = start_server(repo, queue_size=1, batch_window_ms=0)
+    try:
+        with PlannerClient(f"127.0.0.1:{running.port}", model="tiny", retries=0, timeout=60) as c:
+            worker = threading.Thread(target=occupy, args=(c,), daemon=True)
+            worker.start()
+            deadline = time.monotonic() + 10
+            while running.metrics.inflight._value.get() < 1 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            began = time.monotonic()
+            with pytest.raises(ResourceExhausted, match="server busy"):
+                c.plan(START, GOAL)
+            assert time.monotonic() - began < 1.0
+    finally:
+        running.stop(grace=0)
+
+
+def test_token_auth(repo):
+    running = start_server(repo, auth_token="s3cret")
+    try:
+        target = f"127.0.0.1:{running.port}"
+        with PlannerClient(target, model="tiny", retries=0) as anonymous:
+            with pytest.raises(Unauthenticated, match="Bearer"):
+                anonymous.plan(START, GOAL)
+            assert anonymous.health() == "SERVING"  # probes stay open
+        with PlannerClient(target, model="tiny", retries=0, token="wrong") as wrong, pytest.raises(Unauthenticated):
+            wrong.list_models()
+        with PlannerClient(target, model="tiny", retries=0, token="s3cret") as good:
+            assert good.plan(START, GOAL, denoise_steps=1).trajectory.shape == (36, 2)
+    finally:
+        running.stop(grace=0)
+
+
+# -------------------------------------------------------------------------------- deadlines, cancellation
+def test_deadline_exceeded_stops_the_work(server, client):
+    began = time.monotonic()
+    with pytest.raises(DeadlineExceeded):
+        slow_request(client, timeout=0.3)
+    assert time.monotonic() - began < 2.0
+    quick = time.monotonic()
+    client.plan(START, GOAL, denoise_steps=1)  # the compute thread is free again right away
+    assert time.monotonic() - quick < 2.0
+    text = metrics_text(server)
+    assert (
+        sample_value(text, "grpc_server_handled_total", {"grpc_method": "Plan", "grpc_code": "DEADLINE_EXCEEDED"}) >= 1
+    )
+
+
+def test_cancelled_call_stops_the_work(server):
+    with grpc.insecure_channel(f"127.0.0.1:{server.port}") as channel:
+        stub = planner_pb2_grpc.PlannerStub(channel)
+        request = pb.PlanRequest(
+            model="tiny", start=START, goal=GOAL, num_chunks=8, num_candidates=64, denoise_steps=512
+        )
+        call = stub.Plan.future(request)
+        time.sleep(0.3)
+        call.cancel()
+        began = time.monotonic()
+        stub.Plan(pb.PlanRequest(model="tiny", start=START, goal=GOAL, denoise_steps=1), timeout=5)
+        assert time.monotonic() - began < 2.0
+
+
+# -------------------------------------------------------------------------------- batching and metrics
+def test_concurrent_requests_are_batched(server):
+    target = f"127.0.0.1:{server.port}"
+    results, errors = [], []
+
+    def one(seed):
+        try:
+            with PlannerClient(target, model="tiny", retries=0) as c:
+                results.append(
+                    c.plan(START, GOAL, num_chunks=2, mode="parallel", num_candidates=2, denoise_steps=20, seed=seed)
+                )
+        except Exception as error:  # collected and asserted below
+            errors.append(error)
+
+    threads = [threading.Thread(target=one, args=(seed,)) for seed in range(16)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not errors and len(results) == 16
+    assert sorted(r.seed for r in results) == list(range(16))
+    assert max(r.timings["batch_size"] for r in results) > 1
+    text = metrics_text(server)
+    count = sample_value(text, "compdiffuser_batch_size_count")
+    total = sample_value(text, "compdiffuser_batch_size_sum")
+    assert total == 16 and count < 16  # 16 requests in fewer batches (warm-up does not go through batching)
+    # per-request results are their own: same seed, same plan, batched or not — up to float32 rounding, which
+    # 20 guided denoising steps amplify to ~1e-2 units here (in float64 the two are bitwise equal)
+    with PlannerClient(target, model="tiny", retries=0) as c:
+        alone = c.plan(START, GOAL, num_chunks=2, mode="parallel", num_candidates=2, denoise_steps=20, seed=3)
+    batched = next(r for r in results if r.seed == 3)
+    np.testing.assert_allclose(alone.trajectory, batched.trajectory, atol=0.05)
+
+
+def test_metrics_endpoint_exports_the_documented_series(server, client):
+    client.plan(START, GOAL, denoise_steps=2)
+    with pytest.raises(InvalidArgument):
+        client.plan([0.0], GOAL)
+    text = metrics_text(server)
+    names = {s.name for f in text_string_to_metric_families(text) for s in f.samples}
+    for name in (
+        "grpc_server_handled_total",
+        "grpc_server_handling_seconds_bucket",
+        "compdiffuser_plan_seconds_bucket",
+        "compdiffuser_queue_wait_seconds_bucket",
+        "compdiffuser_batch_size_bucket",
+        "compdiffuser_inflight_requests",
+        "compdiffuser_queue_depth",
+        "compdiffuser_model_info",
+    ):
+        assert name in names, name
+    assert sample_value(text, "grpc_server_handled_total", {"grpc_method": "Plan", "grpc_code": "OK"}) >= 1
+    assert (
+        sample_value(text, "grpc_server_handled_total", {"grpc_method": "Plan", "grpc_code": "INVALID_ARGUMENT"}) == 1
+    )
+    assert (
+        sample_value(
+            text, "compdiffuser_plan_seconds_bucket", {"model": "tiny", "mode": "autoregressive", "le": "60.0"}
+        )
+        >= 1
+    )
+    info = server.repository.get("tiny").planner.manifest.files["planner.safetensors"]
+    assert sample_value(text, "compdiffuser_model_info", {"model": "tiny", "version": "v1", "sha256": info}) == 1
+
+
+# -------------------------------------------------------------------------------- reload
+def test_hot_reload_swaps_versions_and_refuses_a_broken_one(server, client, repo):
+    build_model_dir(repo, name="tiny", version="v2", seed=5)
+    response = client.reload_models()
+    assert list(response.loaded) == ["tiny/v2"] and not response.failed
+    assert client.get_model("tiny").version == "v2"
+    assert client.plan(START, GOAL, denoise_steps=1).version == "v2"
+    broken = build_model_dir(repo, name="tiny", version="v3", seed=6)
+    weights = broken / "planner.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-10])
+    response = client.reload_models()
+    assert not response.loaded and "tiny/v3" in response.failed[0] and "sha256 mismatch" in response.failed[0]
+    assert client.plan(START, GOAL, denoise_steps=1).version == "v2"
+    assert client.health("tiny") == "SERVING"
+
+
+def test_inflight_request_finishes_on_the_version_it_started_with(server, repo):
+    target = f"127.0.0.1:{server.port}"
+    outcome = {}
+
+    def long_plan():
+        with PlannerClient(target, model="tiny", retries=0) as c:
+            outcome["result"] = c.plan(START, GOAL, num_chunks=8, num_candidates=32, denoise_steps=100, seed=0)
+
+    worker = threading.Thread(target=long_plan)
+    worker.start()
+    time.sleep(0.3)
+    build_model_dir(repo, name="tiny", version="v2", seed=5)
+    loaded, _ = server.reload()
+    worker.join()
+    assert loaded == ["tiny/v2"] and outcome["result"].version == "v1"
+
+
+# -------------------------------------------------------------------------------- process lifecycle
+def test_sigterm_completes_the_inflight_call(repo):
+    env = {**os.environ, "COMPDIFFUSER_MODELS": str(repo), "COMPDIFFUSER_LOG_FORMAT": "json"}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "server", "--port", "0", "--metrics-port", "0", "--grace-seconds", "30"],
+        cwd=ROOT,
+        env=env,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        port = None
+        for line in process.stderr:
+            if line.startswith("serving on"):
+                port = int(line.split()[2].rsplit(":", 1)[1].rstrip(","))
+                break
+        assert port, "server did not start"
+        outcome = {}
+
+        def long_plan():
+            with PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=0, timeout=60) as c:
+                outcome["result"] = c.plan(START, GOAL, num_chunks=8, num_candidates=32, denoise_steps=100)
+
+        worker = threading.Thread(target=long_plan)
+        worker.start()
+        time.sleep(0.5)
+        process.send_signal(signal.SIGTERM)
+        worker.join(timeout=60)
+        assert outcome["result"].trajectory.shape == (86, 2)
+        assert process.wait(timeout=30) == 0
+        with PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=0, timeout=2) as c, pytest.raises(Unavailable):
+            c.plan(START, GOAL)
+    finally:
+        process.kill()
+        process.wait()
+
+
+def test_settings_from_flags_and_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("COMPDIFFUSER_QUEUE_SIZE", "7")
+    monkeypatch.setenv("COMPDIFFUSER_PORT", "1234")
+    settings = parse_settings(["--port", "4321", "--pins", "tiny=v1", "--no-reflection"])
+    assert (settings.queue_size, settings.port, settings.pins, settings.reflection) == (7, 4321, {"tiny": "v1"}, False)
+    with pytest.raises(SystemExit):
+        parse_settings(["--pins", "broken"])
+
+
+def test_pinned_version_is_served(repo):
+    build_model_dir(repo, name="tiny", version="v2", seed=5)
+    running = start_server(repo, pins={"tiny": "v1"})
+    try:
+        assert running.repository.get("tiny").version == "v1"
+    finally:
+        running.stop(grace=0)
+
+
+# -------------------------------------------------------------------------------- client and runner
+def test_client_retries_unavailable_until_the_server_is_up(repo):
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    holder = {}
+
+    def start_later():
+        time.sleep(1.0)
+        holder["server"] = PlanningServer(ServerSettings(models=repo, port=port, metrics=False)).start()
+
+    threading.Thread(target=start_later, daemon=True).start()
+    try:
+        with PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=8, backoff=0.2, timeout=30) as c:
+            assert c.plan(START, GOAL, denoise_steps=1).trajectory.shape == (36, 2)
+    finally:
+        deadline = time.monotonic() + 10
+        while "server" not in holder and time.monotonic() < deadline:
+            time.sleep(0.05)
+        holder["server"].stop(grace=0)
+
+
+def test_episode_runner_through_the_client(client):
+    result = run_episode(client, "medium", 1, seed=0, num_candidates=1, denoise_steps=2, max_steps=40)
+    assert result.steps == 40 and len(result.plans) == 1
+
+
+def test_stubs_are_fresh():
+    check = subprocess.run(
+        [sys.executable, "scripts/generate_stubs.py", "--check"], cwd=ROOT, capture_output=True, text=True
+    )
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+def test_server_help_lists_every_setting():
+    out = subprocess.run([sys.executable, "-m", "server", "--help"], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0
+    for name in ServerSettings.model_fields:
+        assert "--" + name.replace("_", "-") in out.stdout
+
+
+def test_json_logs_carry_request_ids(repo, capfd):
+    from server.logs import configure
+
+    configure("INFO", "json")
+    running = start_server(repo)
+    try:
+        with PlannerClient(f"127.0.0.1:{running.port}", model="tiny", retries=0) as c:
+            c.plan(START, GOAL, denoise_steps=1)
+    finally:
+        running.stop(grace=0)
+    lines = [json.loads(line) for line in capfd.readouterr().err.splitlines() if line.startswith("{")]
+    plans = [line for line in lines if line["message"] == "plan"]
+    assert plans and len(plans[0]["request_id"]) == 16 and plans[0]["model"] == "tiny"
