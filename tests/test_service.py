@@ -360,6 +360,36 @@ def test_inflight_request_finishes_on_the_version_it_started_with(server, repo):
 
 
 # -------------------------------------------------------------------------------- process lifecycle
+def test_sighup_reloads_a_new_version(repo):
+    env = {**os.environ, "COMPDIFFUSER_MODELS": str(repo)}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "server", "--port", "0", "--no-metrics"],
+        cwd=ROOT,
+        env=env,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        port = wait_for_port(process)
+        build_model_dir(repo, name="tiny", version="v2", seed=5)
+        process.send_signal(signal.SIGHUP)
+        with PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=0) as c:
+            deadline = time.monotonic() + 30
+            while c.get_model().version != "v2" and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert c.get_model().version == "v2"
+    finally:
+        process.terminate()
+        process.wait(timeout=30)
+
+
+def wait_for_port(process: subprocess.Popen) -> int:
+    for line in process.stderr:
+        if line.startswith("serving on"):
+            return int(line.split()[2].rsplit(":", 1)[1].rstrip(","))
+    raise AssertionError("server did not start")
+
+
 def test_sigterm_completes_the_inflight_call(repo):
     env = {**os.environ, "COMPDIFFUSER_MODELS": str(repo), "COMPDIFFUSER_LOG_FORMAT": "json"}
     process = subprocess.Popen(
@@ -370,12 +400,7 @@ def test_sigterm_completes_the_inflight_call(repo):
         text=True,
     )
     try:
-        port = None
-        for line in process.stderr:
-            if line.startswith("serving on"):
-                port = int(line.split()[2].rsplit(":", 1)[1].rstrip(","))
-                break
-        assert port, "server did not start"
+        port = wait_for_port(process)
         outcome = {}
 
         def long_plan():
