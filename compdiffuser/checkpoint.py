@@ -225,3 +225,14 @@ def find_model_dirs(root: str | Path) -> dict[str, list[Path]]:
     for manifest in sorted(root.glob(f"*/*/{MANIFEST}")):
         found.setdefault(manifest.parent.parent.name, []).append(manifest.parent)
     return {name: sorted(dirs, key=lambda d: _version_key(d.name)) for name, dirs in sorted(found.items())}
+
+
+def replace_text_file(directory: Path, name: str, text: str) -> Manifest:
+    """Rewrite a text file of a model directory (e.g. the card with new results) and its manifest hash."""
+    manifest = read_manifest(directory)
+    if name not in manifest.files or name in (PLANNER_WEIGHTS, INVDYN_WEIGHTS):
+        raise ValueError(f"{name}: expected one of the model's text files {sorted(manifest.files)}")
+    (directory / name).write_text(text)
+    manifest.files[name] = sha256_file(directory / name)
+    (directory / MANIFEST).write_text(manifest.model_dump_json(indent=2) + "\n")
+    return manifest

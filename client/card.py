@@ -1,0 +1,57 @@
+"""Write evaluation results into a model card (and the card's hash into the manifest).
+
+    python -m client.card models/pointmaze-medium-stitch/v1 results/pointmaze-medium-stitch/*.json
+
+Everything from the card's ``## Evaluation`` heading on is replaced by a table built from the JSON
+reports of ``python -m client.evaluate``, each row with the command that produced it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from compdiffuser.checkpoint import CARD, replace_text_file
+
+HEADING = "## Evaluation"
+
+
+def evaluation_section(reports: list[dict]) -> str:
+    lines = [
+        HEADING,
+        "",
+        "OGBench tasks 1–5 of the maze, success = within 1.0 of the goal within 1000 steps; success is the mean "
+        "over seeds of each seed's rate over its 5 × N episodes, ± the std over seeds.",
+        "",
+        "| mode | control | n | candidates | denoising steps | seeds × episodes/task | success % | "
+        "task 1 | task 2 | task 3 | task 4 | task 5 | plan p50 s | plan p95 s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in reports:
+        tasks = " | ".join(f"{r['success_by_task'][str(t)]:.0f}" for t in range(1, 6))
+        lines.append(
+            f"| {r['mode']} | {r['control']} | {r['num_chunks']} | {r['num_candidates']} | {r['denoise_steps']} | "
+            f"{len(r['seeds'])} × {r['episodes_per_task']} | {r['success_mean']:.1f} ± {r['success_std']:.1f} | "
+            f"{tasks} | {r['plan_latency_p50_s']:.3f} | {r['plan_latency_p95_s']:.3f} |"
+        )
+    lines += ["", "Commands (seeds as listed; each report's JSON is committed under `results/`):", ""]
+    lines += [f"- `{r['command']}`" for r in reports]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m client.card", description=__doc__.split("\n\n")[0])
+    parser.add_argument("model_dir", type=Path)
+    parser.add_argument("reports", type=Path, nargs="+", help="JSON reports of client.evaluate")
+    args = parser.parse_args(argv)
+    reports = [json.loads(path.read_text()) for path in args.reports]
+    card = (args.model_dir / CARD).read_text()
+    head = card.split(HEADING, 1)[0].rstrip() + "\n\n"
+    replace_text_file(args.model_dir, CARD, head + evaluation_section(reports))
+    print(f"updated {args.model_dir / CARD}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,45 @@
+"""The evaluation CLI and the model-card writer, on a tiny (untrained) model and real MuJoCo episodes."""
+
+import json
+
+from client import card, evaluate
+from compdiffuser.planner import Planner
+
+
+def test_evaluate_report_figures_and_card(model_dir, tmp_path):
+    out = tmp_path / "report.json"
+    figures = tmp_path / "figures"
+    code = evaluate.main(
+        [
+            "--model",
+            str(model_dir.parent),
+            "--episodes-per-task",
+            "1",
+            "--seeds",
+            "0",
+            "1",
+            "--num-candidates",
+            "1",
+            "--denoise-steps",
+            "1",
+            "--json",
+            str(out),
+            "--figures",
+            str(figures),
+            "--no-progress",
+        ]
+    )
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert report["model"] == "tiny" and report["seeds"] == [0, 1] and len(report["episodes"]) == 10
+    assert set(report["success_by_task"]) == {"1", "2", "3", "4", "5"}
+    assert 0.0 <= report["success_mean"] <= 100.0 and report["plan_latency_p50_s"] > 0
+    assert report["command"].startswith("python -m client.evaluate --model")
+    assert sorted(p.name for p in figures.iterdir()) == [f"tiny-task{t}.png" for t in range(1, 6)]
+    reset_seeds = {e["reset_seed"] for e in report["episodes"]}
+    assert len(reset_seeds) == 10  # every (seed, task, episode) has its own reset
+
+    assert card.main([str(model_dir), str(out)]) == 0
+    text = (model_dir / "card.md").read_text()
+    assert "## Evaluation" in text and report["command"] in text and "| autoregressive | waypoints |" in text
+    Planner.load(model_dir)  # the card's new hash was written into the manifest
