@@ -1,70 +1,132 @@
-"""The main job, library stage: plan OGBench's five evaluation tasks with every shipped model, in process.
+"""The main job: start the planning server on the shipped models, drive MuJoCo episodes through it, stop it.
 
-    python -m client.demo [--models models] [--out out/demo] [--seed 0]
+    python -m client.demo [--models models] [--episodes-per-task 1] [--out out/demo]
 
-For each model in the repository (latest version) and each task of its maze, plan from the task's start
-to its goal with the model's default settings, then print plan length, latency and the share of plan
-frames that fall inside a wall, and write one PNG per task. The service issues replace the in-process
-planner with the gRPC client and add MuJoCo episodes.
+The server runs as its own process (``python -m server``) on a free loopback port; the episode runner
+talks to it only through ``PlannerClient`` over gRPC, exactly as a robot controller would. For every
+served model it runs OGBench's five tasks of that model's maze, prints success and plan latency, writes
+one PNG per task (plan and executed path), then stops the server with SIGTERM.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import signal
+import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
-import torch
+from tqdm import tqdm
 
+from client.client import PlannerClient
+from client.episodes import episode_seed, run_episode
 from client.plots import plot_plan
-from compdiffuser.checkpoint import find_model_dirs
-from compdiffuser.mazes import get_maze
-from compdiffuser.planner import Planner
-from compdiffuser.train import available_cpus
+from compdiffuser.mazes import get_maze, make_env
+
+
+def start_server(models: Path, startup_timeout: float = 300.0) -> tuple[subprocess.Popen, int]:
+    """Launch ``python -m server`` on a free port; returns once it reports serving."""
+    env = {**os.environ, "COMPDIFFUSER_LOG_LEVEL": "WARNING"}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "server", "--models", str(models), "--port", "0", "--no-metrics"],
+        env=env,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    found: dict[str, int] = {}
+
+    def read_stderr() -> None:  # keep draining the pipe so the server never blocks on its log
+        assert process.stderr is not None
+        for line in process.stderr:
+            if line.startswith("serving on") and "port" not in found:
+                found["port"] = int(line.split()[2].rsplit(":", 1)[1].rstrip(","))
+            elif not line.startswith("serving on"):
+                sys.stderr.write(line)
+
+    threading.Thread(target=read_stderr, daemon=True).start()
+    deadline = time.monotonic() + startup_timeout
+    while "port" not in found:
+        if process.poll() is not None or time.monotonic() > deadline:
+            process.kill()
+            raise SystemExit(f"the server did not start (exit code {process.poll()})")
+        time.sleep(0.1)
+    return process, found["port"]
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m client.demo", description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", type=Path, default=Path("models"), help="model repository")
-    parser.add_argument("--out", type=Path, default=Path("out/demo"), help="where the figures go")
+    parser.add_argument("--episodes-per-task", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("out/demo"), help="where the figures go")
     args = parser.parse_args(argv)
-    torch.set_num_threads(available_cpus())
 
-    repository = find_model_dirs(args.models)
-    if not repository:
-        print(
-            f"no models under {args.models}/; train one with "
-            "`python -m compdiffuser.train --config configs/pointmaze-medium-stitch.toml`",
-            file=sys.stderr,
-        )
-        return 1
-    header = f"{'model':<28} {'task':>4} {'chunks':>6} {'frames':>6} {'in wall':>8} {'score':>8} {'seconds':>8}"
+    began = time.monotonic()
+    process, port = start_server(args.models)
+    print(f"server up on 127.0.0.1:{port} after {time.monotonic() - began:.1f} s", file=sys.stderr)
+    rows = []
+    try:
+        with PlannerClient(f"127.0.0.1:{port}", timeout=120) as client:
+            models = client.list_models()
+            if not models:
+                raise SystemExit(f"the server found no models under {args.models}/")
+            for info in models:
+                if info.maze not in ("medium", "large", "giant"):
+                    continue
+                maze = get_maze(info.maze)
+                env = make_env(info.maze)
+                remote = PlannerClient(f"127.0.0.1:{port}", model=info.name, timeout=120)
+                successes, latencies = [], []
+                tasks = range(1, len(maze.tasks) + 1)
+                with tqdm(total=len(tasks) * args.episodes_per_task, desc=info.name, unit="ep") as bar:
+                    for task in tasks:
+                        for episode in range(args.episodes_per_task):
+                            result = run_episode(
+                                remote, info.maze, task, episode_seed(args.seed, task, episode), env=env
+                            )
+                            successes.append(result.success)
+                            latencies.extend(result.plan_seconds)
+                            if episode == 0:
+                                plot_plan(
+                                    maze,
+                                    result.plans[0][1],
+                                    result.start,
+                                    result.goal,
+                                    args.out / f"{info.name}-task{task}.png",
+                                    executed=result.path,
+                                    title=f"{info.name} {info.version} task {task}: "
+                                    f"{'success' if result.success else 'failure'} (over gRPC, seed {result.seed})",
+                                )
+                            bar.update(1)
+                remote.close()
+                env.close()
+                rows.append(
+                    (
+                        info.name,
+                        info.version,
+                        len(successes),
+                        100 * np.mean(successes),
+                        np.percentile(latencies, 50),
+                        np.percentile(latencies, 95),
+                    )
+                )
+    finally:
+        process.send_signal(signal.SIGTERM)
+        process.wait(timeout=60)
+
+    header = f"{'model':<26} {'version':>7} {'episodes':>8} {'success %':>9} {'plan p50 s':>10} {'plan p95 s':>10}"
     print(header)
     print("-" * len(header))
-    for name, versions in repository.items():
-        planner = Planner.load(versions[-1])
-        maze = get_maze(planner.manifest.data.maze)
-        for task in range(1, len(maze.tasks) + 1):
-            start, goal = maze.task_xy(task)
-            result = planner.plan(start, goal, seed=args.seed)
-            in_wall = float(np.mean(maze.xy_in_wall(result.trajectory)))
-            figure = args.out / f"{name}-task{task}.png"
-            plot_plan(
-                maze,
-                result.trajectory,
-                start,
-                goal,
-                figure,
-                chunks=result.chunks,
-                title=f"{name} {planner.version}, task {task}, {result.mode}, seed {result.seed}",
-            )
-            print(
-                f"{name:<28} {task:>4} {result.num_chunks:>6} {len(result.trajectory):>6} {in_wall:>8.1%} "
-                f"{result.score:>8.3f} {result.timings['total_s']:>8.3f}"
-            )
-    print(f"figures in {args.out}/")
+    for name, version, episodes, success, p50, p95 in rows:
+        print(f"{name:<26} {version:>7} {episodes:>8} {success:>9.0f} {p50:>10.3f} {p95:>10.3f}")
+    print(
+        f"figures in {args.out}/; {time.monotonic() - began:.0f} s in all (plan latency measured by the client, "
+        "including gRPC)"
+    )
     return 0
 
 
