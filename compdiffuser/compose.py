@@ -40,7 +40,7 @@ def _chunk_conditions(
     n = len(chunks)
     rows, horizon, dim = chunks[k].shape
     first, last = k == 0, k == n - 1
-    zeros = torch.zeros(rows, overlap, dim)
+    zeros = chunks[k].new_zeros(rows, overlap, dim)
     start_overlap = zeros if first else chunks[k - 1][:, horizon - overlap :]
     end_overlap = zeros if last else chunks[k + 1][:, :overlap]
     return ChunkConditions(

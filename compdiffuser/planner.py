@@ -162,6 +162,14 @@ class Planner:
     def modes(self) -> tuple[str, ...]:
         return MODES if self.manifest.architecture == "chunk" else (MONOLITHIC_MODE,)
 
+    @property
+    def candidate_limits(self) -> tuple[int, int]:
+        """(default, maximum) candidates per plan. A monolithic plan has no junctions to rank candidates by,
+        so it draws exactly one sample (method.md §6.1)."""
+        if self.manifest.architecture == "monolithic":
+            return 1, 1
+        return self.limits.num_candidates, self.limits.max_candidates
+
     def plan_length(self, num_chunks: int) -> int:
         """Frames of the merged plan for ``num_chunks`` chunks."""
         length = self.geometry.plan_length(num_chunks)
@@ -205,6 +213,7 @@ class Planner:
         limits = self.limits
         default_mode = limits.default_mode if self.manifest.architecture == "chunk" else MONOLITHIC_MODE
         mode = default_mode if mode is None else mode
+        default_candidates, max_candidates = self.candidate_limits
         if mode not in self.modes:
             raise PlanArgumentError("mode", f"one of {list(self.modes)}", repr(mode))
         return PlanSettings(
@@ -216,10 +225,7 @@ class Planner:
             ),
             mode=mode,
             num_candidates=self._integer(
-                "num_candidates",
-                limits.num_candidates if num_candidates is None else num_candidates,
-                1,
-                limits.max_candidates,
+                "num_candidates", default_candidates if num_candidates is None else num_candidates, 1, max_candidates
             ),
             denoise_steps=self._integer(
                 "denoise_steps",

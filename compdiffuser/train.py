@@ -35,6 +35,13 @@ from compdiffuser.windows import InverseDynamicsPairs, Normalizer, TrajectoryWin
 
 STATE_FILE = "state.safetensors"
 LOG_FILE = "train_log.csv"
+# Config fields that may change between a checkpoint and its resumption: none of them alters what is trained.
+RESUMABLE_CHANGES = {
+    "threads": True,
+    "planning": True,
+    "planner": {"steps", "log_every", "checkpoint_every"},
+    "invdyn": {"steps", "log_every", "checkpoint_every"},
+}
 
 
 def available_cpus() -> int:
@@ -81,9 +88,9 @@ class Trainer:
             config.data.maze, config.data.kind, config.data.seed
         )
         arrays = self._dataset()
-        self.normalizer = Normalizer.fit(arrays["observations"])
         observations = datasets.split_episodes(arrays, "observations")
         actions = datasets.split_episodes(arrays, "actions")
+        self.normalizer = Normalizer.fit(np.concatenate(observations))  # terminal rows dropped (method.md §1.2)
         self.episodes = len(observations)
         g = config.geometry
         self.geometry = WindowGeometry(g.horizon, g.overlap, g.stride, g.pad)
@@ -108,6 +115,7 @@ class Trainer:
         self.planner_step = 0
         self.invdyn_step = 0
         self.seconds = {"planner": 0.0, "invdyn": 0.0}
+        self.code_commits = [code_commit()]  # the commit each run (start, then every resume) trained with
         self._stop_requested = False
         self.run_dir.mkdir(parents=True, exist_ok=True)
 
@@ -141,6 +149,7 @@ class Trainer:
             "planner_step": self.planner_step,
             "invdyn_step": self.invdyn_step,
             "seconds": self.seconds,
+            "code_commits": self.code_commits,
             "optim_groups": opt_groups,
             "invdyn_optim_groups": inv_groups,
             "config": self.config.model_dump(mode="json"),
@@ -156,12 +165,10 @@ class Trainer:
         with safe_open(str(path), framework="pt") as handle:
             meta = json.loads(handle.metadata()["trainer"])
         saved = TrainConfig.model_validate(meta["config"])
-        if saved.model_dump(exclude={"planner": {"steps"}, "invdyn": {"steps"}}) != self.config.model_dump(
-            exclude={"planner": {"steps"}, "invdyn": {"steps"}}
-        ):
+        if saved.model_dump(exclude=RESUMABLE_CHANGES) != self.config.model_dump(exclude=RESUMABLE_CHANGES):
             raise SystemExit(
-                f"{path}: checkpoint was written with a different config (only the step counts may change); "
-                "use --fresh to start over or another --run-dir"
+                f"{path}: checkpoint was written with a different config (only step counts, threads, logging, "
+                "checkpoint cadence and planning defaults may change); use --fresh to start over or another --run-dir"
             )
         tensors = load_file(str(path))
         self.model.load_state_dict(_unprefixed(tensors, "model"))
@@ -173,6 +180,10 @@ class Trainer:
         self.invdyn_generator.set_state(tensors["rng.invdyn_generator"])
         self.planner_step, self.invdyn_step = meta["planner_step"], meta["invdyn_step"]
         self.seconds = meta["seconds"]
+        current = self.code_commits[-1]
+        self.code_commits = meta.get("code_commits", []) + ([current] if meta.get("code_commits") else [])
+        if not self.code_commits:
+            self.code_commits = [f"unrecorded (resumed under {current})"]
         return True
 
     def _log(self, phase: str, step: int, loss: float, samples_per_s: float) -> None:
@@ -304,7 +315,7 @@ class Trainer:
             "parameters": {"planner": count_parameters(self.ema), "invdyn": count_parameters(self.invdyn)},
             "training": cfg.model_dump(mode="json"),
             "training_steps": {"planner": self.planner_step, "invdyn": self.invdyn_step},
-            "code_commit": code_commit(),
+            "code_commit": " then ".join(dict.fromkeys(self.code_commits)),
         }
         extra = {"config.toml": self.config_text} if self.config_text else None
         write_model_dir(directory, manifest_fields, self.ema, self.invdyn, self.model_card(), extra)
@@ -327,7 +338,7 @@ class Trainer:
             f"- inverse dynamics: {count_parameters(self.invdyn):,} parameters, {self.invdyn_step:,} steps × batch "
             f"{cfg.invdyn.batch_size}, {self.seconds['invdyn'] / 60:.1f} min\n"
             f"- total training time {hours:.2f} h on {torch.get_num_threads()} CPU threads; "
-            f"training seed {cfg.seed}; code {code_commit()}\n"
+            f"training seed {cfg.seed}; code {' then '.join(dict.fromkeys(self.code_commits))}\n"
             "- reproduce: `python -m compdiffuser.train --config config.toml` with the config.toml beside "
             "this card (also in manifest.json under `training`)\n\n"
             "## Evaluation\n\n"

@@ -102,7 +102,7 @@ def test_served_plan_equals_the_in_process_plan(server, client):
 def test_monolithic_model_and_defaults(client):
     result = client.plan(START, GOAL, model="tiny-dd", return_chunks=False)
     assert result.mode == "monolithic" and result.chunks is None
-    assert (result.num_chunks, result.num_candidates, result.denoise_steps) == (3, 4, 5)
+    assert (result.num_chunks, result.num_candidates, result.denoise_steps) == (3, 1, 5)
 
 
 def test_list_and_get_models(client):
