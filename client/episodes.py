@@ -31,6 +31,9 @@ class PlanLike(Protocol):
     actions: np.ndarray
     num_chunks: int
     stride: int
+    mode: str
+    num_candidates: int
+    denoise_steps: int
 
 
 class PlannerLike(Protocol):
@@ -69,6 +72,7 @@ class EpisodeResult:
     path: np.ndarray
     plans: list[tuple[int, np.ndarray]] = field(default_factory=list)
     plan_seconds: list[float] = field(default_factory=list)
+    settings: dict = field(default_factory=dict)  # mode, num_chunks, num_candidates, denoise_steps of plan 0
 
     @property
     def replans(self) -> int:
@@ -122,6 +126,7 @@ def run_episode(
 
     plans: list[tuple[int, np.ndarray]] = []
     plan_seconds: list[float] = []
+    settings: dict = {}
 
     def make_plan(step: int, position: np.ndarray, chunks: int | None) -> tuple[np.ndarray, np.ndarray, int, int]:
         began = time.perf_counter()
@@ -135,6 +140,13 @@ def run_episode(
             seed=seed + len(plans),
         )
         plan_seconds.append(time.perf_counter() - began)
+        if not plans:
+            settings.update(
+                mode=result.mode,
+                num_chunks=result.num_chunks,
+                num_candidates=result.num_candidates,
+                denoise_steps=result.denoise_steps,
+            )
         plans.append((step, result.trajectory))
         return densify(result.trajectory, result.stride), result.actions, result.stride, result.num_chunks
 
@@ -185,4 +197,5 @@ def run_episode(
         path=np.stack(path),
         plans=plans,
         plan_seconds=plan_seconds,
+        settings=settings,
     )

@@ -15,13 +15,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from client.episodes import CONTROLS, REPLAN_POLICIES, ReplanPolicy, episode_seed, run_episode
+from client.client import PlannerClient
+from client.episodes import CONTROLS, REPLAN_POLICIES, PlannerLike, ReplanPolicy, episode_seed, run_episode
 from client.plots import plot_plan
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.mazes import get_maze, make_env
@@ -39,8 +41,22 @@ def resolve_model_dir(path: Path) -> Path:
     return versions[-1]
 
 
+@dataclass(frozen=True)
+class ModelFacts:
+    """What the report needs to know about the model, from a loaded Planner or from the server."""
+
+    name: str
+    version: str
+    maze: str
+
+    @classmethod
+    def of(cls, planner: Planner) -> ModelFacts:
+        return cls(planner.name, planner.version, planner.manifest.data.maze)
+
+
 def evaluate(
-    planner: Planner,
+    planner: PlannerLike,
+    facts: ModelFacts,
     seeds: list[int],
     episodes_per_task: int,
     control: str = "waypoints",
@@ -52,16 +68,15 @@ def evaluate(
     figures: Path | None = None,
     progress: bool = True,
 ) -> dict:
-    maze_name = planner.manifest.data.maze
+    maze_name = facts.maze
     maze = get_maze(maze_name)
     tasks = range(1, len(maze.tasks) + 1)
     env = make_env(maze_name)
     records = []
     latencies: list[float] = []
     total = len(seeds) * len(tasks) * episodes_per_task
-    with tqdm(
-        total=total, desc=f"{planner.name} {mode or planner.limits.default_mode}", unit="ep", disable=not progress
-    ) as bar:
+    settings: dict = {}
+    with tqdm(total=total, desc=f"{facts.name} {mode or 'default mode'}", unit="ep", disable=not progress) as bar:
         for seed in seeds:
             for task in tasks:
                 for episode in range(episodes_per_task):
@@ -79,6 +94,7 @@ def evaluate(
                         env=env,
                     )
                     latencies.extend(result.plan_seconds)
+                    settings = settings or result.settings
                     records.append(
                         {
                             "seed": seed,
@@ -96,9 +112,9 @@ def evaluate(
                             result.plans[0][1],
                             result.start,
                             result.goal,
-                            figures / f"{planner.name}-task{task}.png",
+                            figures / f"{facts.name}-task{task}.png",
                             executed=result.path,
-                            title=f"{planner.name} {planner.version} task {task}: "
+                            title=f"{facts.name} {facts.version} task {task}: "
                             f"{'success' if result.success else 'failure'} ({control}, seed {result.seed})",
                         )
                     bar.update(1)
@@ -111,14 +127,14 @@ def evaluate(
         for t in tasks
     }
     return {
-        "model": planner.name,
-        "version": planner.version,
+        "model": facts.name,
+        "version": facts.version,
         "maze": maze_name,
-        "mode": mode or planner.limits.default_mode,
+        "mode": settings["mode"],
         "control": control,
-        "num_chunks": num_chunks or planner.limits.default_num_chunks,
-        "num_candidates": num_candidates or planner.limits.num_candidates,
-        "denoise_steps": denoise_steps or planner.limits.denoise_steps,
+        "num_chunks": settings["num_chunks"],  # of each episode's first plan; replans may use fewer
+        "num_candidates": settings["num_candidates"],
+        "denoise_steps": settings["denoise_steps"],
         "seeds": seeds,
         "episodes_per_task": episodes_per_task,
         "success_by_task": {str(t): float(np.mean(v)) for t, v in per_task.items()},
@@ -151,7 +167,10 @@ def print_report(report: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m client.evaluate", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--model", type=Path, required=True, help="models/<name> or models/<name>/<version>")
+    parser.add_argument(
+        "--model", required=True, help="models/<name> or models/<name>/<version>; with --target, the model's name"
+    )
+    parser.add_argument("--target", default=None, help="evaluate through a planning server at HOST:PORT")
     parser.add_argument("--episodes-per-task", type=int, default=20)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--mode", default=None, help="composition mode (default: the model's)")
@@ -166,13 +185,20 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(available_cpus())
 
-    planner = Planner.load(resolve_model_dir(args.model))
+    if args.target:
+        planner = PlannerClient(args.target, model=args.model, timeout=300)
+        info = planner.get_model()
+        facts = ModelFacts(info.name, info.version, info.maze)
+    else:
+        planner = Planner.load(resolve_model_dir(Path(args.model)))
+        facts = ModelFacts.of(planner)
     replan = None
     if args.max_replans is not None:
-        base = REPLAN_POLICIES[planner.manifest.data.maze]
+        base = REPLAN_POLICIES[facts.maze]
         replan = ReplanPolicy(args.max_replans, base.distance_threshold, base.waypoint_discount, base.overtime)
     report = evaluate(
         planner,
+        facts,
         args.seeds,
         args.episodes_per_task,
         control=args.control,

@@ -52,6 +52,9 @@ class OraclePlanner:
             actions=np.zeros((len(points) - 1, 2), np.float32),
             num_chunks=num_chunks or 3,
             stride=4,
+            mode=mode or "oracle",
+            num_candidates=1,
+            denoise_steps=0,
         )
 
 

@@ -495,3 +495,40 @@ def test_json_logs_carry_request_ids(repo, capfd):
     lines = [json.loads(line) for line in capfd.readouterr().err.splitlines() if line.startswith("{")]
     plans = [line for line in lines if line["message"] == "plan"]
     assert plans and len(plans[0]["request_id"]) == 16 and plans[0]["model"] == "tiny"
+
+
+def test_evaluation_through_the_server(server, tmp_path):
+    from client import evaluate
+
+    out = tmp_path / "remote.json"
+    code = evaluate.main(
+        [
+            "--target",
+            f"127.0.0.1:{server.port}",
+            "--model",
+            "tiny",
+            "--episodes-per-task",
+            "1",
+            "--seeds",
+            "0",
+            "--num-candidates",
+            "1",
+            "--denoise-steps",
+            "1",
+            "--json",
+            str(out),
+            "--no-progress",
+        ]
+    )
+    report = json.loads(out.read_text())
+    assert code == 0 and report["model"] == "tiny" and report["maze"] == "medium" and len(report["episodes"]) == 5
+    assert (report["mode"], report["num_candidates"], report["denoise_steps"]) == ("autoregressive", 1, 1)
+
+
+def test_main_job_runs_episodes_over_grpc(repo, tmp_path, capsys):
+    from client import demo
+
+    assert demo.main(["--models", str(repo), "--out", str(tmp_path / "demo")]) == 0
+    printed = capsys.readouterr().out
+    assert "tiny " in printed and "tiny-dd" in printed and "success %" in printed
+    assert len(list((tmp_path / "demo").glob("*.png"))) == 10  # 5 tasks × 2 models
