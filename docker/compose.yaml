@@ -2,7 +2,6 @@
 # episode runner.   docker compose -f docker/compose.yaml up            (planner, prometheus, grafana)
 #                   docker compose -f docker/compose.yaml --profile episodes up episodes
 # Every port binds to 127.0.0.1 on the host; change the left-hand side to expose one.
-name: compdiffuser
 
 services:
   planner:
