@@ -1,0 +1,181 @@
+"""In-process plan latency of the shipped models, how it grows with chunks, CPU utilisation, and the
+speed-up over a reference-size network on the same plan — all measured side by side in one run.
+
+    python -m bench.plan_latency [--models models] [--repeats 5] [--json OUT.json]
+
+1. For every model and mode: latency over num_chunks 1…16 at the model's default candidates and steps,
+   median and p95 over interleaved repetitions, and the least-squares slope (seconds per extra chunk).
+2. For every model's default mode and chunk count: candidates {1, 5, 10, 40} × denoising steps {10, 20, 50}.
+3. Achieved FLOP/s of the denoiser during a default plan against this CPU's fp32 matmul peak, measured in
+   the same run (utilisation %).
+4. The same default giant plan with the reference's 92.9M-parameter denoiser (method.md §2.8, random weights:
+   only time is measured) at its own geometry (160-frame chunks, stride 1): our speed-up.
+The last line is the headline: the shipped giant default plan's p50 and the speed-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from compdiffuser.checkpoint import find_model_dirs
+from compdiffuser.mazes import get_maze
+from compdiffuser.networks import ChunkDenoiser, DenoiserConfig
+from compdiffuser.planner import Planner
+from compdiffuser.train import available_cpus
+
+CHUNKS = (1, 2, 4, 8, 12, 16)
+CANDIDATES = (1, 5, 10, 40)
+STEPS = (10, 20, 50)
+
+
+def problem(planner: Planner) -> tuple[np.ndarray, np.ndarray]:
+    """Task 1 of the model's maze: the longest-standing benchmark problem."""
+    return get_maze(planner.manifest.data.maze).task_xy(1)
+
+
+def time_plan(planner: Planner, **settings) -> float:
+    start, goal = problem(planner)
+    began = time.perf_counter()
+    planner.plan(start, goal, seed=0, return_chunks=False, **settings)
+    return time.perf_counter() - began
+
+
+def measure(configs: list[tuple[Planner, dict]], repeats: int) -> list[list[float]]:
+    """Interleaved repetitions: every config once per round, so machine noise hits all alike."""
+    for planner, settings in configs:
+        time_plan(planner, **settings)  # warm-up
+    times: list[list[float]] = [[] for _ in configs]
+    for _ in range(repeats):
+        for index, (planner, settings) in enumerate(configs):
+            times[index].append(time_plan(planner, **settings))
+    return times
+
+
+def summary(samples: list[float]) -> dict:
+    return {"p50_s": statistics.median(samples), "p95_s": float(np.percentile(samples, 95)), "n": len(samples)}
+
+
+def matmul_peak(seconds: float = 1.0, size: int = 1024) -> float:
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b
+    count, began = 0, time.perf_counter()
+    while time.perf_counter() - began < seconds:
+        a @ b
+        count += 1
+    return 2 * size**3 * count / (time.perf_counter() - began)
+
+
+def plan_flops(planner: Planner, **settings) -> int:
+    start, goal = problem(planner)
+    with FlopCounterMode(display=False) as counter:
+        planner.plan(start, goal, seed=0, return_chunks=False, **settings)
+    return counter.get_total_flops()
+
+
+def reference_planner(like: Planner) -> Planner:
+    """``like`` with the reference denoiser and geometry swapped in (weights random, timing only)."""
+    manifest = like.manifest.model_copy(deep=True)
+    manifest.geometry.horizon, manifest.geometry.overlap, manifest.geometry.stride = 160, 56, 1
+    manifest.denoiser = DenoiserConfig.reference().model_dump(mode="json")
+    torch.manual_seed(0)
+    denoiser = ChunkDenoiser(like.state_dim, 160, 56, DenoiserConfig.reference())
+    return Planner(manifest, denoiser, like.invdyn)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.plan_latency", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--models", type=Path, default=Path("models"))
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--reference-repeats", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    threads = args.threads or available_cpus()
+    torch.set_num_threads(threads)
+
+    planners = [Planner.load(versions[-1]) for versions in find_model_dirs(args.models).values()]
+    if not planners:
+        raise SystemExit(f"no models under {args.models}/")
+    report: dict = {"threads": threads, "repeats": args.repeats, "models": {}}
+    print(f"plan latency on {threads} CPU threads, medians of {args.repeats} interleaved repetitions")
+
+    for planner in planners:
+        entry: dict = {"version": planner.version, "chunks": {}, "grid": {}}
+        configs = [(planner, {"mode": m, "num_chunks": n}) for m in planner.modes for n in CHUNKS]
+        for (_, s), samples in zip(configs, measure(configs, args.repeats), strict=True):
+            entry["chunks"].setdefault(s["mode"], {})[s["num_chunks"]] = summary(samples)
+        print(
+            f"\n{planner.name} {planner.version}: p50 seconds by mode × num_chunks "
+            f"({planner.limits.num_candidates} candidates, {planner.limits.denoise_steps} steps)"
+        )
+        print(f"{'mode':<24}" + "".join(f"{n:>8}" for n in CHUNKS) + f"{'s/chunk':>10}")
+        for mode, by_n in entry["chunks"].items():
+            p50 = [by_n[n]["p50_s"] for n in CHUNKS]
+            slope = float(np.polyfit(CHUNKS, p50, 1)[0])
+            entry.setdefault("slope_s_per_chunk", {})[mode] = slope
+            print(f"{mode:<24}" + "".join(f"{v:>8.3f}" for v in p50) + f"{slope:>10.4f}")
+
+        default_mode = planner.modes[0] if planner.manifest.architecture != "chunk" else planner.limits.default_mode
+        grid = [
+            (planner, {"mode": default_mode, "num_candidates": c, "denoise_steps": k})
+            for c in CANDIDATES
+            for k in STEPS
+            if c <= planner.candidate_limits[1]
+        ]
+        for (_, s), samples in zip(grid, measure(grid, args.repeats), strict=True):
+            entry["grid"][f"{s['num_candidates']}x{s['denoise_steps']}"] = summary(samples)
+        print(f"{default_mode}, n = {planner.limits.default_num_chunks}: p50 seconds, candidates × denoising steps")
+        print(f"{'candidates':<12}" + "".join(f"{k:>8}" for k in STEPS))
+        for c in CANDIDATES:
+            row = [entry["grid"].get(f"{c}x{k}", {}).get("p50_s") for k in STEPS]
+            if row[0] is not None:
+                print(f"{c:<12}" + "".join(f"{v:>8.3f}" for v in row))
+        report["models"][planner.name] = entry
+
+    peak = matmul_peak()
+    report["matmul_peak_flops"] = peak
+    print(f"\nfp32 matmul peak of this CPU: {peak / 1e9:.1f} GFLOP/s")
+    for planner in planners:
+        flops = plan_flops(planner)
+        p50 = statistics.median(measure([(planner, {})], args.repeats)[0])
+        utilisation = flops / p50 / peak
+        report["models"][planner.name].update(default_plan_flops=flops, default_plan_p50_s=p50, utilisation=utilisation)
+        print(
+            f"{planner.name:<28} default plan {flops / 1e9:8.2f} GFLOP in {p50:.3f} s = "
+            f"{flops / p50 / 1e9:6.1f} GFLOP/s ({utilisation:.0%} of peak)"
+        )
+
+    giant = next((p for p in planners if p.manifest.data.maze == "giant"), planners[-1])
+    reference = reference_planner(giant)
+    ours, theirs = measure([(giant, {}), (reference, {})], args.reference_repeats)
+    speedup = statistics.median(theirs) / statistics.median(ours)
+    report["reference"] = {
+        "model": giant.name,
+        "ours_p50_s": statistics.median(ours),
+        "reference_p50_s": statistics.median(theirs),
+        "speedup": speedup,
+    }
+    print(
+        f"\nsame plan ({giant.name} defaults) with the reference-size denoiser: "
+        f"{statistics.median(theirs):.2f} s vs ours {statistics.median(ours):.3f} s"
+    )
+    print(
+        f"headline: {giant.name} default plan p50 {report['models'][giant.name]['default_plan_p50_s']:.3f} s, "
+        f"{speedup:.1f}x faster than the reference-size network"
+    )
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
