@@ -28,11 +28,13 @@ from client.plots import plot_plan
 from compdiffuser.mazes import get_maze, make_env
 
 
-def start_server(models: Path, startup_timeout: float = 300.0) -> tuple[subprocess.Popen, int]:
+def start_server(
+    models: Path, extra_args: tuple[str, ...] = (), startup_timeout: float = 300.0
+) -> tuple[subprocess.Popen, int]:
     """Launch ``python -m server`` on a free port; returns once it reports serving."""
     env = {**os.environ, "COMPDIFFUSER_LOG_LEVEL": "WARNING"}
     process = subprocess.Popen(
-        [sys.executable, "-m", "server", "--models", str(models), "--port", "0", "--no-metrics"],
+        [sys.executable, "-m", "server", "--models", str(models), "--port", "0", "--no-metrics", *extra_args],
         env=env,
         stderr=subprocess.PIPE,
         text=True,

@@ -1,0 +1,75 @@
+"""What the gRPC service adds to a plan: the same plans in process and through a server on loopback.
+
+    python -m bench.service_overhead [--models models] [--repeats 20] [--json OUT.json]
+
+The server runs as its own process (``python -m server``), as in production; calls alternate between the
+in-process ``Planner`` and the ``PlannerClient`` with a short pause between them so that neither process's
+idle compute threads spin while the other works. The last line is the headline: the p50 ratio
+remote / in-process of each model's default plan (target ≤ 1.05).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from client.client import PlannerClient
+from client.demo import start_server
+from compdiffuser.checkpoint import find_model_dirs
+from compdiffuser.mazes import get_maze
+from compdiffuser.planner import Planner
+from compdiffuser.train import available_cpus
+
+PAUSE_S = 0.3
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.service_overhead", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--models", type=Path, default=Path("models"))
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(available_cpus())
+
+    planners = [Planner.load(versions[-1]) for versions in find_model_dirs(args.models).values()]
+    process, port = start_server(args.models)
+    rows = []
+    try:
+        for planner in planners:
+            start, goal = get_maze(planner.manifest.data.maze).task_xy(1)
+            with PlannerClient(f"127.0.0.1:{port}", model=planner.name, timeout=120, retries=0) as client:
+                local_times, remote_times = [], []
+                for call in (planner.plan, client.plan):  # warm-up both paths
+                    call(start, goal, seed=0)
+                for repeat in range(args.repeats):
+                    for call, times in ((planner.plan, local_times), (client.plan, remote_times)):
+                        time.sleep(PAUSE_S)
+                        began = time.perf_counter()
+                        call(start, goal, seed=repeat)
+                        times.append(time.perf_counter() - began)
+            local, remote = statistics.median(local_times), statistics.median(remote_times)
+            rows.append(
+                {"model": planner.name, "in_process_p50_s": local, "grpc_p50_s": remote, "ratio": remote / local}
+            )
+    finally:
+        process.terminate()
+        process.wait(timeout=60)
+
+    print(f"{'model':<28} {'in-process p50 s':>17} {'gRPC p50 s':>11} {'ratio':>7}")
+    for r in rows:
+        print(f"{r['model']:<28} {r['in_process_p50_s']:>17.4f} {r['grpc_p50_s']:>11.4f} {r['ratio']:>7.3f}")
+    worst = max(rows, key=lambda r: r["ratio"])
+    print(f"headline: gRPC / in-process p50 ratio {worst['ratio']:.3f} (worst model: {worst['model']}; target <= 1.05)")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"repeats": args.repeats, "rows": rows}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
