@@ -118,7 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     workloads = [Workload(path.stem, load_config(path)) for path in args.configs]
     if not workloads:
         raise SystemExit(f"no configs found in {CONFIG_DIR}")
-    medium = next((w for w in workloads if "medium" in w.name), workloads[0])
+    medium = next(
+        (w for w in workloads if w.config.architecture == "chunk" and w.config.data.maze == "medium"), workloads[0]
+    )
     workloads.append(Workload(UNSTRIDED, unstrided_config(medium.config)))
     if not args.no_reference:
         workloads.append(Workload(REFERENCE, reference_config(medium.config)))
