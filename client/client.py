@@ -125,7 +125,7 @@ class PlannerClient:
                 failure = _error(error)
                 if not isinstance(failure, Unavailable) or attempt >= self.retries:
                     raise failure from None
-                delay = min(self.max_backoff, self.backoff * 2**attempt) * random.uniform(0.5, 1.5)
+                delay = min(self.max_backoff, self.backoff * 2**attempt * random.uniform(0.5, 1.5))
                 if time.monotonic() + delay >= give_up:
                     raise failure from None
                 time.sleep(delay)
@@ -170,7 +170,7 @@ class PlannerClient:
             actions=from_tensor(response.actions),
             chunks=from_tensor(response.chunks) if response.HasField("chunks") else None,
             score=response.score,
-            candidate_scores=np.array([response.score], dtype=np.float32),
+            candidate_scores=np.asarray(response.candidate_scores, dtype=np.float32),
             num_chunks=response.num_chunks,
             mode=MODE_TO_NAME[response.mode],
             num_candidates=response.num_candidates,
@@ -185,6 +185,7 @@ class PlannerClient:
                 "total_s": time.perf_counter() - began,
                 "batch_size": float(response.batch_size),
             },
+            request_id=response.request_id,
         )
 
     def list_models(self) -> list[pb.ModelInfo]:

@@ -83,6 +83,7 @@ class PlanResult:
     model: str
     version: str
     timings: dict[str, float] = field(default_factory=dict)
+    request_id: str = ""  # set by the service's client: the server-side id of the call that produced it
 
 
 @dataclass(frozen=True)

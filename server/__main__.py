@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -16,13 +17,19 @@ def main(argv: list[str] | None = None) -> int:
     configure(settings.log_level, settings.log_format)
     server = PlanningServer(settings)
 
-    def in_background(target):
-        return lambda signum, frame: threading.Thread(target=target, daemon=True).start()
-
-    signal.signal(signal.SIGTERM, in_background(server.stop))
-    signal.signal(signal.SIGINT, in_background(server.stop))
-    signal.signal(signal.SIGHUP, in_background(server.reload))
+    # Until start() returns nothing is in flight, so a signal may end the process the default way.
     server.start()
+    stopping = threading.Event()
+
+    def stop(signum, frame) -> None:
+        if stopping.is_set():  # a second SIGTERM/SIGINT: stop waiting for in-flight requests
+            os._exit(128 + signum)
+        stopping.set()
+        threading.Thread(target=server.stop, daemon=True).start()
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGHUP, lambda signum, frame: threading.Thread(target=server.reload, daemon=True).start())
     print(
         f"serving on {settings.host}:{server.port}, metrics on {settings.metrics_host}:{server.metrics_port}",
         file=sys.stderr,

@@ -39,6 +39,7 @@ class PlanningServer:
         self._metrics_server = None
         self._batcher: Batcher | None = None
         self._stopping = threading.Event()
+        self._stop_lock = threading.Lock()
         self._stopped = threading.Event()
 
     # ---------------------------------------------------------------- health
@@ -51,7 +52,8 @@ class PlanningServer:
 
     def _after_reload(self) -> None:
         self.metrics.set_models(self.repository.models())
-        self._set_health(bool(self.repository.models()))
+        if not self._stopping.is_set():  # a reload racing a shutdown must not report SERVING again
+            self._set_health(bool(self.repository.models()))
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> PlanningServer:
@@ -61,17 +63,19 @@ class PlanningServer:
             ("grpc.max_send_message_length", s.max_message_bytes),
             ("grpc.max_receive_message_length", s.max_message_bytes),
         ]
-        interceptors = [MetricsInterceptor(self.metrics)]
+        interceptors: list[grpc.ServerInterceptor] = [MetricsInterceptor(self.metrics)]  # outermost: counts all
         if s.auth_token:
-            interceptors.insert(0, BearerTokenInterceptor(s.auth_token, protect_reflection=s.auth_reflection))
+            interceptors.append(BearerTokenInterceptor(s.auth_token, protect_reflection=s.auth_reflection))
         self._grpc = grpc.server(
             futures.ThreadPoolExecutor(max_workers=s.handler_threads, thread_name_prefix="rpc"),
             interceptors=interceptors,
             options=options,
             maximum_concurrent_rpcs=s.handler_threads,
         )
-        self._batcher = Batcher(self.metrics, s.queue_size, s.batch_window_ms / 1000, s.max_batch_requests)
-        servicer = PlannerServicer(self.repository, self._batcher, s, on_reload=self._after_reload)
+        self._batcher = Batcher(
+            self.metrics, s.queue_size, s.batch_window_ms / 1000, s.max_batch_requests, s.max_batch_candidates
+        )
+        servicer = PlannerServicer(self.repository, self._batcher, s, reload=self.reload)
         planner_pb2_grpc.add_PlannerServicer_to_server(servicer, self._grpc)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self._grpc)
         if s.reflection:
@@ -85,11 +89,15 @@ class PlanningServer:
             self.port = self._grpc.add_insecure_port(address)
         self._set_health(False)
         self._grpc.start()  # health answers NOT_SERVING while models load
-        if s.metrics:
-            self._metrics_server, _ = self.metrics.serve(s.metrics_host, s.metrics_port)
-            self.metrics_port = self._metrics_server.server_port
-        loaded, failed = self.repository.reload()
-        self._after_reload()
+        try:
+            if s.metrics:
+                self._metrics_server, _ = self.metrics.serve(s.metrics_host, s.metrics_port)
+                self.metrics_port = self._metrics_server.server_port
+            loaded, failed = self.repository.reload()
+            self._after_reload()
+        except BaseException:
+            self.stop(grace=0)
+            raise
         log.info(
             "serving",
             extra={
@@ -111,12 +119,14 @@ class PlanningServer:
 
     def stop(self, grace: float | None = None) -> None:
         """NOT_SERVING, refuse new calls, give in-flight ones ``grace`` seconds, then stop computing."""
-        if self._stopping.is_set():
+        with self._stop_lock:
+            first = not self._stopping.is_set()
+            self._stopping.set()
+        if not first:
             self._stopped.wait()
             return
-        self._stopping.set()
         grace = self.settings.grace_seconds if grace is None else grace
-        self._set_health(False)
+        self.health.enter_graceful_shutdown()  # NOT_SERVING everywhere, and no later set() can undo it
         log.info("shutting down", extra={"grace_s": grace})
         if self._grpc is not None:
             self._grpc.stop(grace).wait()

@@ -1,10 +1,11 @@
 """Admission queue and dynamic batching of Plan requests.
 
-Admitted requests wait in one bounded queue (overflow is refused at once). A compute thread takes the
-oldest request, waits up to the batch window for more requests with the same model version and settings,
-and plans them in one batched denoising pass; each request keeps its own seed, result and error. Between
-denoising steps the batch drops requests whose caller cancelled or whose deadline passed, answering them
-at once, and stops computing when none is left.
+Admitted requests wait in one bounded queue (overflow is refused at once). One compute thread takes the
+oldest request, waits up to the batch window for more requests with the same model version and settings
+(at most ``max_batch`` requests and ``max_batch_candidates`` candidates in all), and plans them in one
+batched denoising pass; each request keeps its own seed, result and error. A caller who leaves — cancels
+or runs out of deadline — is withdrawn at once if still queued (its slot is freed), and between denoising
+steps a running batch drops such requests and stops computing when none is left.
 """
 
 from __future__ import annotations
@@ -42,21 +43,27 @@ class PendingPlan:
     batch_size: int = 0
     result: PlanResult | None = None
     error: Exception | None = None
-    cancelled: bool = False
+    left: Exception | None = None  # why the caller left, once it has
     done: threading.Event = field(default_factory=threading.Event)
 
     def key(self) -> tuple:
         return (id(self.model), self.settings)
 
-    def cancel(self) -> None:
-        self.cancelled = True
+    def leave(self, deadline_passed: bool) -> None:
+        """The RPC ended on the caller's side (cancelled, or its deadline passed)."""
+        if self.left is None:
+            self.left = (
+                DeadlineExceeded("deadline passed before the plan was finished")
+                if deadline_passed
+                else Cancelled("the caller cancelled the request")
+            )
 
     def gone(self) -> Exception | None:
         """Why the caller no longer wants this plan, if it does not."""
+        if self.left is not None:
+            return self.left
         if self.deadline is not None and time.monotonic() >= self.deadline:
             return DeadlineExceeded("deadline passed before the plan was finished")
-        if self.cancelled:
-            return Cancelled("the caller cancelled the request")
         return None
 
     def finish(self, result: PlanResult | None = None, error: Exception | None = None) -> None:
@@ -67,18 +74,18 @@ class PendingPlan:
 
 
 class Batcher:
-    def __init__(self, metrics: ServiceMetrics, queue_size: int, window_s: float, max_batch: int, workers: int = 1):
+    def __init__(
+        self, metrics: ServiceMetrics, queue_size: int, window_s: float, max_batch: int, max_batch_candidates: int
+    ):
         self.metrics = metrics
-        self.queue_size, self.window_s, self.max_batch = queue_size, window_s, max_batch
+        self.queue_size, self.window_s = queue_size, window_s
+        self.max_batch, self.max_batch_candidates = max_batch, max_batch_candidates
         self._queue: list[PendingPlan] = []
         self._admitted = 0  # queued + computing
         self._cond = threading.Condition()
         self._running = True
-        self._threads = [
-            threading.Thread(target=self._work, name=f"plan-compute-{i}", daemon=True) for i in range(workers)
-        ]
-        for thread in self._threads:
-            thread.start()
+        self._thread = threading.Thread(target=self._work, name="plan-compute", daemon=True)
+        self._thread.start()
 
     # ---------------------------------------------------------------- admission
     def submit(self, pending: PendingPlan) -> None:
@@ -89,34 +96,54 @@ class Batcher:
                 raise QueueFull(f"server busy: {self._admitted} requests admitted, queue size {self.queue_size}")
             self._queue.append(pending)
             self._admitted += 1
-            self.metrics.queue_depth.set(len(self._queue))
-            self.metrics.inflight.set(self._admitted)
+            self._update_gauges()
             self._cond.notify()
+
+    def withdraw(self, pending: PendingPlan, deadline_passed: bool) -> None:
+        """The caller left: answer it and free its slot now if it is still queued; a running batch notices
+        at its next denoising step."""
+        pending.leave(deadline_passed)
+        with self._cond:
+            if pending in self._queue:
+                self._queue.remove(pending)
+                self._admitted -= 1
+                self._update_gauges()
+                pending.finish(error=pending.left)
+
+    def _update_gauges(self) -> None:
+        self.metrics.queue_depth.set(len(self._queue))
+        self.metrics.inflight.set(self._admitted)
 
     def _release(self, count: int) -> None:
         with self._cond:
             self._admitted -= count
-            self.metrics.inflight.set(self._admitted)
+            self._update_gauges()
 
     # ---------------------------------------------------------------- compute
     def _take_batch(self) -> list[PendingPlan] | None:
         with self._cond:
             while self._running and not self._queue:
-                self._cond.wait(0.5)
+                self._cond.wait()
             if not self._queue:
                 return None
             batch = [self._queue.pop(0)]
             key = batch[0].key()
+            candidates = batch[0].settings.num_candidates
             closes = time.monotonic() + self.window_s
-            while len(batch) < self.max_batch:
-                for pending in [p for p in self._queue if p.key() == key][: self.max_batch - len(batch)]:
+            while True:
+                for pending in [p for p in self._queue if p.key() == key]:
+                    if len(batch) >= self.max_batch or candidates + pending.settings.num_candidates > (
+                        self.max_batch_candidates
+                    ):
+                        break
                     self._queue.remove(pending)
                     batch.append(pending)
+                    candidates += pending.settings.num_candidates
                 remaining = closes - time.monotonic()
                 if len(batch) >= self.max_batch or remaining <= 0 or not self._running:
                     break
                 self._cond.wait(remaining)
-            self.metrics.queue_depth.set(len(self._queue))
+            self._update_gauges()
             return batch
 
     def _work(self) -> None:
@@ -176,6 +203,8 @@ class Batcher:
             return
         seconds = time.monotonic() - began
         for pending, result in zip(live, results, strict=True):
+            if pending.done.is_set():
+                continue  # left during the batch; already answered
             if not pending.return_chunks:
                 result.chunks = None
             self.metrics.plan_seconds.labels(model=model.name, mode=settings.mode).observe(seconds)
@@ -183,9 +212,8 @@ class Batcher:
 
     # ---------------------------------------------------------------- shutdown
     def stop(self) -> None:
-        """Refuse new work, let queued and running batches finish, join the compute threads."""
+        """Refuse new work, let queued and running batches finish, join the compute thread."""
         with self._cond:
             self._running = False
             self._cond.notify_all()
-        for thread in self._threads:
-            thread.join()
+        self._thread.join()

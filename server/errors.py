@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import grpc
 
-from compdiffuser.checkpoint import ModelLoadError
 from compdiffuser.planner import PlanArgumentError
 
 
@@ -44,6 +43,4 @@ def status_for(error: BaseException, request_id: str) -> tuple[grpc.StatusCode, 
         return error.code, str(error)
     if isinstance(error, PlanArgumentError):
         return grpc.StatusCode.INVALID_ARGUMENT, str(error)
-    if isinstance(error, ModelLoadError):
-        return grpc.StatusCode.UNAVAILABLE, f"model not servable: {error}"
     return grpc.StatusCode.INTERNAL, f"internal error; see the server log for request id {request_id}"

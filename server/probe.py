@@ -1,12 +1,13 @@
 """Health probe for containers and scripts: exit 0 when the server reports SERVING, 1 otherwise.
 
-python -m server.probe [--target 127.0.0.1:50051] [--service NAME] [--timeout 3]
+python -m server.probe [--target 127.0.0.1:50051] [--service NAME] [--timeout 3] [--ca CA.pem]
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -17,9 +18,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--target", default="127.0.0.1:50051")
     parser.add_argument("--service", default="", help="'' for the whole server, or a model name")
     parser.add_argument("--timeout", type=float, default=3.0)
+    parser.add_argument("--ca", type=Path, default=None, help="PEM CA bundle: probe over TLS, trusting it")
     args = parser.parse_args(argv)
     try:
-        with grpc.insecure_channel(args.target) as channel:
+        channel = (
+            grpc.secure_channel(args.target, grpc.ssl_channel_credentials(args.ca.read_bytes()))
+            if args.ca
+            else grpc.insecure_channel(args.target)
+        )
+        with channel:
             response = health_pb2_grpc.HealthStub(channel).Check(
                 health_pb2.HealthCheckRequest(service=args.service), timeout=args.timeout
             )

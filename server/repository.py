@@ -40,13 +40,17 @@ def _warm_up(planner: Planner) -> None:
     planner.plan(start, start, seed=0)
 
 
+def _quote(text: str, limit: int = 64) -> str:
+    """A caller's string for an error message, cut short: messages travel in gRPC trailers."""
+    return repr(text if len(text) <= limit else text[:limit] + "…")
+
+
 class ModelRepository:
     def __init__(self, root: Path, pins: dict[str, str] | None = None, warmup: bool = True):
         self.root = Path(root)
         self.pins = dict(pins or {})
         self.warmup = warmup
         self._served: dict[str, ServedModel] = {}
-        self._failed: dict[str, str] = {}  # "name/version" -> reason, for versions that did not load
         self._lock = threading.Lock()  # serializes loads; reads of _served need no lock (atomic swap)
 
     # ---------------------------------------------------------------- loading
@@ -82,14 +86,12 @@ class ModelRepository:
                         break  # already serving the best candidate
                     try:
                         model = self._load(directory)
-                    except (ModelLoadError, ValueError, RuntimeError, OSError) as error:
-                        self._failed[key] = str(error)
+                    except Exception as error:  # any failure of one version must not stop the others
                         failed.append(f"{key}: {error}")
                         log.error(
                             "model load failed", extra={"model": name, "version": directory.name, "error": str(error)}
                         )
                         continue
-                    self._failed.pop(key, None)
                     served[name] = model  # candidates before the served one are newer (or pinned)
                     loaded.append(key)
                     log.info("model loaded", extra={"model": name, "version": directory.name})
@@ -99,10 +101,8 @@ class ModelRepository:
 
     # ---------------------------------------------------------------- lookup
     def models(self) -> list[ServedModel]:
-        return [self._served[name] for name in sorted(self._served)]
-
-    def failures(self) -> dict[str, str]:
-        return dict(self._failed)
+        served = self._served
+        return [served[name] for name in sorted(served)]
 
     def get(self, name: str, version: str = "") -> ServedModel:
         served = self._served
@@ -114,7 +114,7 @@ class ModelRepository:
             raise ModelNotFound(f"model: expected one of {sorted(served)}, got an empty name")
         model = served.get(name)
         if model is None:
-            raise ModelNotFound(f"model: expected one of {sorted(served)}, got {name!r}")
+            raise ModelNotFound(f"model: expected one of {sorted(served)}, got {_quote(name)}")
         if version and version != model.version:
-            raise ModelNotFound(f"version: model {name} serves version {model.version!r}, got {version!r}")
+            raise ModelNotFound(f"version: model {name} serves version {model.version!r}, got {_quote(version)}")
         return model

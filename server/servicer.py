@@ -13,11 +13,14 @@ from compdiffuser_api.convert import MODE_TO_NAME, NAME_TO_MODE, to_tensor
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 from server.batching import Batcher, PendingPlan
-from server.errors import InvalidArgument, ServiceError, status_for
+from server.errors import InvalidArgument, status_for
 from server.repository import ModelRepository, ServedModel
 from server.settings import ServerSettings
 
 log = logging.getLogger("compdiffuser.server")
+
+NO_DEADLINE_S = 1e9  # time_remaining() above this means the caller set no deadline
+DEADLINE_SLACK_S = 0.05  # gRPC's clock and ours differ by a little; an RPC ending this close is a timeout
 
 
 def model_info(model: ServedModel, settings: ServerSettings) -> pb.ModelInfo:
@@ -26,7 +29,6 @@ def model_info(model: ServedModel, settings: ServerSettings) -> pb.ModelInfo:
     return pb.ModelInfo(
         name=model.name,
         version=model.version,
-        latest=True,
         architecture=manifest.architecture,
         state_dim=planner.state_dim,
         action_dim=planner.action_dim,
@@ -53,9 +55,9 @@ def _cap(model_cap: int, server_cap: int | None) -> int:
 
 
 class PlannerServicer(planner_pb2_grpc.PlannerServicer):
-    def __init__(self, repository: ModelRepository, batcher: Batcher, settings: ServerSettings, on_reload=None):
+    def __init__(self, repository: ModelRepository, batcher: Batcher, settings: ServerSettings, reload):
         self.repository, self.batcher, self.settings = repository, batcher, settings
-        self.on_reload = on_reload
+        self.reload = reload  # PlanningServer.reload: rescan, swap, update health and metrics
 
     # ---------------------------------------------------------------- helpers
     def _fail(self, context: grpc.ServicerContext, error: BaseException, request_id: str, method: str):
@@ -103,16 +105,21 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
     def Plan(self, request: pb.PlanRequest, context: grpc.ServicerContext) -> pb.PlanResponse:
         request_id = self._request_id(context)
         context.set_trailing_metadata((("x-request-id", request_id),))
-        remaining = context.time_remaining()
-        deadline = time.monotonic() + remaining if remaining is not None else None
+        remaining = context.time_remaining()  # about 9e18 when the caller set no deadline
+        deadline = time.monotonic() + remaining if remaining < NO_DEADLINE_S else None
         try:
             pending = self._pending(request, request_id, deadline)
-            context.add_callback(pending.cancel)  # runs when the RPC ends, e.g. the caller cancels
+
+            def caller_left() -> None:  # gRPC runs this when the RPC ends: done, cancelled or timed out
+                if not pending.done.is_set():
+                    passed = deadline is not None and time.monotonic() >= deadline - DEADLINE_SLACK_S
+                    self.batcher.withdraw(pending, deadline_passed=passed)
+
+            context.add_callback(caller_left)
             self.batcher.submit(pending)
-            while not pending.done.wait(0.05):
-                if not context.is_active():  # the caller left or its deadline passed
-                    pending.cancel()
-                    raise pending.gone()
+            while not pending.done.wait(0.25):
+                if not context.is_active():  # a safety net: the callback normally answers first
+                    caller_left()
             if pending.error is not None:
                 raise pending.error
         except Exception as error:  # every failure is answered with a status code
@@ -146,22 +153,28 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
             queue_seconds=pending.started - pending.enqueued,
             compute_seconds=pending.finished - pending.started,
             batch_size=pending.batch_size,
+            candidate_scores=result.candidate_scores.tolist(),
+            request_id=request_id,
         )
         if result.chunks is not None:
             response.chunks.CopyFrom(to_tensor(result.chunks))
         return response
 
     def ListModels(self, request: pb.ListModelsRequest, context: grpc.ServicerContext) -> pb.ListModelsResponse:
-        return pb.ListModelsResponse(models=[model_info(m, self.settings) for m in self.repository.models()])
+        try:
+            return pb.ListModelsResponse(models=[model_info(m, self.settings) for m in self.repository.models()])
+        except Exception as error:
+            self._fail(context, error, self._request_id(context), "ListModels")
 
     def GetModel(self, request: pb.GetModelRequest, context: grpc.ServicerContext) -> pb.ModelInfo:
         try:
             return model_info(self.repository.get(request.model, request.version), self.settings)
-        except ServiceError as error:
+        except Exception as error:
             self._fail(context, error, self._request_id(context), "GetModel")
 
     def ReloadModels(self, request: pb.ReloadModelsRequest, context: grpc.ServicerContext) -> pb.ReloadModelsResponse:
-        loaded, failed = self.repository.reload()
-        if self.on_reload is not None:
-            self.on_reload()
-        return pb.ReloadModelsResponse(loaded=loaded, failed=failed)
+        try:
+            loaded, failed = self.reload()
+            return pb.ReloadModelsResponse(loaded=loaded, failed=failed)
+        except Exception as error:
+            self._fail(context, error, self._request_id(context), "ReloadModels")

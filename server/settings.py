@@ -14,6 +14,7 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 MIB = 1024 * 1024
+HEADROOM_RPCS = 16  # handler threads beyond the admission queue: health checks, ListModels, refusals
 
 
 class ServerSettings(BaseSettings):
@@ -28,13 +29,19 @@ class ServerSettings(BaseSettings):
     metrics: bool = Field(True, description="serve Prometheus /metrics on metrics_port")
     metrics_port: int = Field(9100, ge=0, le=65535, description="Prometheus /metrics port (0 picks a free one)")
     metrics_host: str = Field("127.0.0.1", description="bind address of the metrics port")
-    handler_threads: int = Field(32, ge=1, description="gRPC handler threads = maximum concurrent RPCs")
+    handler_threads: int | None = Field(
+        None,
+        ge=1,
+        description="gRPC handler threads = maximum concurrent RPCs (default: queue_size + 16, so "
+        "health checks and model queries still get through when the queue is full)",
+    )
     compute_threads: int | None = Field(None, ge=1, description="torch threads (default: the CPUs available)")
     queue_size: int = Field(
         32, ge=1, description="admitted Plan requests waiting or computing; more get RESOURCE_EXHAUSTED"
     )
     batch_window_ms: float = Field(5.0, ge=0, description="how long a batch waits for compatible requests")
     max_batch_requests: int = Field(16, ge=1, description="requests merged into one denoising pass at most")
+    max_batch_candidates: int = Field(256, ge=1, description="candidates (summed over requests) in one pass at most")
     max_num_chunks: int | None = Field(None, ge=1, description="cap below the models' own max_num_chunks")
     max_num_candidates: int | None = Field(None, ge=1, description="cap below the models' own max_candidates")
     max_denoise_steps: int | None = Field(None, ge=1, description="cap below the diffusion step count")
@@ -50,9 +57,16 @@ class ServerSettings(BaseSettings):
     log_format: Literal["json", "text"] = "json"
 
     @model_validator(mode="after")
-    def _tls_pair(self) -> ServerSettings:
+    def _consistent(self) -> ServerSettings:
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("tls_cert and tls_key: expected both or neither")
+        if self.handler_threads is None:
+            self.handler_threads = self.queue_size + HEADROOM_RPCS
+        elif self.handler_threads < self.queue_size + 2:
+            raise ValueError(
+                f"handler_threads: expected at least queue_size + 2 = {self.queue_size + 2} (room for health checks "
+                f"beside a full queue), got {self.handler_threads}"
+            )
         return self
 
 

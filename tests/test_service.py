@@ -90,6 +90,8 @@ def test_plan_in_every_mode(client, mode):
     np.testing.assert_array_equal(result.trajectory[[0, -1]], np.float32([START, GOAL]))
     assert (result.mode, result.seed, result.version, result.stride) == (mode, 4, "v1", 4)
     assert result.timings["compute_s"] > 0
+    assert result.candidate_scores.shape == (2,) and result.score == pytest.approx(result.candidate_scores.min())
+    assert len(result.request_id) == 16
 
 
 def test_served_plan_equals_the_in_process_plan(server, client):
@@ -212,6 +214,36 @@ def test_queue_overflow_is_refused_at_once(repo):
             with pytest.raises(ResourceExhausted, match="server busy"):
                 c.plan(START, GOAL)
             assert time.monotonic() - began < 1.0
+    finally:
+        running.stop(grace=0)
+
+
+def test_health_and_queries_answer_while_the_queue_is_full(repo):
+    running = start_server(repo, queue_size=1, batch_window_ms=0)
+    try:
+        with PlannerClient(f"127.0.0.1:{running.port}", model="tiny", retries=0, timeout=10) as c:
+            workers = [threading.Thread(target=occupy, args=(c,), daemon=True) for _ in range(4)]
+            for worker in workers:
+                worker.start()
+            time.sleep(0.3)
+            assert c.health() == "SERVING"
+            assert [m.name for m in c.list_models()] == ["tiny", "tiny-dd"]
+    finally:
+        running.stop(grace=0)
+
+
+def test_a_queued_caller_that_leaves_frees_its_slot_at_once(repo):
+    running = start_server(repo, queue_size=2, batch_window_ms=0)
+    try:
+        with PlannerClient(f"127.0.0.1:{running.port}", model="tiny", retries=0, timeout=10) as c:
+            threading.Thread(target=occupy, args=(c,), daemon=True).start()  # computing: slot 1
+            time.sleep(0.2)
+            with pytest.raises(DeadlineExceeded):
+                slow_request(c, timeout=0.3)  # queued behind it in slot 2, then gone
+            time.sleep(0.1)
+            assert running.metrics.inflight._value.get() == 1
+            with pytest.raises(DeadlineExceeded):  # admitted (not RESOURCE_EXHAUSTED): the slot was freed
+                slow_request(c, timeout=0.3)
     finally:
         running.stop(grace=0)
 

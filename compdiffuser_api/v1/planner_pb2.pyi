@@ -56,7 +56,7 @@ class PlanRequest(_message.Message):
     def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ..., start: _Optional[_Iterable[float]] = ..., goal: _Optional[_Iterable[float]] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., seed: _Optional[int] = ..., return_chunks: _Optional[bool] = ...) -> None: ...
 
 class PlanResponse(_message.Message):
-    __slots__ = ("trajectory", "actions", "chunks", "score", "model", "version", "seed", "num_chunks", "mode", "num_candidates", "denoise_steps", "stride", "queue_seconds", "compute_seconds", "batch_size")
+    __slots__ = ("trajectory", "actions", "chunks", "score", "model", "version", "seed", "num_chunks", "mode", "num_candidates", "denoise_steps", "stride", "queue_seconds", "compute_seconds", "batch_size", "candidate_scores", "request_id")
     TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     CHUNKS_FIELD_NUMBER: _ClassVar[int]
@@ -72,6 +72,8 @@ class PlanResponse(_message.Message):
     QUEUE_SECONDS_FIELD_NUMBER: _ClassVar[int]
     COMPUTE_SECONDS_FIELD_NUMBER: _ClassVar[int]
     BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
+    CANDIDATE_SCORES_FIELD_NUMBER: _ClassVar[int]
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     trajectory: Tensor
     actions: Tensor
     chunks: Tensor
@@ -87,7 +89,9 @@ class PlanResponse(_message.Message):
     queue_seconds: float
     compute_seconds: float
     batch_size: int
-    def __init__(self, trajectory: _Optional[_Union[Tensor, _Mapping]] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., chunks: _Optional[_Union[Tensor, _Mapping]] = ..., score: _Optional[float] = ..., model: _Optional[str] = ..., version: _Optional[str] = ..., seed: _Optional[int] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., stride: _Optional[int] = ..., queue_seconds: _Optional[float] = ..., compute_seconds: _Optional[float] = ..., batch_size: _Optional[int] = ...) -> None: ...
+    candidate_scores: _containers.RepeatedScalarFieldContainer[float]
+    request_id: str
+    def __init__(self, trajectory: _Optional[_Union[Tensor, _Mapping]] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., chunks: _Optional[_Union[Tensor, _Mapping]] = ..., score: _Optional[float] = ..., model: _Optional[str] = ..., version: _Optional[str] = ..., seed: _Optional[int] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., stride: _Optional[int] = ..., queue_seconds: _Optional[float] = ..., compute_seconds: _Optional[float] = ..., batch_size: _Optional[int] = ..., candidate_scores: _Optional[_Iterable[float]] = ..., request_id: _Optional[str] = ...) -> None: ...
 
 class ListModelsRequest(_message.Message):
     __slots__ = ()
@@ -108,7 +112,7 @@ class GetModelRequest(_message.Message):
     def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "latest", "architecture", "state_dim", "action_dim", "chunk_frames", "overlap_frames", "stride", "default_num_chunks", "max_num_chunks", "default_num_candidates", "max_num_candidates", "default_denoise_steps", "max_denoise_steps", "modes", "default_mode", "state_low", "state_high", "sha256", "maze")
+    __slots__ = ("name", "version", "architecture", "state_dim", "action_dim", "chunk_frames", "overlap_frames", "stride", "default_num_chunks", "max_num_chunks", "default_num_candidates", "max_num_candidates", "default_denoise_steps", "max_denoise_steps", "modes", "default_mode", "state_low", "state_high", "sha256", "maze")
     class Sha256Entry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -118,7 +122,6 @@ class ModelInfo(_message.Message):
         def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
-    LATEST_FIELD_NUMBER: _ClassVar[int]
     ARCHITECTURE_FIELD_NUMBER: _ClassVar[int]
     STATE_DIM_FIELD_NUMBER: _ClassVar[int]
     ACTION_DIM_FIELD_NUMBER: _ClassVar[int]
@@ -139,7 +142,6 @@ class ModelInfo(_message.Message):
     MAZE_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
-    latest: bool
     architecture: str
     state_dim: int
     action_dim: int
@@ -158,7 +160,7 @@ class ModelInfo(_message.Message):
     state_high: _containers.RepeatedScalarFieldContainer[float]
     sha256: _containers.ScalarMap[str, str]
     maze: str
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., latest: _Optional[bool] = ..., architecture: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk_frames: _Optional[int] = ..., overlap_frames: _Optional[int] = ..., stride: _Optional[int] = ..., default_num_chunks: _Optional[int] = ..., max_num_chunks: _Optional[int] = ..., default_num_candidates: _Optional[int] = ..., max_num_candidates: _Optional[int] = ..., default_denoise_steps: _Optional[int] = ..., max_denoise_steps: _Optional[int] = ..., modes: _Optional[_Iterable[_Union[Mode, str]]] = ..., default_mode: _Optional[_Union[Mode, str]] = ..., state_low: _Optional[_Iterable[float]] = ..., state_high: _Optional[_Iterable[float]] = ..., sha256: _Optional[_Mapping[str, str]] = ..., maze: _Optional[str] = ...) -> None: ...
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., architecture: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk_frames: _Optional[int] = ..., overlap_frames: _Optional[int] = ..., stride: _Optional[int] = ..., default_num_chunks: _Optional[int] = ..., max_num_chunks: _Optional[int] = ..., default_num_candidates: _Optional[int] = ..., max_num_candidates: _Optional[int] = ..., default_denoise_steps: _Optional[int] = ..., max_denoise_steps: _Optional[int] = ..., modes: _Optional[_Iterable[_Union[Mode, str]]] = ..., default_mode: _Optional[_Union[Mode, str]] = ..., state_low: _Optional[_Iterable[float]] = ..., state_high: _Optional[_Iterable[float]] = ..., sha256: _Optional[_Mapping[str, str]] = ..., maze: _Optional[str] = ...) -> None: ...
 
 class ReloadModelsRequest(_message.Message):
     __slots__ = ()

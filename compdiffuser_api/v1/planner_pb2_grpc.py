@@ -68,14 +68,15 @@ class PlannerServicer:
         raise NotImplementedError('Method not implemented!')
 
     def ListModels(self, request, context):
-        """Every model the server serves, with all loaded versions.
+        """Every model the server serves. Each model name serves one version at a time: the newest that loaded,
+        or the one pinned in the server's settings.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def GetModel(self, request, context):
-        """One model version's facts (latest version when `version` is empty).
+        """One model's facts; `version`, if given, must be the served one.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
