@@ -96,6 +96,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--reference-repeats", type=int, default=2)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--chunks", type=int, nargs="+", default=list(CHUNKS))
+    parser.add_argument("--candidates", type=int, nargs="+", default=list(CANDIDATES))
+    parser.add_argument("--steps", type=int, nargs="+", default=list(STEPS))
+    parser.add_argument("--no-reference", action="store_true", help="skip the reference-size network")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     threads = args.threads or available_cpus()
@@ -109,33 +113,33 @@ def main(argv: list[str] | None = None) -> int:
 
     for planner in planners:
         entry: dict = {"version": planner.version, "chunks": {}, "grid": {}}
-        configs = [(planner, {"mode": m, "num_chunks": n}) for m in planner.modes for n in CHUNKS]
+        configs = [(planner, {"mode": m, "num_chunks": n}) for m in planner.modes for n in args.chunks]
         for (_, s), samples in zip(configs, measure(configs, args.repeats), strict=True):
             entry["chunks"].setdefault(s["mode"], {})[s["num_chunks"]] = summary(samples)
         print(
             f"\n{planner.name} {planner.version}: p50 seconds by mode × num_chunks "
             f"({planner.limits.num_candidates} candidates, {planner.limits.denoise_steps} steps)"
         )
-        print(f"{'mode':<24}" + "".join(f"{n:>8}" for n in CHUNKS) + f"{'s/chunk':>10}")
+        print(f"{'mode':<24}" + "".join(f"{n:>8}" for n in args.chunks) + f"{'s/chunk':>10}")
         for mode, by_n in entry["chunks"].items():
-            p50 = [by_n[n]["p50_s"] for n in CHUNKS]
-            slope = float(np.polyfit(CHUNKS, p50, 1)[0])
+            p50 = [by_n[n]["p50_s"] for n in args.chunks]
+            slope = float(np.polyfit(args.chunks, p50, 1)[0]) if len(args.chunks) > 1 else float("nan")
             entry.setdefault("slope_s_per_chunk", {})[mode] = slope
             print(f"{mode:<24}" + "".join(f"{v:>8.3f}" for v in p50) + f"{slope:>10.4f}")
 
         default_mode = planner.modes[0] if planner.manifest.architecture != "chunk" else planner.limits.default_mode
         grid = [
             (planner, {"mode": default_mode, "num_candidates": c, "denoise_steps": k})
-            for c in CANDIDATES
-            for k in STEPS
+            for c in args.candidates
+            for k in args.steps
             if c <= planner.candidate_limits[1]
         ]
         for (_, s), samples in zip(grid, measure(grid, args.repeats), strict=True):
             entry["grid"][f"{s['num_candidates']}x{s['denoise_steps']}"] = summary(samples)
         print(f"{default_mode}, n = {planner.limits.default_num_chunks}: p50 seconds, candidates × denoising steps")
-        print(f"{'candidates':<12}" + "".join(f"{k:>8}" for k in STEPS))
-        for c in CANDIDATES:
-            row = [entry["grid"].get(f"{c}x{k}", {}).get("p50_s") for k in STEPS]
+        print(f"{'candidates':<12}" + "".join(f"{k:>8}" for k in args.steps))
+        for c in args.candidates:
+            row = [entry["grid"].get(f"{c}x{k}", {}).get("p50_s") for k in args.steps]
             if row[0] is not None:
                 print(f"{c:<12}" + "".join(f"{v:>8.3f}" for v in row))
         report["models"][planner.name] = entry
@@ -154,6 +158,10 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     giant = next((p for p in planners if p.manifest.data.maze == "giant"), planners[-1])
+    if args.no_reference:
+        p50 = report["models"][giant.name]["default_plan_p50_s"]
+        print(f"headline: {giant.name} default plan p50 {p50:.3f} s (reference-size comparison skipped)")
+        return _write(args.json, report)
     reference = reference_planner(giant)
     ours, theirs = measure([(giant, {}), (reference, {})], args.reference_repeats)
     speedup = statistics.median(theirs) / statistics.median(ours)
@@ -171,9 +179,13 @@ def main(argv: list[str] | None = None) -> int:
         f"headline: {giant.name} default plan p50 {report['models'][giant.name]['default_plan_p50_s']:.3f} s, "
         f"{speedup:.1f}x faster than the reference-size network"
     )
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    return _write(args.json, report)
+
+
+def _write(path: Path | None, report: dict) -> int:
+    if path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=2) + "\n")
     return 0
 
 

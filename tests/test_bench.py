@@ -1,0 +1,84 @@
+"""The benchmarks run end to end on tiny inputs (their numbers are not checked here: tests pin behaviour)."""
+
+import json
+
+import pytest
+from conftest import build_model_dir
+
+from bench import plan_latency, service_overhead, throughput, train_throughput
+
+
+def test_train_throughput_runs(tmp_path):
+    config = tmp_path / "tiny.toml"
+    config.write_text(
+        'name = "tiny"\nversion = "v1"\n[data]\nmaze = "medium"\n[geometry]\nhorizon = 16\noverlap = 6\nstride = 4\n'
+        "[denoiser]\nbase_dim = 8\ndim_mults = [1, 2]\ntime_dim = 8\noverlap_feature_dim = 8\ntoken_dim = 4\n"
+        "encoder_base_dim = 8\nencoder_dim_mults = [1, 2]\nencoder_time_dim = 8\nencoder_mlp_dims = [16]\n"
+        "[planner]\nsteps = 10\nbatch_size = 4\n[invdyn]\nbatch_size = 8\n[invdyn.network]\nhidden_dim = 8\n"
+    )
+    out = tmp_path / "train.json"
+    assert (
+        train_throughput.main(
+            ["--configs", str(config), "--repeats", "1", "--steps", "1", "--no-reference", "--json", str(out)]
+        )
+        == 0
+    )
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["config"] for r in rows] == ["tiny", train_throughput.UNSTRIDED]
+    assert all(r["planner_samples_per_s"] > 0 for r in rows)
+
+
+def test_plan_latency_runs(tmp_path):
+    build_model_dir(tmp_path / "models")
+    out = tmp_path / "latency.json"
+    assert (
+        plan_latency.main(
+            [
+                "--models",
+                str(tmp_path / "models"),
+                "--repeats",
+                "1",
+                "--chunks",
+                "1",
+                "2",
+                "--candidates",
+                "1",
+                "--steps",
+                "2",
+                "--no-reference",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    report = json.loads(out.read_text())
+    assert set(report["models"]["tiny"]["chunks"]) == {"parallel", "autoregressive", "backward_autoregressive", "gsc"}
+    assert 0 < report["models"]["tiny"]["utilisation"] < 1
+
+
+@pytest.mark.parametrize("bench", ["service_overhead", "throughput"])
+def test_service_benchmarks_run(tmp_path, bench):
+    build_model_dir(tmp_path / "models")
+    out = tmp_path / f"{bench}.json"
+    if bench == "service_overhead":
+        args = ["--models", str(tmp_path / "models"), "--repeats", "2", "--json", str(out)]
+        assert service_overhead.main(args) == 0
+        assert json.loads(out.read_text())["rows"][0]["ratio"] > 0
+    else:
+        args = [
+            "--models",
+            str(tmp_path / "models"),
+            "--model",
+            "tiny",
+            "--seconds",
+            "1",
+            "--clients",
+            "1",
+            "2",
+            "--json",
+            str(out),
+        ]
+        assert throughput.main(args) == 0
+        report = json.loads(out.read_text())
+        assert report["batching on"][0]["requests"] > 0 and report["batching off"][1]["errors"] == 0
