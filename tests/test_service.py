@@ -564,3 +564,10 @@ def test_main_job_runs_episodes_over_grpc(repo, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "tiny " in printed and "tiny-dd" in printed and "success %" in printed
     assert len(list((tmp_path / "demo").glob("*.png"))) == 10  # 5 tasks × 2 models
+
+
+def test_readme_configuration_reference_is_fresh():
+    check = subprocess.run(
+        [sys.executable, "scripts/settings_reference.py", "--check"], cwd=ROOT, capture_output=True, text=True
+    )
+    assert check.returncode == 0, check.stderr
