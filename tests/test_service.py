@@ -571,3 +571,19 @@ def test_readme_configuration_reference_is_fresh():
         [sys.executable, "scripts/settings_reference.py", "--check"], cwd=ROOT, capture_output=True, text=True
     )
     assert check.returncode == 0, check.stderr
+
+
+def test_reflection_cli_lists_describes_and_calls(server, capsys):
+    from client import call
+
+    target = ["--target", f"127.0.0.1:{server.port}"]
+    assert call.main([*target, "list"]) == 0
+    assert "compdiffuser.v1.Planner" in capsys.readouterr().out
+    assert call.main([*target, "describe", "compdiffuser.v1.Planner"]) == 0
+    assert "compdiffuser.v1.Planner/Plan(compdiffuser.v1.PlanRequest)" in capsys.readouterr().out
+    request = json.dumps({"model": "tiny", "start": START, "goal": GOAL, "seed": 3, "denoise_steps": 2})
+    assert call.main([*target, "compdiffuser.v1.Planner/Plan", request]) == 0
+    response = json.loads(capsys.readouterr().out)
+    assert response["trajectory"]["shape"] == [36, 2] and response["seed"] == "3"
+    assert call.main([*target, "compdiffuser.v1.Planner/Plan", json.dumps({"model": "nope"})]) == 1
+    assert "NOT_FOUND" in capsys.readouterr().err
