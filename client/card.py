@@ -12,7 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
-from compdiffuser.checkpoint import CARD, replace_text_file
+from compdiffuser.checkpoint import CARD, write_text_file
 
 HEADING = "## Evaluation"
 
@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     reports = [json.loads(path.read_text()) for path in args.reports]
     card = (args.model_dir / CARD).read_text()
     head = card.split(HEADING, 1)[0].rstrip() + "\n\n"
-    replace_text_file(args.model_dir, CARD, head + evaluation_section(reports))
+    write_text_file(args.model_dir, CARD, head + evaluation_section(reports))
     print(f"updated {args.model_dir / CARD}")
     return 0
 

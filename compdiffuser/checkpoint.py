@@ -227,11 +227,14 @@ def find_model_dirs(root: str | Path) -> dict[str, list[Path]]:
     return {name: sorted(dirs, key=lambda d: _version_key(d.name)) for name, dirs in sorted(found.items())}
 
 
-def replace_text_file(directory: Path, name: str, text: str) -> Manifest:
-    """Rewrite a text file of a model directory (e.g. the card with new results) and its manifest hash."""
+def write_text_file(directory: Path, name: str, text: str) -> Manifest:
+    """Write (or rewrite) a text file of a model directory — the card with new results, the training
+    config — and record its hash in the manifest. Weights and the manifest itself are not text files."""
     manifest = read_manifest(directory)
-    if name not in manifest.files or name in (PLANNER_WEIGHTS, INVDYN_WEIGHTS):
-        raise ValueError(f"{name}: expected one of the model's text files {sorted(manifest.files)}")
+    if name in (PLANNER_WEIGHTS, INVDYN_WEIGHTS, MANIFEST) or "/" in name or name.startswith("."):
+        raise ValueError(
+            f"{name}: expected a plain text file name other than {PLANNER_WEIGHTS}, {INVDYN_WEIGHTS}, {MANIFEST}"
+        )
     (directory / name).write_text(text)
     manifest.files[name] = sha256_file(directory / name)
     (directory / MANIFEST).write_text(manifest.model_dump_json(indent=2) + "\n")
