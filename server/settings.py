@@ -53,8 +53,8 @@ class ServerSettings(BaseSettings):
     tls_key: Path | None = Field(None, description="PEM private key of tls_cert")
     auth_token: str | None = Field(None, description="require 'authorization: Bearer <token>' metadata")
     auth_reflection: bool = Field(True, description="with auth_token, also require it for reflection")
-    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
-    log_format: Literal["json", "text"] = "json"
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="log threshold")
+    log_format: Literal["json", "text"] = Field("json", description="one JSON object per line, or plain text")
 
     @model_validator(mode="after")
     def _consistent(self) -> ServerSettings:
