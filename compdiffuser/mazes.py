@@ -184,11 +184,8 @@ def get_maze(name: str) -> MazeSpec:
 
 
 def make_env(maze: str, *, terminate_at_goal: bool = True, max_episode_steps: int | None = 1000):
-    """Build the official OGBench MuJoCo env ``pointmaze-<maze>-v0``.
-
-    ``max_episode_steps=None`` returns the env without a TimeLimit wrapper's limit being reached in
-    practice (OGBench registers 1000 steps).
-    """
+    """Build the official OGBench MuJoCo env ``pointmaze-<maze>-v0``; ``max_episode_steps=None`` keeps the
+    limit OGBench registers (1000). The episode runner steps ``env.unwrapped``, so no limit applies there."""
     import gymnasium
     import ogbench.locomaze  # noqa: F401  (registers the pointmaze ids with gymnasium)
 

@@ -180,10 +180,8 @@ class Trainer:
         self.invdyn_generator.set_state(tensors["rng.invdyn_generator"])
         self.planner_step, self.invdyn_step = meta["planner_step"], meta["invdyn_step"]
         self.seconds = meta["seconds"]
-        current = self.code_commits[-1]
-        self.code_commits = meta.get("code_commits", []) + ([current] if meta.get("code_commits") else [])
-        if not self.code_commits:
-            self.code_commits = [f"unrecorded (resumed under {current})"]
+        earlier = meta.get("code_commits") or ["unrecorded"]  # checkpoints older than the field lack it
+        self.code_commits = [*earlier, self.code_commits[-1]]
         return True
 
     def _log(self, phase: str, step: int, loss: float, samples_per_s: float) -> None:
