@@ -288,13 +288,16 @@ class Trainer:
         return done
 
     # ------------------------------------------------------------------ export
-    def export(self, models_dir: Path) -> Path:
+    def export(self, models_dir: Path, version: str | None = None) -> Path:
+        """Write ``models_dir/<name>/<version>/`` from the EMA weights; ``version`` overrides the config's
+        (snapshots of an unfinished run are exported under their own version, e.g. ``v1-step20000``)."""
         cfg = self.config
-        directory = models_dir / cfg.name / cfg.version
+        version = version or cfg.version
+        directory = models_dir / cfg.name / version
         g = self.geometry
         manifest_fields = {
             "name": cfg.name,
-            "version": cfg.version,
+            "version": version,
             "architecture": cfg.architecture,
             "state_dim": self.state_dim,
             "action_dim": self.action_dim,
@@ -316,15 +319,22 @@ class Trainer:
             "code_commit": " then ".join(dict.fromkeys(self.code_commits)),
         }
         extra = {"config.toml": self.config_text} if self.config_text else None
-        write_model_dir(directory, manifest_fields, self.ema, self.invdyn, self.model_card(), extra)
+        write_model_dir(directory, manifest_fields, self.ema, self.invdyn, self.model_card(version), extra)
         return directory
 
-    def model_card(self) -> str:
+    def model_card(self, version: str | None = None) -> str:
         cfg = self.config
         hours = (self.seconds["planner"] + self.seconds["invdyn"]) / 3600
+        unfinished = ""
+        if self.planner_step < cfg.planner.steps or self.invdyn_step < cfg.invdyn.steps:
+            unfinished = (
+                f"**Snapshot of an unfinished run**: planner step {self.planner_step:,} of {cfg.planner.steps:,}, "
+                f"inverse dynamics step {self.invdyn_step:,} of {cfg.invdyn.steps:,}.\n\n"
+            )
         return (
-            f"# {cfg.name} {cfg.version}\n\n"
-            f"CompDiffuser {'chunk denoiser' if cfg.architecture == 'chunk' else 'monolithic baseline'} for "
+            f"# {cfg.name} {version or cfg.version}\n\n"
+            + unfinished
+            + f"CompDiffuser {'chunk denoiser' if cfg.architecture == 'chunk' else 'monolithic baseline'} for "
             f"OGBench pointmaze-{cfg.data.maze}-{cfg.data.kind}, with an inverse-dynamics head.\n\n"
             "## Training\n\n"
             f"- data: {self.episodes} episodes regenerated with `python -m compdiffuser.data generate "
@@ -352,6 +362,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--time-budget-minutes", type=float, default=None, help="stop (resumably) after this long")
     parser.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in the run dir")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--snapshot",
+        metavar="VERSION",
+        default=None,
+        help="train nothing: export the run's current EMA weights as <models-dir>/<name>/VERSION (to evaluate an "
+        "unfinished run, e.g. --snapshot v1-step20000 --models-dir out/snapshots)",
+    )
     args = parser.parse_args(argv)
 
     config = load_config(args.config)
@@ -363,6 +380,12 @@ def main(argv: list[str] | None = None) -> int:
             f"inverse-dynamics step {trainer.invdyn_step}",
             file=sys.stderr,
         )
+    if args.snapshot is not None:
+        if trainer.planner_step == 0:
+            raise SystemExit(f"--snapshot: no checkpoint in {run_dir} to export")
+        directory = trainer.export(args.models_dir, version=args.snapshot)
+        print(f"exported {directory} (planner step {trainer.planner_step})", file=sys.stderr)
+        return 0
     budget = args.time_budget_minutes * 60 if args.time_budget_minutes else None
     done = trainer.run(budget)
     for phase in ("planner", "invdyn"):

@@ -162,3 +162,19 @@ def test_resume_refuses_a_changed_config(trained, tmp_path):
     trainer.config = changed
     with pytest.raises(SystemExit, match="different config"):
         trainer.load_state()
+
+
+def test_snapshot_exports_an_unfinished_run_under_its_own_version(trained):
+    root, dataset = trained
+    train.Trainer(load_config(write_config(root, 20, dataset)), root / "snap", progress=False).run()
+    args = ["--config", str(write_config(root, 40, dataset)), "--run-dir", str(root / "snap")]
+    args += ["--models-dir", str(root / "snaps"), "--no-progress", "--snapshot", "v0-step20"]
+    assert train.main(args) == 0
+    model_dir = root / "snaps" / "e2e-medium" / "v0-step20"
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    assert manifest["version"] == "v0-step20" and manifest["training_steps"]["planner"] == 20
+    assert "planner step 20 of 40" in (model_dir / "card.md").read_text()
+    start, goal = get_maze("medium").task_xy(1)
+    assert Planner.load(model_dir).plan(start, goal, num_chunks=2, seed=0).trajectory.shape == (26 * 2 + 14, 2)
+    with pytest.raises(SystemExit, match="no checkpoint"):
+        train.main([*args[:3], str(root / "nothing-here"), *args[4:]])

@@ -1,0 +1,199 @@
+"""Soak run: mixed traffic against a real server process for a long time, with a hot reload halfway.
+
+    python -m bench.soak --minutes 30 [--models models] [--clients 4] [--json out/soak.json]
+
+The models are copied to a scratch repository, and a server is started on it. Each client then loops
+over a random mix of calls:
+
+- 70 % valid plans, with random modes, chunk counts, candidates and step counts within the limits;
+- 10 % invalid plans: wrong lengths, NaN, an unknown model, or too many chunks;
+- 10 % ListModels / GetModel;
+- 10 % health checks.
+
+Halfway through, a new version of one model is written into the scratch repository (a copy of the
+served one under another version name) and ReloadModels is called, so requests keep running across
+the swap.
+
+The report gives requests served per call and status code, plan latency p50 / p99, and the server's
+RSS and thread count at the start, at their peak and at the end. The last line is the headline. The
+run exits 1 if any call got a status other than the expected ones: OK, and INVALID_ARGUMENT or
+NOT_FOUND for the bad requests. It is not part of CI; docs/RELIABILITY.md quotes its latest report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import re
+import shutil
+import tempfile
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from client.client import PlannerClient, PlannerError
+from client.demo import start_server
+from compdiffuser.checkpoint import find_model_dirs, read_manifest
+from compdiffuser.compose import MODES
+from compdiffuser.mazes import get_maze
+
+EXPECTED = {"plan": {"OK"}, "bad_plan": {"INVALID_ARGUMENT", "NOT_FOUND"}, "query": {"OK"}, "health": {"OK"}}
+
+
+def proc_status(pid: int) -> dict[str, int]:
+    text = Path(f"/proc/{pid}/status").read_text()
+    return {key: int(re.search(rf"^{key}:\s+(\d+)", text, re.M).group(1)) for key in ("VmRSS", "Threads")}
+
+
+def add_version(repository: Path, name: str) -> str:
+    """Copy the newest version of ``name`` to a new version directory; returns its version name."""
+    source = find_model_dirs(repository)[name][-1]
+    version = f"{source.name}-soak"
+    target = source.parent / version
+    shutil.copytree(source, target)
+    manifest = json.loads((target / "manifest.json").read_text())
+    manifest["version"] = version
+    (target / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return version
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.soak", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--models", type=Path, default=Path("models"))
+    parser.add_argument("--minutes", type=float, default=30.0)
+    parser.add_argument("--clients", type=int, default=4)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+
+    scratch = Path(tempfile.mkdtemp(prefix="compdiffuser-soak-"))
+    repository = scratch / "models"
+    shutil.copytree(args.models, repository)
+    models = {}
+    for name, versions in find_model_dirs(repository).items():
+        manifest = read_manifest(versions[-1])
+        models[name] = (manifest.data.maze, manifest.architecture, manifest.planning)
+    process, port = start_server(repository)
+    target = f"127.0.0.1:{port}"
+    counts: Counter = Counter()
+    latencies: list[float] = []
+    lock = threading.Lock()
+    duration = args.minutes * 60
+    began = time.monotonic()
+    stop_at = began + duration
+    samples = [proc_status(process.pid)]
+
+    def one_call(client: PlannerClient, rng: random.Random) -> tuple[str, str, float | None]:
+        name = rng.choice(sorted(models))
+        maze, architecture, planning = models[name]
+        start, goal = get_maze(maze).task_xy(rng.randint(1, 5))
+        roll = rng.random()
+        try:
+            if roll < 0.7:
+                modes = sorted(MODES) if architecture == "chunk" else [None]
+                result = client.plan(
+                    start,
+                    goal,
+                    model=name,
+                    mode=rng.choice(modes),
+                    num_chunks=rng.randint(1, planning.default_num_chunks + 2),
+                    num_candidates=rng.choice([1, 5, 10]) if architecture == "chunk" else 1,
+                    denoise_steps=rng.choice([5, 10, 20]),
+                    seed=rng.randrange(2**32),
+                    return_chunks=False,
+                )
+                return "plan", "OK", result.timings["total_s"]
+            if roll < 0.8:
+                bad = rng.choice(
+                    [
+                        {"start": [0.0, 0.0, 0.0]},
+                        {"goal": [float("nan"), 1.0]},
+                        {"model": "no-such-model"},
+                        {"num_chunks": planning.max_num_chunks + 1},
+                    ]
+                )
+                kwargs = {"start": start, "goal": goal, "model": name, **bad}
+                client.plan(kwargs.pop("start"), kwargs.pop("goal"), **kwargs)
+                return "bad_plan", "OK", None
+            if roll < 0.9:
+                client.list_models() if rng.random() < 0.5 else client.get_model(name)
+                return "query", "OK", None
+            status = client.health()
+            return "health", "OK" if status == "SERVING" else status, None
+        except PlannerError as error:
+            kind = "plan" if roll < 0.7 else "bad_plan" if roll < 0.8 else "query"
+            return kind, error.code.name, None
+
+    def client_loop(index: int) -> None:
+        rng = random.Random(args.seed * 1000 + index)
+        with PlannerClient(target, timeout=120, retries=0) as client:
+            while time.monotonic() < stop_at:
+                kind, code, latency = one_call(client, rng)
+                with lock:
+                    counts[(kind, code)] += 1
+                    if latency is not None:
+                        latencies.append(latency)
+
+    threads = [threading.Thread(target=client_loop, args=(i,), daemon=True) for i in range(args.clients)]
+    for thread in threads:
+        thread.start()
+    reload_report = None
+    try:
+        while any(thread.is_alive() for thread in threads):
+            time.sleep(5.0)
+            samples.append(proc_status(process.pid))
+            if reload_report is None and time.monotonic() - began >= duration / 2:
+                name = sorted(models)[0]
+                version = add_version(repository, name)
+                with PlannerClient(target, retries=0) as admin:
+                    response = admin.reload_models()
+                reload_report = {"model": name, "version": version, "loaded": list(response.loaded)}
+                reload_report["failed"] = list(response.failed)
+                print(f"reload at {time.monotonic() - began:.0f} s: {reload_report}", flush=True)
+        for thread in threads:
+            thread.join()
+        samples.append(proc_status(process.pid))
+    finally:
+        process.terminate()
+        process.wait(timeout=60)
+        shutil.rmtree(scratch, ignore_errors=True)
+
+    elapsed = time.monotonic() - began
+    unexpected = {f"{k}/{c}": n for (k, c), n in counts.items() if c not in EXPECTED[k]}
+    report = {
+        "minutes": elapsed / 60,
+        "clients": args.clients,
+        "models": sorted(models),
+        "calls": {f"{k}/{c}": n for (k, c), n in sorted(counts.items())},
+        "plans_served": counts[("plan", "OK")],
+        "plan_p50_s": float(np.median(latencies)) if latencies else None,
+        "plan_p99_s": float(np.percentile(latencies, 99)) if latencies else None,
+        "rss_mib": {
+            "start": samples[0]["VmRSS"] / 1024,
+            "peak": max(s["VmRSS"] for s in samples) / 1024,
+            "end": samples[-1]["VmRSS"] / 1024,
+        },
+        "threads": {"start": samples[0]["Threads"], "peak": max(s["Threads"] for s in samples)},
+        "reload": reload_report,
+        "unexpected": unexpected,
+    }
+    report["threads"]["end"] = samples[-1]["Threads"]
+    print(json.dumps(report, indent=2))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    rss = report["rss_mib"]
+    print(
+        f"soak {elapsed / 60:.1f} min, {args.clients} clients: {sum(counts.values())} calls, "
+        f"{report['plans_served']} plans served, unexpected statuses {sum(unexpected.values())}, "
+        f"RSS {rss['start']:.0f} -> {rss['end']:.0f} MiB (peak {rss['peak']:.0f})"
+    )
+    return 1 if unexpected or not reload_report or reload_report["failed"] else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
