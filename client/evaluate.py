@@ -76,6 +76,7 @@ def evaluate(
     latencies: list[float] = []
     total = len(seeds) * len(tasks) * episodes_per_task
     settings: dict = {}
+    failures_drawn: set[int] = set()  # tasks whose first failed episode has a figure
     with tqdm(total=total, desc=f"{facts.name} {mode or 'default mode'}", unit="ep", disable=not progress) as bar:
         for seed in seeds:
             for task in tasks:
@@ -106,17 +107,22 @@ def evaluate(
                             "replans": result.replans,
                         }
                     )
-                    if figures is not None and seed == seeds[0] and episode == 0:
+                    first_failure = not result.success and task not in failures_drawn
+                    if figures is not None and ((seed == seeds[0] and episode == 0) or first_failure):
+                        suffix = "" if seed == seeds[0] and episode == 0 else "-first-failure"
                         plot_plan(
                             maze,
                             result.plans[0][1],
                             result.start,
                             result.goal,
-                            figures / f"{facts.name}-task{task}.png",
+                            figures / f"{facts.name}-task{task}{suffix}.png",
                             executed=result.path,
                             title=f"{facts.name} {facts.version} task {task}: "
-                            f"{'success' if result.success else 'failure'} ({control}, seed {result.seed})",
+                            f"{'success' if result.success else 'failure'} ({control}, seed {result.seed}, "
+                            f"{result.replans} replans; first plan shown)",
                         )
+                    if not result.success:
+                        failures_drawn.add(task)
                     bar.update(1)
                     bar.set_postfix(success=f"{np.mean([r['success'] for r in records]):.0%}")
     env.close()

@@ -37,6 +37,7 @@ STATE_FILE = "state.safetensors"
 LOG_FILE = "train_log.csv"
 # Config fields that may change between a checkpoint and its resumption: none of them alters what is trained.
 RESUMABLE_CHANGES = {
+    "version": True,  # a longer continuation of a run is exported as a new version
     "threads": True,
     "planning": True,
     "planner": {"steps", "log_every", "checkpoint_every"},
@@ -167,8 +168,9 @@ class Trainer:
         saved = TrainConfig.model_validate(meta["config"])
         if saved.model_dump(exclude=RESUMABLE_CHANGES) != self.config.model_dump(exclude=RESUMABLE_CHANGES):
             raise SystemExit(
-                f"{path}: checkpoint was written with a different config (only step counts, threads, logging, "
-                "checkpoint cadence and planning defaults may change); use --fresh to start over or another --run-dir"
+                f"{path}: checkpoint was written with a different config (only the version, step counts, threads, "
+                "logging, checkpoint cadence and planning defaults may change); use --fresh to start over or another "
+                "--run-dir"
             )
         tensors = load_file(str(path))
         self.model.load_state_dict(_unprefixed(tensors, "model"))

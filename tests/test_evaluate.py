@@ -35,7 +35,11 @@ def test_evaluate_report_figures_and_card(model_dir, tmp_path):
     assert set(report["success_by_task"]) == {"1", "2", "3", "4", "5"}
     assert 0.0 <= report["success_mean"] <= 100.0 and report["plan_latency_p50_s"] > 0
     assert report["command"].startswith("python -m client.evaluate --model")
-    assert sorted(p.name for p in figures.iterdir()) == [f"tiny-task{t}.png" for t in range(1, 6)]
+    # One figure per task (seed 0, episode 0), plus the first failure of a task whose first episode succeeded.
+    outcome = {(e["seed"], e["task"]): e["success"] for e in report["episodes"]}
+    expected = [f"tiny-task{t}.png" for t in range(1, 6)]
+    expected += [f"tiny-task{t}-first-failure.png" for t in range(1, 6) if outcome[0, t] and not outcome[1, t]]
+    assert sorted(p.name for p in figures.iterdir()) == sorted(expected)
     reset_seeds = {e["reset_seed"] for e in report["episodes"]}
     assert len(reset_seeds) == 10  # every (seed, task, episode) has its own reset
 
