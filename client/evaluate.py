@@ -7,7 +7,10 @@
 (seed, task, episode) gets its own reset seed (``client.episodes.episode_seed``), so runs are
 reproducible and different seeds see different start/goal noise. The table shows success per task as
 the mean over seeds, and the overall success rate as mean ± std over seeds (each seed's rate is the mean
-over its 5 × N episodes). One PNG per task shows the first episode of the first seed.
+over its 5 × N episodes). One PNG per task shows the first episode of the first seed, and another the
+first failed episode of a task whose first episode succeeded. ``--tasks`` restricts the run to some tasks,
+``--guidance-weight`` overrides the model's (in-process only), and ``--replay SEED TASK EPISODE`` runs and
+draws just that episode of a report, with every plan it made.
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ def evaluate(
     facts: ModelFacts,
     seeds: list[int],
     episodes_per_task: int,
+    tasks: list[int] | None = None,
     control: str = "waypoints",
     mode: str | None = None,
     num_chunks: int | None = None,
@@ -70,7 +74,9 @@ def evaluate(
 ) -> dict:
     maze_name = facts.maze
     maze = get_maze(maze_name)
-    tasks = range(1, len(maze.tasks) + 1)
+    tasks = list(tasks or range(1, len(maze.tasks) + 1))
+    if not set(tasks) <= set(range(1, len(maze.tasks) + 1)):
+        raise SystemExit(f"--tasks: expected task ids 1..{len(maze.tasks)}, got {tasks}")
     env = make_env(maze_name)
     records = []
     latencies: list[float] = []
@@ -171,6 +177,39 @@ def print_report(report: dict) -> None:
     print(f"overall success {report['success_mean']:.1f} ± {report['success_std']:.1f} % (std over seeds)")
 
 
+def replay(planner: PlannerLike, facts: ModelFacts, seed: int, task: int, episode: int, args, replan) -> int:
+    """Run one episode of a report again and draw each plan it made over the executed path."""
+    if args.figures is None:
+        raise SystemExit("--replay: needs --figures DIR for its pictures")
+    result = run_episode(
+        planner,
+        facts.maze,
+        task,
+        episode_seed(seed, task, episode),
+        control=args.control,
+        num_chunks=args.num_chunks,
+        mode=args.mode,
+        num_candidates=args.num_candidates,
+        denoise_steps=args.denoise_steps,
+        replan=replan,
+    )
+    outcome = f"success at step {result.success_step}" if result.success else "failure"
+    print(f"seed {seed} task {task} episode {episode} (reset seed {result.seed}): {outcome}, {result.replans} replans")
+    for index, (step, trajectory) in enumerate(result.plans):
+        path = plot_plan(
+            get_maze(facts.maze),
+            trajectory,
+            result.start,
+            result.goal,
+            args.figures / f"{facts.name}-seed{seed}-task{task}-episode{episode}-plan{index}.png",
+            executed=result.path,
+            title=f"{facts.name} {facts.version} seed {seed} task {task} episode {episode}: {outcome}; "
+            f"plan {index} made at step {step}",
+        )
+        print(f"wrote {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m client.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -185,6 +224,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num-candidates", type=int, default=None)
     parser.add_argument("--denoise-steps", type=int, default=None)
     parser.add_argument("--max-replans", type=int, default=None, help="default: the maze's reference setting")
+    parser.add_argument("--tasks", type=int, nargs="+", default=None, help="task ids (default: all five)")
+    parser.add_argument(
+        "--guidance-weight", type=float, default=None, help="override the model's CFG weight (in-process only)"
+    )
+    parser.add_argument(
+        "--replay",
+        type=int,
+        nargs=3,
+        metavar=("SEED", "TASK", "EPISODE"),
+        default=None,
+        help="run only this episode and draw every plan it made into --figures",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the full report here")
     parser.add_argument("--figures", type=Path, default=None, help="write one PNG per task here")
     parser.add_argument("--no-progress", action="store_true")
@@ -195,18 +246,25 @@ def main(argv: list[str] | None = None) -> int:
         planner = PlannerClient(args.target, model=args.model, timeout=300)
         info = planner.get_model()
         facts = ModelFacts(info.name, info.version, info.maze)
+        if args.guidance_weight is not None:
+            raise SystemExit("--guidance-weight: only for an in-process model (without --target)")
     else:
         planner = Planner.load(resolve_model_dir(Path(args.model)))
+        if args.guidance_weight is not None:
+            planner.limits = planner.limits.model_copy(update={"guidance_weight": args.guidance_weight})
         facts = ModelFacts.of(planner)
     replan = None
     if args.max_replans is not None:
         base = REPLAN_POLICIES[facts.maze]
         replan = ReplanPolicy(args.max_replans, base.distance_threshold, base.waypoint_discount, base.overtime)
+    if args.replay is not None:
+        return replay(planner, facts, *args.replay, args, replan)
     report = evaluate(
         planner,
         facts,
         args.seeds,
         args.episodes_per_task,
+        tasks=args.tasks,
         control=args.control,
         mode=args.mode,
         num_chunks=args.num_chunks,

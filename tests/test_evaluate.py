@@ -47,3 +47,22 @@ def test_evaluate_report_figures_and_card(model_dir, tmp_path):
     text = (model_dir / "card.md").read_text()
     assert "## Evaluation" in text and report["command"] in text and "| autoregressive | waypoints |" in text
     Planner.load(model_dir)  # the card's new hash was written into the manifest
+
+
+def test_some_tasks_a_guidance_override_and_one_replayed_episode(model_dir, tmp_path, capsys):
+    out = tmp_path / "report.json"
+    common = ["--model", str(model_dir), "--num-candidates", "1", "--denoise-steps", "1", "--guidance-weight", "1.0"]
+    common.append("--no-progress")
+    args = [*common, "--tasks", "2", "4", "--seeds", "3", "--episodes-per-task", "1"]
+    assert evaluate.main([*args, "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert set(report["success_by_task"]) == {"2", "4"} and len(report["episodes"]) == 2
+    assert "--guidance-weight 1.0" in report["command"]
+
+    figures = tmp_path / "replay"
+    assert evaluate.main([*common, "--replay", "3", "4", "0", "--figures", str(figures)]) == 0
+    episode = next(e for e in report["episodes"] if e["task"] == 4)
+    printed = capsys.readouterr().out
+    assert f"(reset seed {episode['reset_seed']})" in printed
+    assert ("success" if episode["success"] else "failure") in printed.split("reset seed")[1]
+    assert len(list(figures.glob("tiny-seed3-task4-episode0-plan*.png"))) == 1 + episode["replans"]
