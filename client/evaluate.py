@@ -229,6 +229,12 @@ def main(argv: list[str] | None = None) -> int:
         "--guidance-weight", type=float, default=None, help="override the model's CFG weight (in-process only)"
     )
     parser.add_argument(
+        "--compute-dtype",
+        choices=["float32", "bfloat16"],
+        default="float32",
+        help="denoiser precision (in-process only)",
+    )
+    parser.add_argument(
         "--replay",
         type=int,
         nargs=3,
@@ -246,10 +252,10 @@ def main(argv: list[str] | None = None) -> int:
         planner = PlannerClient(args.target, model=args.model, timeout=300)
         info = planner.get_model()
         facts = ModelFacts(info.name, info.version, info.maze)
-        if args.guidance_weight is not None:
-            raise SystemExit("--guidance-weight: only for an in-process model (without --target)")
+        if args.guidance_weight is not None or args.compute_dtype != "float32":
+            raise SystemExit("--guidance-weight, --compute-dtype: only for an in-process model (without --target)")
     else:
-        planner = Planner.load(resolve_model_dir(Path(args.model)))
+        planner = Planner.load(resolve_model_dir(Path(args.model)), compute_dtype=args.compute_dtype)
         if args.guidance_weight is not None:
             planner.limits = planner.limits.model_copy(update={"guidance_weight": args.guidance_weight})
         facts = ModelFacts.of(planner)
@@ -274,6 +280,9 @@ def main(argv: list[str] | None = None) -> int:
         figures=args.figures,
         progress=not args.no_progress,
     )
+    if not args.target:
+        report["guidance_weight"] = planner.limits.guidance_weight
+        report["compute_dtype"] = args.compute_dtype
     report["command"] = "python -m client.evaluate " + " ".join(argv if argv is not None else sys.argv[1:])
     print_report(report)
     if args.json:

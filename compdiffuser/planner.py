@@ -86,6 +86,9 @@ class PlanResult:
     request_id: str = ""  # set by the service's client: the server-side id of the call that produced it
 
 
+COMPUTE_DTYPES = ("float32", "bfloat16")
+
+
 @dataclass(frozen=True)
 class PlanSettings:
     """Validated settings shared by every problem of one (possibly batched) sampling pass."""
@@ -105,7 +108,11 @@ class Planner:
         denoiser: ChunkDenoiser | MonolithicDenoiser,
         invdyn: InverseDynamics,
         directory: Path | None = None,
+        compute_dtype: str = "float32",
     ):
+        if compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"compute_dtype: expected one of {list(COMPUTE_DTYPES)}, got {compute_dtype!r}")
+        self.compute_dtype = compute_dtype
         self.manifest = manifest
         self.directory = directory
         self.denoiser = denoiser.eval()
@@ -121,8 +128,12 @@ class Planner:
 
     # ---------------------------------------------------------------- loading
     @classmethod
-    def load(cls, directory: str | Path) -> Planner:
-        """Load and verify ``models/<name>/<version>/``; raises ``ModelLoadError`` naming the bad file."""
+    def load(cls, directory: str | Path, compute_dtype: str = "float32") -> Planner:
+        """Load and verify ``models/<name>/<version>/``; raises ``ModelLoadError`` naming the bad file.
+
+        ``compute_dtype="bfloat16"`` runs the denoiser's convolutions and matmuls under bfloat16 autocast
+        (weights and the sampler's arithmetic stay float32): faster on CPUs with AMX / AVX512-BF16, much
+        slower on CPUs without them."""
         directory = Path(directory)
         if not directory.is_dir():
             raise ModelLoadError(f"{directory}: not a directory")
@@ -140,7 +151,7 @@ class Planner:
         invdyn = InverseDynamics(manifest.state_dim, manifest.action_dim, manifest.invdyn)
         load_weights(directory / PLANNER_WEIGHTS, denoiser)
         load_weights(directory / INVDYN_WEIGHTS, invdyn)
-        return cls(manifest, denoiser, invdyn, directory)
+        return cls(manifest, denoiser, invdyn, directory, compute_dtype)
 
     # ---------------------------------------------------------------- facts
     @property
@@ -284,27 +295,29 @@ class Planner:
         starts_n = self.normalizer.normalize(starts).repeat_interleave(c, dim=0)
         goals_n = self.normalizer.normalize(goals).repeat_interleave(c, dim=0)
 
-        if settings.mode == MONOLITHIC_MODE:
-            horizon = self.plan_length(n)
-            noise = torch.cat([self._noise(p.seed, (c, horizon, dim)) for p in problems])
-            samples = sample_monolithic(
-                self.denoiser, self.sampler, starts_n, goals_n, settings.denoise_steps, noise, on_step
-            )[None]
-        else:
-            horizon = self.geometry.horizon
-            noise = torch.cat([self._noise(p.seed, (n, c, horizon, dim)) for p in problems], dim=1)
-            samples = compose(
-                self.denoiser,
-                self.sampler,
-                starts_n,
-                goals_n,
-                n,
-                settings.mode,
-                settings.denoise_steps,
-                noise,
-                self.limits.guidance_weight,
-                on_step,
-            )
+        autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.compute_dtype == "bfloat16")
+        with autocast:
+            if settings.mode == MONOLITHIC_MODE:
+                horizon = self.plan_length(n)
+                noise = torch.cat([self._noise(p.seed, (c, horizon, dim)) for p in problems])
+                samples = sample_monolithic(
+                    self.denoiser, self.sampler, starts_n, goals_n, settings.denoise_steps, noise, on_step
+                )[None]
+            else:
+                horizon = self.geometry.horizon
+                noise = torch.cat([self._noise(p.seed, (n, c, horizon, dim)) for p in problems], dim=1)
+                samples = compose(
+                    self.denoiser,
+                    self.sampler,
+                    starts_n,
+                    goals_n,
+                    n,
+                    settings.mode,
+                    settings.denoise_steps,
+                    noise,
+                    self.limits.guidance_weight,
+                    on_step,
+                )
         sampled = time.perf_counter()
 
         world = self.normalizer.unnormalize(samples).view(samples.shape[0], len(problems), c, horizon, dim)

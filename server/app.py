@@ -31,7 +31,9 @@ class PlanningServer:
     def __init__(self, settings: ServerSettings):
         self.settings = settings
         self.metrics = ServiceMetrics()
-        self.repository = ModelRepository(settings.models, settings.pins, warmup=settings.warmup)
+        self.repository = ModelRepository(
+            settings.models, settings.pins, warmup=settings.warmup, compute_dtype=settings.compute_dtype
+        )
         self.health = health.HealthServicer(experimental_non_blocking=True)
         self.port: int | None = None
         self.metrics_port: int | None = None

@@ -46,8 +46,11 @@ def _quote(text: str, limit: int = 64) -> str:
 
 
 class ModelRepository:
-    def __init__(self, root: Path, pins: dict[str, str] | None = None, warmup: bool = True):
+    def __init__(
+        self, root: Path, pins: dict[str, str] | None = None, warmup: bool = True, compute_dtype: str = "float32"
+    ):
         self.root = Path(root)
+        self.compute_dtype = compute_dtype
         self.pins = dict(pins or {})
         self.warmup = warmup
         self._served: dict[str, ServedModel] = {}
@@ -55,7 +58,7 @@ class ModelRepository:
 
     # ---------------------------------------------------------------- loading
     def _load(self, directory: Path) -> ServedModel:
-        planner = Planner.load(directory)
+        planner = Planner.load(directory, compute_dtype=self.compute_dtype)
         if planner.name != directory.parent.name or planner.version != directory.name:
             raise ModelLoadError(
                 f"{directory / 'manifest.json'}: names {planner.name}/{planner.version}, but the directory is "

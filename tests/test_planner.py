@@ -118,3 +118,26 @@ def test_monolithic_baseline_plans_the_whole_horizon(monolithic_dir):
     assert result.num_candidates == 1  # nothing to rank a monolithic sample by
     with pytest.raises(PlanArgumentError, match=r"num_candidates: expected an integer in \[1, 1\], got 2"):
         planner.plan(START, GOAL, num_candidates=2)
+
+
+@pytest.mark.parametrize("mode", [*MODES, None])
+def test_bfloat16_compute_plans_close_to_float32(model_dir, monolithic_dir, mode):
+    directory = monolithic_dir if mode is None else model_dir
+    plans = {
+        dtype: Planner.load(directory, compute_dtype=dtype).plan(
+            START, GOAL, num_chunks=3, mode=mode, num_candidates=1, denoise_steps=3, seed=4
+        )
+        for dtype in ("float32", "bfloat16")
+    }
+    fast, exact = plans["bfloat16"], plans["float32"]
+    assert fast.trajectory.dtype == np.float32 and np.all(np.isfinite(fast.trajectory))
+    np.testing.assert_array_equal(fast.trajectory[[0, -1]], np.float32([START, GOAL]))
+    assert not np.array_equal(fast.trajectory, exact.trajectory)  # it did compute in another precision
+    # bfloat16 keeps 8 mantissa bits and this untrained network's guided steps amplify them; the plans still
+    # agree to well under a cell (4 units) on average, where a broken path would be off by the maze's size.
+    assert np.abs(fast.trajectory - exact.trajectory).mean() < 1.5
+
+
+def test_unknown_compute_dtype_is_refused(model_dir):
+    with pytest.raises(ValueError, match="compute_dtype: expected one of"):
+        Planner.load(model_dir, compute_dtype="float16")
