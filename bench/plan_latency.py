@@ -7,7 +7,7 @@ speed-up over a reference-size network on the same plan — all measured side by
    median and p95 over interleaved repetitions, and the least-squares slope (seconds per extra chunk).
 2. For every model's default mode and chunk count: candidates {1, 5, 10, 40} × denoising steps {10, 20, 50}.
 3. Achieved FLOP/s of the denoiser during a default plan against this CPU's fp32 matmul peak, measured in
-   the same run (utilisation %).
+   the same run (utilisation %), and the default plan in float32 against bfloat16 autocast.
 4. The same default giant plan with the reference's 92.9M-parameter denoiser (method.md §2.8, random weights:
    only time is measured) at its own geometry (160-frame chunks, stride 1): our speed-up.
 The last line is the headline: the shipped giant default plan's p50 and the speed-up.
@@ -156,6 +156,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{planner.name:<28} default plan {flops / 1e9:8.2f} GFLOP in {p50:.3f} s = "
             f"{flops / p50 / 1e9:6.1f} GFLOP/s ({utilisation:.0%} of peak)"
         )
+
+    print("\ndefault plan p50, float32 vs bfloat16 autocast (interleaved)")
+    for planner in planners:
+        fast = Planner(planner.manifest, planner.denoiser, planner.invdyn, planner.directory, "bfloat16")
+        exact, bf16 = (statistics.median(t) for t in measure([(planner, {}), (fast, {})], args.repeats))
+        report["models"][planner.name]["bfloat16"] = {"float32_p50_s": exact, "bfloat16_p50_s": bf16}
+        print(f"{planner.name:<28} {exact:.3f} s vs {bf16:.3f} s: {exact / bf16:.2f}x")
 
     giant = next((p for p in planners if p.manifest.data.maze == "giant"), planners[-1])
     if args.no_reference:

@@ -55,6 +55,7 @@ def test_plan_latency_runs(tmp_path):
     report = json.loads(out.read_text())
     assert set(report["models"]["tiny"]["chunks"]) == {"parallel", "autoregressive", "backward_autoregressive", "gsc"}
     assert 0 < report["models"]["tiny"]["utilisation"] < 1
+    assert set(report["models"]["tiny"]["bfloat16"]) == {"float32_p50_s", "bfloat16_p50_s"}
 
 
 @pytest.mark.parametrize("bench", ["service_overhead", "throughput"])
