@@ -178,3 +178,25 @@ def test_episode_survives_a_server_killed_mid_episode(tmp_path):
             server.kill()
             server.wait()
         client.close()
+
+
+def test_broken_models_at_startup_are_refused_by_file_while_the_others_serve(tmp_path, caplog):
+    """One model's only version is truncated, another carries a pickle: both are refused with a message
+    naming the file (and, for the truncated one, both hashes); the healthy model serves."""
+    build_model_dir(tmp_path, name="good")
+    truncated = build_model_dir(tmp_path, name="truncated") / "planner.safetensors"
+    truncated.write_bytes(truncated.read_bytes()[:-100])
+    (build_model_dir(tmp_path, name="pickled") / "weights.pt").write_bytes(b"\x80\x04\x95pickle")
+    server = PlanningServer(ServerSettings(models=tmp_path, port=0, metrics=False)).start()
+    try:
+        with PlannerClient(f"127.0.0.1:{server.port}", retries=0) as client:
+            assert [m.name for m in client.list_models()] == ["good"]
+            assert client.plan([0, 0], [20, 20], model="good", denoise_steps=1).model == "good"
+            assert client.health("good") == "SERVING"
+            with pytest.raises(Exception, match="NOT_FOUND"):
+                client.plan([0, 0], [20, 20], model="truncated")
+        errors = [r.__dict__.get("error", "") for r in caplog.records if r.getMessage() == "model load failed"]
+        assert any(f"{truncated}: sha256 mismatch, manifest says" in e and "file has" in e for e in errors), errors
+        assert any("weights.pt: file not listed in the manifest" in e for e in errors), errors
+    finally:
+        server.stop(grace=0)
