@@ -66,3 +66,21 @@ def test_some_tasks_a_guidance_override_and_one_replayed_episode(model_dir, tmp_
     assert f"(reset seed {episode['reset_seed']})" in printed
     assert ("success" if episode["success"] else "failure") in printed.split("reset seed")[1]
     assert len(list(figures.glob("tiny-seed3-task4-episode0-plan*.png"))) == 1 + episode["replans"]
+
+
+def test_grid_writes_every_cell_and_resumes(model_dir, tmp_path, capsys):
+    from client import grid
+
+    out = tmp_path / "grid"
+    args = ["--model", str(model_dir), "--candidates", "1", "2", "--steps", "1", "2", "--episodes-per-task", "1"]
+    args += ["--tasks", "1", "--out", str(out), "--no-progress"]
+    assert grid.main(args) == 0
+    assert sorted(p.name for p in out.glob("*.json")) == ["c1-s1.json", "c1-s2.json", "c2-s1.json", "c2-s2.json"]
+    cell = json.loads((out / "c2-s1.json").read_text())
+    assert (cell["num_candidates"], cell["denoise_steps"], cell["seeds"]) == (2, 1, [0])
+    text = (out / "table.md").read_text()
+    assert "| candidates \\ steps | 1 | 2 |" in text and text.count("\n| ") == 3 and "python -m client.grid" in text
+    (out / "c1-s1.json").write_text(json.dumps({**json.loads((out / "c1-s1.json").read_text()), "success_mean": 42.0}))
+    capsys.readouterr()
+    assert grid.main(args) == 0  # every cell exists: nothing reruns, the table is rebuilt from the files
+    assert "candidates, " not in capsys.readouterr().out and "| 1 | 42 % · " in (out / "table.md").read_text()

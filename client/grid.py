@@ -1,0 +1,94 @@
+"""Success against plan latency over candidates × denoising steps: the table a default is chosen from.
+
+    python -m client.grid --model models/pointmaze-giant-stitch --candidates 1 5 10 40 --steps 10 20 50 \\
+        --episodes-per-task 4 --seeds 0 --mode parallel --out results/pointmaze-giant-stitch/grid
+
+Every cell is a full ``client.evaluate`` run (the same tasks, reset seeds and replanning for all cells,
+so they are comparable) written to ``OUT/c<candidates>-s<steps>.json``; cells whose JSON already exists
+are read instead of rerun, so an interrupted grid resumes. The markdown table (success % and plan p50 per
+cell) is printed and written to ``OUT/table.md`` with the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from client.evaluate import ModelFacts, evaluate, resolve_model_dir
+from compdiffuser.planner import Planner
+from compdiffuser.train import available_cpus
+
+
+def table(cells: dict[tuple[int, int], dict], candidates: list[int], steps: list[int]) -> str:
+    header = "| candidates \\ steps | " + " | ".join(str(k) for k in steps) + " |"
+    lines = [header, "|---" * (len(steps) + 1) + "|"]
+    for c in candidates:
+        row = []
+        for k in steps:
+            report = cells[c, k]
+            row.append(f"{report['success_mean']:.0f} % · {report['plan_latency_p50_s']:.2f} s")
+        lines.append(f"| {c} | " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m client.grid", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", type=Path, required=True, help="models/<name> or models/<name>/<version>")
+    parser.add_argument("--candidates", type=int, nargs="+", default=[1, 5, 10, 40])
+    parser.add_argument("--steps", type=int, nargs="+", default=[10, 20, 50])
+    parser.add_argument("--episodes-per-task", type=int, default=4)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--tasks", type=int, nargs="+", default=None)
+    parser.add_argument("--mode", default=None, help="composition mode (default: the model's)")
+    parser.add_argument("--num-chunks", type=int, default=None)
+    parser.add_argument("--out", type=Path, required=True, help="directory for the cells' JSON and table.md")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(available_cpus())
+
+    planner = Planner.load(resolve_model_dir(args.model))
+    facts = ModelFacts.of(planner)
+    args.out.mkdir(parents=True, exist_ok=True)
+    cells: dict[tuple[int, int], dict] = {}
+    for c in args.candidates:
+        for k in args.steps:
+            path = args.out / f"c{c}-s{k}.json"
+            if path.exists():
+                cells[c, k] = json.loads(path.read_text())
+                continue
+            report = evaluate(
+                planner,
+                facts,
+                args.seeds,
+                args.episodes_per_task,
+                tasks=args.tasks,
+                mode=args.mode,
+                num_chunks=args.num_chunks,
+                num_candidates=c,
+                denoise_steps=k,
+                progress=not args.no_progress,
+            )
+            path.write_text(json.dumps(report, indent=2) + "\n")
+            cells[c, k] = report
+            p50 = report["plan_latency_p50_s"]
+            print(f"{c} candidates, {k} steps: {report['success_mean']:.1f} %, p50 {p50:.3f} s")
+    first = cells[args.candidates[0], args.steps[0]]
+    command = "python -m client.grid " + " ".join(argv if argv is not None else sys.argv[1:])
+    text = (
+        f"{facts.name} {facts.version}, mode {first['mode']}, n = {first['num_chunks']}, seeds {first['seeds']}, "
+        f"{first['episodes_per_task']} episodes per task on tasks {sorted(int(t) for t in first['success_by_task'])}"
+        f": success % · plan p50 on {torch.get_num_threads()} CPU threads\n\n"
+        + table(cells, args.candidates, args.steps)
+        + f"\n`{command}`\n"
+    )
+    (args.out / "table.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
