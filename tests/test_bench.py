@@ -83,3 +83,19 @@ def test_service_benchmarks_run(tmp_path, bench):
         assert throughput.main(args) == 0
         report = json.loads(out.read_text())
         assert report["batching on"][0]["requests"] > 0 and report["batching off"][1]["errors"] == 0
+
+
+def test_soak_runs_mixed_traffic_and_reloads_halfway(tmp_path, capsys):
+    from bench import soak
+
+    build_model_dir(tmp_path / "models", name="tiny")
+    build_model_dir(tmp_path / "models", name="tiny-dd", architecture="monolithic")
+    out = tmp_path / "soak.json"
+    args = ["--models", str(tmp_path / "models"), "--minutes", "0.25", "--clients", "2", "--json", str(out)]
+    assert soak.main(args) == 0, capsys.readouterr().out
+    report = json.loads(out.read_text())
+    assert report["reload"]["loaded"] == ["tiny/v1-soak"] and not report["reload"]["failed"]
+    assert report["plans_served"] > 0 and not report["unexpected"]
+    assert {key.split("/")[0] for key in report["calls"]} == {"plan", "bad_plan", "query", "health"}
+    assert report["rss_mib"]["end"] > 0 and report["threads"]["end"] > 0
+    assert (tmp_path / "models" / "tiny").is_dir() and not (tmp_path / "models" / "tiny" / "v1-soak").exists()

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from conftest import build_model_dir
 
-from client.client import PlannerClient
+from client.client import PlannerClient, PlannerError
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 
@@ -31,7 +31,9 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parent.parent
 STORM_SECONDS = float(os.environ.get("COMPDIFFUSER_OVERLOAD_SECONDS", "60"))
 QUEUE_SIZE = 4
-REQUEST = pb.PlanRequest(model="tiny", start=[0.0, 0.0], goal=[20.0, 20.0], num_chunks=3, denoise_steps=5)
+REQUEST = pb.PlanRequest(
+    model="tiny", start=[0.0, 0.0], goal=[20.0, 20.0], num_chunks=4, num_candidates=32, denoise_steps=5
+)
 
 
 def free_port() -> int:
@@ -67,7 +69,12 @@ def server_process(tmp_path):
     process = subprocess.Popen([sys.executable, "-m", "server"], cwd=ROOT, env=env, stderr=subprocess.DEVNULL)
     client = PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=0)
     deadline = time.monotonic() + 60
-    while client.health() != "SERVING":
+    while True:
+        try:
+            if client.health() == "SERVING":
+                break
+        except PlannerError:  # not listening yet
+            pass
         assert process.poll() is None and time.monotonic() < deadline, "server did not start"
         time.sleep(0.2)
     client.close()
