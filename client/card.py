@@ -21,17 +21,21 @@ def evaluation_section(reports: list[dict]) -> str:
     lines = [
         HEADING,
         "",
-        "OGBench tasks 1–5 of the maze, success = within 1.0 of the goal within 1000 steps; success is the mean "
-        "over seeds of each seed's rate over its 5 × N episodes, ± the std over seeds.",
+        "OGBench tasks 1–5 of the maze (— where a run left a task out), success = within 1.0 of the goal within "
+        "1000 steps; success is the mean over seeds of each seed's rate over its tasks × N episodes, ± the std "
+        "over seeds.",
         "",
-        "| mode | control | n | candidates | denoising steps | seeds × episodes/task | success % | "
+        "| mode | control | n | candidates | denoising steps | guidance | seeds × episodes/task | success % | "
         "task 1 | task 2 | task 3 | task 4 | task 5 | plan p50 s | plan p95 s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in reports:
-        tasks = " | ".join(f"{r['success_by_task'][str(t)]:.0f}" for t in range(1, 6))
+        by_task = r["success_by_task"]
+        tasks = " | ".join(f"{by_task[str(t)]:.0f}" if str(t) in by_task else "—" for t in range(1, 6))
+        guidance = r.get("guidance_weight", "model's")  # reports before the field ran the model's weight
         lines.append(
             f"| {r['mode']} | {r['control']} | {r['num_chunks']} | {r['num_candidates']} | {r['denoise_steps']} | "
+            f"{guidance} | "
             f"{len(r['seeds'])} × {r['episodes_per_task']} | {r['success_mean']:.1f} ± {r['success_std']:.1f} | "
             f"{tasks} | {r['plan_latency_p50_s']:.3f} | {r['plan_latency_p95_s']:.3f} |"
         )
