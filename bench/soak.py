@@ -92,22 +92,23 @@ def main(argv: list[str] | None = None) -> int:
         maze, architecture, planning = models[name]
         start, goal = get_maze(maze).task_xy(rng.randint(1, 5))
         roll = rng.random()
+        kind = "plan" if roll < 0.7 else "bad_plan" if roll < 0.8 else "query" if roll < 0.9 else "health"
+        latency = None
         try:
-            if roll < 0.7:
-                modes = sorted(MODES) if architecture == "chunk" else [None]
+            if kind == "plan":
                 result = client.plan(
                     start,
                     goal,
                     model=name,
-                    mode=rng.choice(modes),
+                    mode=rng.choice(sorted(MODES) if architecture == "chunk" else [None]),
                     num_chunks=rng.randint(1, planning.default_num_chunks + 2),
                     num_candidates=rng.choice([1, 5, 10]) if architecture == "chunk" else 1,
                     denoise_steps=rng.choice([5, 10, 20]),
                     seed=rng.randrange(2**32),
                     return_chunks=False,
                 )
-                return "plan", "OK", result.timings["total_s"]
-            if roll < 0.8:
+                latency = result.timings["total_s"]
+            elif kind == "bad_plan":
                 bad = rng.choice(
                     [
                         {"start": [0.0, 0.0, 0.0]},
@@ -118,15 +119,13 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 kwargs = {"start": start, "goal": goal, "model": name, **bad}
                 client.plan(kwargs.pop("start"), kwargs.pop("goal"), **kwargs)
-                return "bad_plan", "OK", None
-            if roll < 0.9:
+            elif kind == "query":
                 client.list_models() if rng.random() < 0.5 else client.get_model(name)
-                return "query", "OK", None
-            status = client.health()
-            return "health", "OK" if status == "SERVING" else status, None
+            elif (status := client.health()) != "SERVING":
+                return kind, status, None
         except PlannerError as error:
-            kind = "plan" if roll < 0.7 else "bad_plan" if roll < 0.8 else "query"
             return kind, error.code.name, None
+        return kind, "OK", latency
 
     def client_loop(index: int) -> None:
         rng = random.Random(args.seed * 1000 + index)
@@ -177,11 +176,14 @@ def main(argv: list[str] | None = None) -> int:
             "peak": max(s["VmRSS"] for s in samples) / 1024,
             "end": samples[-1]["VmRSS"] / 1024,
         },
-        "threads": {"start": samples[0]["Threads"], "peak": max(s["Threads"] for s in samples)},
+        "threads": {
+            "start": samples[0]["Threads"],
+            "peak": max(s["Threads"] for s in samples),
+            "end": samples[-1]["Threads"],
+        },
         "reload": reload_report,
         "unexpected": unexpected,
     }
-    report["threads"]["end"] = samples[-1]["Threads"]
     print(json.dumps(report, indent=2))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -30,7 +30,7 @@ from client.episodes import CONTROLS, REPLAN_POLICIES, PlannerLike, ReplanPolicy
 from client.plots import plot_plan
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.mazes import get_maze, make_env
-from compdiffuser.planner import Planner
+from compdiffuser.planner import COMPUTE_DTYPES, Planner
 from compdiffuser.train import available_cpus
 
 
@@ -113,9 +113,10 @@ def evaluate(
                             "replans": result.replans,
                         }
                     )
+                    first_episode = seed == seeds[0] and episode == 0
                     first_failure = not result.success and task not in failures_drawn
-                    if figures is not None and ((seed == seeds[0] and episode == 0) or first_failure):
-                        suffix = "" if seed == seeds[0] and episode == 0 else "-first-failure"
+                    if figures is not None and (first_episode or first_failure):
+                        suffix = "" if first_episode else "-first-failure"
                         plot_plan(
                             maze,
                             result.plans[0][1],
@@ -177,31 +178,22 @@ def print_report(report: dict) -> None:
     print(f"overall success {report['success_mean']:.1f} ± {report['success_std']:.1f} % (std over seeds)")
 
 
-def replay(planner: PlannerLike, facts: ModelFacts, seed: int, task: int, episode: int, args, replan) -> int:
-    """Run one episode of a report again and draw each plan it made over the executed path."""
-    if args.figures is None:
-        raise SystemExit("--replay: needs --figures DIR for its pictures")
-    result = run_episode(
-        planner,
-        facts.maze,
-        task,
-        episode_seed(seed, task, episode),
-        control=args.control,
-        num_chunks=args.num_chunks,
-        mode=args.mode,
-        num_candidates=args.num_candidates,
-        denoise_steps=args.denoise_steps,
-        replan=replan,
-    )
+def replay(
+    planner: PlannerLike, facts: ModelFacts, seed: int, task: int, episode: int, figures: Path, **settings
+) -> int:
+    """Run one episode of a report again (``settings``: ``run_episode``'s, as the report used them) and draw
+    each plan it made over the executed path."""
+    result = run_episode(planner, facts.maze, task, episode_seed(seed, task, episode), **settings)
     outcome = f"success at step {result.success_step}" if result.success else "failure"
     print(f"seed {seed} task {task} episode {episode} (reset seed {result.seed}): {outcome}, {result.replans} replans")
+    maze = get_maze(facts.maze)
     for index, (step, trajectory) in enumerate(result.plans):
         path = plot_plan(
-            get_maze(facts.maze),
+            maze,
             trajectory,
             result.start,
             result.goal,
-            args.figures / f"{facts.name}-seed{seed}-task{task}-episode{episode}-plan{index}.png",
+            figures / f"{facts.name}-seed{seed}-task{task}-episode{episode}-plan{index}.png",
             executed=result.path,
             title=f"{facts.name} {facts.version} seed {seed} task {task} episode {episode}: {outcome}; "
             f"plan {index} made at step {step}",
@@ -230,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--compute-dtype",
-        choices=["float32", "bfloat16"],
+        choices=COMPUTE_DTYPES,
         default="float32",
         help="denoiser precision (in-process only)",
     )
@@ -263,22 +255,27 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_replans is not None:
         base = REPLAN_POLICIES[facts.maze]
         replan = ReplanPolicy(args.max_replans, base.distance_threshold, base.waypoint_discount, base.overtime)
+    episode_settings = {
+        "control": args.control,
+        "mode": args.mode,
+        "num_chunks": args.num_chunks,
+        "num_candidates": args.num_candidates,
+        "denoise_steps": args.denoise_steps,
+        "replan": replan,
+    }
     if args.replay is not None:
-        return replay(planner, facts, *args.replay, args, replan)
+        if args.figures is None:
+            raise SystemExit("--replay: needs --figures DIR for its pictures")
+        return replay(planner, facts, *args.replay, args.figures, **episode_settings)
     report = evaluate(
         planner,
         facts,
         args.seeds,
         args.episodes_per_task,
         tasks=args.tasks,
-        control=args.control,
-        mode=args.mode,
-        num_chunks=args.num_chunks,
-        num_candidates=args.num_candidates,
-        denoise_steps=args.denoise_steps,
-        replan=replan,
         figures=args.figures,
         progress=not args.no_progress,
+        **episode_settings,
     )
     if not args.target:
         report["guidance_weight"] = planner.limits.guidance_weight

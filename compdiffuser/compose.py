@@ -96,7 +96,7 @@ def compose(
         if guided:
             x0 = guided_x0(model, x_in, t_vec, cond, guidance_weight)
         else:
-            x0 = model(x_in, t_vec, cond).float().clamp(-1.0, 1.0)
+            x0 = model(x_in, t_vec, cond).clamp(-1.0, 1.0)
         updated = sampler.step(x_in, x0, t, t_prev).split(starts.shape[0])
         for k, x in zip(indices, updated, strict=True):
             chunks[k] = x
@@ -147,7 +147,7 @@ def sample_monolithic(
             on_step(index, len(pairs))
         x[:, 0], x[:, -1] = starts, goals
         t_vec = torch.full((x.shape[0],), t, dtype=torch.long)
-        x = sampler.step(x, model(x, t_vec).float().clamp(-1.0, 1.0), t, t_prev)
+        x = sampler.step(x, model(x, t_vec).clamp(-1.0, 1.0), t, t_prev)
     x[:, 0], x[:, -1] = starts, goals
     return x
 

@@ -134,9 +134,8 @@ def guided_x0(model: ChunkDenoiser, x: torch.Tensor, t: torch.Tensor, cond: Chun
     row has one a single pass is made.
     """
     if not bool((cond.use_start | cond.use_end).any()):
-        return model(x, t, cond).float().clamp(-1.0, 1.0)
+        return model(x, t, cond).clamp(-1.0, 1.0)
     both = model(torch.cat([x, x]), torch.cat([t, t]), ChunkConditions.cat([cond, cond.without_overlaps()]))
-    both = both.float()  # a bfloat16-autocast network: guide and step in float32
     conditional, unconditional = both.chunk(2)
     return (unconditional + weight * (conditional - unconditional)).clamp(-1.0, 1.0)
 

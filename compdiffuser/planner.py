@@ -89,6 +89,21 @@ class PlanResult:
 COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
+class BFloat16Autocast:
+    """A denoiser run under CPU bfloat16 autocast, its output handed back in float32 so that guidance and
+    the DDIM step stay in float32. Attributes (``overlap``, ...) are the wrapped network's."""
+
+    def __init__(self, network: torch.nn.Module):
+        self.network = network
+
+    def __getattr__(self, name: str):
+        return getattr(self.network, name)
+
+    def __call__(self, *args) -> torch.Tensor:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return self.network(*args).float()
+
+
 @dataclass(frozen=True)
 class PlanSettings:
     """Validated settings shared by every problem of one (possibly batched) sampling pass."""
@@ -116,6 +131,8 @@ class Planner:
         self.manifest = manifest
         self.directory = directory
         self.denoiser = denoiser.eval()
+        # What the sampler calls: the denoiser itself, or the denoiser under bfloat16 autocast.
+        self._network = BFloat16Autocast(self.denoiser) if compute_dtype == "bfloat16" else self.denoiser
         self.invdyn = invdyn.eval()
         self.normalizer = Normalizer(tuple(manifest.normalizer.low), tuple(manifest.normalizer.high))
         g = manifest.geometry
@@ -295,29 +312,27 @@ class Planner:
         starts_n = self.normalizer.normalize(starts).repeat_interleave(c, dim=0)
         goals_n = self.normalizer.normalize(goals).repeat_interleave(c, dim=0)
 
-        autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.compute_dtype == "bfloat16")
-        with autocast:
-            if settings.mode == MONOLITHIC_MODE:
-                horizon = self.plan_length(n)
-                noise = torch.cat([self._noise(p.seed, (c, horizon, dim)) for p in problems])
-                samples = sample_monolithic(
-                    self.denoiser, self.sampler, starts_n, goals_n, settings.denoise_steps, noise, on_step
-                )[None]
-            else:
-                horizon = self.geometry.horizon
-                noise = torch.cat([self._noise(p.seed, (n, c, horizon, dim)) for p in problems], dim=1)
-                samples = compose(
-                    self.denoiser,
-                    self.sampler,
-                    starts_n,
-                    goals_n,
-                    n,
-                    settings.mode,
-                    settings.denoise_steps,
-                    noise,
-                    self.limits.guidance_weight,
-                    on_step,
-                )
+        if settings.mode == MONOLITHIC_MODE:
+            horizon = self.plan_length(n)
+            noise = torch.cat([self._noise(p.seed, (c, horizon, dim)) for p in problems])
+            samples = sample_monolithic(
+                self._network, self.sampler, starts_n, goals_n, settings.denoise_steps, noise, on_step
+            )[None]
+        else:
+            horizon = self.geometry.horizon
+            noise = torch.cat([self._noise(p.seed, (n, c, horizon, dim)) for p in problems], dim=1)
+            samples = compose(
+                self._network,
+                self.sampler,
+                starts_n,
+                goals_n,
+                n,
+                settings.mode,
+                settings.denoise_steps,
+                noise,
+                self.limits.guidance_weight,
+                on_step,
+            )
         sampled = time.perf_counter()
 
         world = self.normalizer.unnormalize(samples).view(samples.shape[0], len(problems), c, horizon, dim)

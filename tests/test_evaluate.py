@@ -2,7 +2,7 @@
 
 import json
 
-from client import card, evaluate
+from client import card, evaluate, grid
 from compdiffuser.planner import Planner
 
 
@@ -69,8 +69,6 @@ def test_some_tasks_a_guidance_override_and_one_replayed_episode(model_dir, tmp_
 
 
 def test_grid_writes_every_cell_and_resumes(model_dir, tmp_path, capsys):
-    from client import grid
-
     out = tmp_path / "grid"
     args = ["--model", str(model_dir), "--candidates", "1", "2", "--steps", "1", "2", "--episodes-per-task", "1"]
     args += ["--tasks", "1", "--out", str(out), "--no-progress"]

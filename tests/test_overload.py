@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from conftest import build_model_dir
 
+from bench.soak import proc_status
 from client.client import PlannerClient, PlannerError
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
@@ -40,12 +41,6 @@ def free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
-
-
-def proc_status(pid: int) -> dict[str, int]:
-    """VmRSS (KiB) and Threads of a live process."""
-    text = Path(f"/proc/{pid}/status").read_text()
-    return {key: int(re.search(rf"^{key}:\s+(\d+)", text, re.M).group(1)) for key in ("VmRSS", "Threads")}
 
 
 def gauge(metrics_port: int, name: str) -> float:
