@@ -34,6 +34,30 @@ class SinusoidalEmbedding(nn.Module):
         return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
 
+class FourierFeatures(nn.Module):
+    """Per-frame input encoding ``[x, sin(2^k pi x), cos(2^k pi x)]`` for octaves k = 0..K-1, per state dim.
+
+    The denoiser has to learn where the walls are as a function of absolute position, a piecewise-constant
+    map with one cell every few hundredths of the normalized range in the larger mazes. Raw coordinates make
+    that a very high-frequency function of two input channels; sinusoids of the coordinates at octave
+    frequencies (Tancik et al., 2020, "Fourier features let networks learn high frequency functions") turn it
+    into a nearly linear read-out. ``octaves = 0`` is the identity (the reference's raw input).
+    """
+
+    def __init__(self, state_dim: int, octaves: int):
+        super().__init__()
+        self.octaves = octaves
+        self.out_dim = state_dim * (1 + 2 * octaves)
+        self.register_buffer("frequencies", math.pi * 2.0 ** torch.arange(octaves), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (batch, horizon, state_dim) -> (batch, horizon, state_dim * (1 + 2 octaves))."""
+        if not self.octaves:
+            return x
+        angles = (x[..., None] * self.frequencies).flatten(-2)
+        return torch.cat([x, angles.sin(), angles.cos()], dim=-1)
+
+
 class ConvNormMish(nn.Sequential):
     """Conv1d (same padding) -> GroupNorm(8) -> Mish."""
 
@@ -71,9 +95,18 @@ class TemporalUNet(nn.Module):
     ``2 ** (levels - 1)``.
     """
 
-    def __init__(self, state_dim: int, base_dim: int, dim_mults: tuple[int, ...], cond_dim: int, kernel: int = 5):
+    def __init__(
+        self,
+        state_dim: int,
+        base_dim: int,
+        dim_mults: tuple[int, ...],
+        cond_dim: int,
+        kernel: int = 5,
+        input_octaves: int = 0,
+    ):
         super().__init__()
-        channels = [state_dim, *[base_dim * m for m in dim_mults]]
+        self.features = FourierFeatures(state_dim, input_octaves)
+        channels = [self.features.out_dim, *[base_dim * m for m in dim_mults]]
         pairs = list(pairwise(channels))
         hidden = 2 * cond_dim
         self.downs = nn.ModuleList()
@@ -111,7 +144,7 @@ class TemporalUNet(nn.Module):
         """x: (batch, horizon, state_dim), cond: (batch, cond_dim) -> (batch, horizon, state_dim)."""
         if x.shape[1] % self.length_multiple:
             raise ValueError(f"horizon: expected a multiple of {self.length_multiple}, got {x.shape[1]}")
-        h = x.transpose(1, 2)
+        h = self.features(x).transpose(1, 2)
         skips = []
         for first, second, down in self.downs:
             h = second(first(h, cond), cond)
@@ -146,10 +179,12 @@ class OverlapEncoder(nn.Module):
         out_dim: int,
         mlp_dims: tuple[int, ...],
         kernel: int = 5,
+        input_octaves: int = 0,
     ):
         super().__init__()
         self.time = _time_mlp(time_dim, 4 * time_dim, time_dim, depth=2)
-        channels = [state_dim, *[base_dim * m for m in dim_mults]]
+        self.features = FourierFeatures(state_dim, input_octaves)
+        channels = [self.features.out_dim, *[base_dim * m for m in dim_mults]]
         pairs = list(pairwise(channels))
         self.levels = nn.ModuleList()
         length = overlap
@@ -180,7 +215,7 @@ class OverlapEncoder(nn.Module):
     def forward(self, overlap: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """overlap: (batch, overlap, state_dim), t: (batch,) -> (batch, out_dim)."""
         temb = self.time(t)
-        h = overlap.transpose(1, 2)
+        h = self.features(overlap).transpose(1, 2)
         for first, second, down in self.levels:
             h = down(second(first(h, temb), temb))
         for block in self.mid:
@@ -204,6 +239,13 @@ class DenoiserConfig(BaseModel):
     encoder_dim_mults: tuple[int, ...] = (1, 2, 3, 4)
     encoder_time_dim: int = Field(32, ge=4)
     encoder_mlp_dims: tuple[int, ...] = (1280, 512)
+    input_octaves: int = Field(
+        0,
+        ge=0,
+        le=12,
+        description="Fourier-feature octaves of the position inputs (chunk and overlaps); 0 = raw coordinates as "
+        "in the reference",
+    )
 
     @classmethod
     def reference(cls) -> DenoiserConfig:
@@ -277,13 +319,14 @@ class ChunkDenoiser(nn.Module):
                 c.overlap_feature_dim,
                 c.encoder_mlp_dims,
                 c.kernel,
+                c.input_octaves,
             )
 
         self.start_encoder = encoder()
         self.end_encoder = encoder()
         self.register_buffer("token_on", torch.ones(c.token_dim), persistent=False)
         cond_dim = c.time_dim + 2 * c.overlap_feature_dim + 2 * c.token_dim
-        self.unet = TemporalUNet(state_dim, c.base_dim, c.dim_mults, cond_dim, c.kernel)
+        self.unet = TemporalUNet(state_dim, c.base_dim, c.dim_mults, cond_dim, c.kernel, c.input_octaves)
         if horizon % self.unet.length_multiple:
             raise ValueError(f"horizon: expected a multiple of {self.unet.length_multiple}, got {horizon}")
 

@@ -37,9 +37,9 @@ HORIZON, OVERLAP, STRIDE = 16, 6, 4
 LOW, HIGH = [-1.3, -1.2], [21.3, 21.2]
 
 
-def tiny_denoiser(seed: int = 0) -> ChunkDenoiser:
+def tiny_denoiser(seed: int = 0, **config) -> ChunkDenoiser:
     torch.manual_seed(seed)
-    return ChunkDenoiser(2, HORIZON, OVERLAP, TINY_DENOISER).eval()
+    return ChunkDenoiser(2, HORIZON, OVERLAP, TINY_DENOISER.model_copy(update=config)).eval()
 
 
 def manifest_fields(name: str, version: str, architecture: str = "chunk") -> dict:

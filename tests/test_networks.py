@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 from conftest import HORIZON, OVERLAP, tiny_denoiser
@@ -6,6 +8,7 @@ from compdiffuser.networks import (
     ChunkConditions,
     ChunkDenoiser,
     DenoiserConfig,
+    FourierFeatures,
     InverseDynamics,
     InverseDynamicsConfig,
     MonolithicConfig,
@@ -45,6 +48,30 @@ def test_sinusoidal_embedding_sine_first():
     assert emb.shape == (2, 8)
     torch.testing.assert_close(emb[0], torch.tensor([0, 0, 0, 0, 1, 1, 1, 1.0]))
     torch.testing.assert_close(emb[1, 0], torch.sin(torch.tensor(1.0)))  # f_0 = 1
+
+
+def test_fourier_features_by_hand():
+    x = torch.tensor([[[0.25, -0.5]]])  # (batch, frames, state_dim)
+    features = FourierFeatures(2, octaves=2)(x)
+    pi = torch.pi
+    expected = [0.25, -0.5]
+    expected += [math.sin(pi * 0.25), math.sin(2 * pi * 0.25), math.sin(-pi * 0.5), math.sin(-2 * pi * 0.5)]
+    expected += [math.cos(pi * 0.25), math.cos(2 * pi * 0.25), math.cos(-pi * 0.5), math.cos(-2 * pi * 0.5)]
+    torch.testing.assert_close(features, torch.tensor([[expected]]))
+    assert FourierFeatures(2, octaves=0)(x) is x  # the reference's raw input
+
+
+def test_fourier_inputs_widen_only_the_first_layers():
+    plain = tiny_denoiser()
+    fourier = tiny_denoiser(input_octaves=3)
+    assert fourier.unet.downs[0][0].block1[0].in_channels == 2 * 7
+    assert fourier.start_encoder.levels[0][0].block1[0].in_channels == 2 * 7
+    x = torch.randn(3, HORIZON, 2)
+    assert fourier(x, torch.tensor([0, 5, 511]), conditions(3)).shape == (3, HORIZON, 2)
+    extra = count_parameters(fourier) - count_parameters(plain)
+    first_convs = [fourier.unet.downs[0][0], fourier.start_encoder.levels[0][0], fourier.end_encoder.levels[0][0]]
+    # each first block: its conv kernel and its 1x1 residual see 12 more input channels
+    assert extra == sum(12 * b.block1[0].out_channels * (b.block1[0].kernel_size[0] + 1) for b in first_convs)
 
 
 def test_fully_convolutional_shapes():

@@ -237,7 +237,7 @@ def test_a_queued_caller_that_leaves_frees_its_slot_at_once(repo):
     try:
         with PlannerClient(f"127.0.0.1:{running.port}", model="tiny", retries=0, timeout=10) as c:
             threading.Thread(target=occupy, args=(c,), daemon=True).start()  # computing: slot 1
-            time.sleep(0.2)
+            wait_until_in_flight(f"http://127.0.0.1:{running.metrics_port}/metrics")
             with pytest.raises(DeadlineExceeded):
                 slow_request(c, timeout=0.3)  # queued behind it in slot 2, then gone
             time.sleep(0.1)
@@ -415,37 +415,54 @@ def test_sighup_reloads_a_new_version(repo):
         process.wait(timeout=30)
 
 
-def wait_for_port(process: subprocess.Popen) -> int:
+def wait_for_ports(process: subprocess.Popen) -> tuple[int, int]:
+    """The gRPC and metrics ports from the server's "serving on H:P, metrics on H:P" line."""
     for line in process.stderr:
         if line.startswith("serving on"):
-            return int(line.split()[2].rsplit(":", 1)[1].rstrip(","))
+            words = line.split()
+            return int(words[2].rsplit(":", 1)[1].rstrip(",")), int(words[5].rsplit(":", 1)[1])
     raise AssertionError("server did not start")
+
+
+def wait_for_port(process: subprocess.Popen) -> int:
+    return wait_for_ports(process)[0]
+
+
+def wait_until_in_flight(metrics_url: str, count: int = 1, timeout: float = 30.0) -> None:
+    """Block until the server's in-flight gauge reads ``count``: the call has arrived, not just been sent."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with urllib.request.urlopen(metrics_url, timeout=5) as response:
+            if sample_value(response.read().decode(), "compdiffuser_inflight_requests") == count:
+                return
+        time.sleep(0.05)
+    raise AssertionError(f"in-flight requests never reached {count} within {timeout} s")
 
 
 def test_sigterm_completes_the_inflight_call(repo):
     env = {**os.environ, "COMPDIFFUSER_MODELS": str(repo), "COMPDIFFUSER_LOG_FORMAT": "json"}
     process = subprocess.Popen(
-        [sys.executable, "-m", "server", "--port", "0", "--metrics-port", "0", "--grace-seconds", "30"],
+        [sys.executable, "-m", "server", "--port", "0", "--metrics-port", "0", "--grace-seconds", "120"],
         cwd=ROOT,
         env=env,
         stderr=subprocess.PIPE,
         text=True,
     )
     try:
-        port = wait_for_port(process)
+        port, metrics_port = wait_for_ports(process)
         outcome = {}
 
-        def long_plan():
-            with PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=0, timeout=60) as c:
-                outcome["result"] = c.plan(START, GOAL, num_chunks=8, num_candidates=32, denoise_steps=100)
+        def long_plan():  # a few seconds of work, far inside the grace even on a loaded machine
+            with PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=0, timeout=120) as c:
+                outcome["result"] = c.plan(START, GOAL, num_chunks=8, num_candidates=32, denoise_steps=20)
 
         worker = threading.Thread(target=long_plan)
         worker.start()
-        time.sleep(0.5)
+        wait_until_in_flight(f"http://127.0.0.1:{metrics_port}/metrics")
         process.send_signal(signal.SIGTERM)
-        worker.join(timeout=60)
+        worker.join(timeout=150)
         assert outcome["result"].trajectory.shape == (86, 2)
-        assert process.wait(timeout=30) == 0
+        assert process.wait(timeout=60) == 0
         with PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=0, timeout=2) as c, pytest.raises(Unavailable):
             c.plan(START, GOAL)
     finally:
