@@ -202,6 +202,20 @@ def replay(
     return 0
 
 
+def override_limits(planner: Planner, guidance_weight: float | None, obstacle_guidance: float | None) -> None:
+    """Command-line overrides of a loaded model's planning defaults, checked like the manifest's own."""
+    update = {}
+    if guidance_weight is not None:
+        if not guidance_weight >= 0:
+            raise SystemExit(f"--guidance-weight: expected a number >= 0, got {guidance_weight}")
+        update["guidance_weight"] = guidance_weight
+    if obstacle_guidance is not None:
+        if not 0 <= obstacle_guidance <= 1:
+            raise SystemExit(f"--obstacle-guidance: expected a number in [0, 1], got {obstacle_guidance}")
+        update["obstacle_guidance"] = obstacle_guidance
+    planner.limits = planner.limits.model_copy(update=update)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m client.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -219,6 +233,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", type=int, nargs="+", default=None, help="task ids (default: all five)")
     parser.add_argument(
         "--guidance-weight", type=float, default=None, help="override the model's CFG weight (in-process only)"
+    )
+    parser.add_argument(
+        "--obstacle-guidance",
+        type=float,
+        default=None,
+        help="map-aware planning weight in [0, 1] (compdiffuser.obstacles; in-process only; default: the model's)",
     )
     parser.add_argument(
         "--compute-dtype",
@@ -244,12 +264,14 @@ def main(argv: list[str] | None = None) -> int:
         planner = PlannerClient(args.target, model=args.model, timeout=300)
         info = planner.get_model()
         facts = ModelFacts(info.name, info.version, info.maze)
-        if args.guidance_weight is not None or args.compute_dtype != "float32":
-            raise SystemExit("--guidance-weight, --compute-dtype: only for an in-process model (without --target)")
+        if args.guidance_weight is not None or args.obstacle_guidance is not None or args.compute_dtype != "float32":
+            raise SystemExit(
+                "--guidance-weight, --obstacle-guidance, --compute-dtype: only for an in-process model "
+                "(without --target)"
+            )
     else:
         planner = Planner.load(resolve_model_dir(Path(args.model)), compute_dtype=args.compute_dtype)
-        if args.guidance_weight is not None:
-            planner.limits = planner.limits.model_copy(update={"guidance_weight": args.guidance_weight})
+        override_limits(planner, args.guidance_weight, args.obstacle_guidance)
         facts = ModelFacts.of(planner)
     replan = None
     if args.max_replans is not None:
@@ -279,6 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     if not args.target:
         report["guidance_weight"] = planner.limits.guidance_weight
+        report["obstacle_guidance"] = planner.limits.obstacle_guidance
         report["compute_dtype"] = args.compute_dtype
     report["command"] = "python -m client.evaluate " + " ".join(argv if argv is not None else sys.argv[1:])
     print_report(report)

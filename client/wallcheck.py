@@ -4,7 +4,8 @@
         --cell-distances 6:3 10:4 --problems 60 --tasks --json OUT.json
 
 Each row plans ``--problems`` start/goal pairs and reports the share of chosen (merged) plans with at least
-one frame inside a wall block, and the mean share of wall frames. Rows:
+one point inside a wall block (every plan segment is checked at 4 points, so a jump across a wall counts),
+and the mean share of such points. Rows:
 
 - ``d<D>:n<N>``: random pairs of free cells ``D`` BFS steps apart, planned with ``N`` chunks; start and goal
   are the cell centres plus OGBench's reset noise U(-1, 1) per axis. Short rows isolate how well the model
@@ -33,6 +34,15 @@ from compdiffuser.planner import PlanArgumentError, Planner
 from compdiffuser.train import available_cpus
 
 RESET_NOISE = 1.0  # OGBench's per-axis reset noise, unit / 4 (method.md §9.3)
+SUBSTEPS = 4  # points checked per plan segment, so a jump across a wall between two clear frames counts
+
+
+def densify_segments(trajectory: np.ndarray, substeps: int) -> np.ndarray:
+    """(frames, 2) -> ((frames - 1) * substeps + 1, 2): ``substeps`` evenly spaced points per segment."""
+    a, b = trajectory[:-1], trajectory[1:]
+    fractions = np.arange(substeps) / substeps
+    dense = a[:, None] + fractions[None, :, None] * (b - a)[:, None]
+    return np.concatenate([dense.reshape(-1, trajectory.shape[1]), trajectory[-1:]])
 
 
 def parse_row(text: str) -> tuple[int, int]:
@@ -67,7 +77,7 @@ def check_row(planner: Planner, maze: MazeSpec, pairs: list[tuple], chunks: int 
         began = time.perf_counter()
         result = planner.plan(start, goal, num_chunks=chunks, mode=mode, seed=index, return_chunks=False, **settings)
         latencies.append(time.perf_counter() - began)
-        inside = maze.xy_in_wall(result.trajectory)
+        inside = maze.xy_in_wall(densify_segments(result.trajectory, SUBSTEPS))
         crossed.append(bool(inside.any()))
         shares.append(float(inside.mean()))
     return {
@@ -88,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--problems", type=int, default=60, help="problems per row")
     parser.add_argument("--num-candidates", type=int, default=None)
     parser.add_argument("--denoise-steps", type=int, default=None)
+    parser.add_argument("--obstacle-guidance", type=float, default=None, help="map-aware planning weight in [0, 1]")
     parser.add_argument("--seed", type=int, default=0, help="draws the problems")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -100,7 +111,11 @@ def main(argv: list[str] | None = None) -> int:
     planner = Planner.load(resolve_model_dir(args.model))
     maze = get_maze(planner.manifest.data.maze)
     modes = args.modes or [planner.settings().mode]
-    settings = {"num_candidates": args.num_candidates, "denoise_steps": args.denoise_steps}
+    settings = {
+        "num_candidates": args.num_candidates,
+        "denoise_steps": args.denoise_steps,
+        "obstacle_guidance": args.obstacle_guidance,
+    }
     try:  # every setting through the planner's own validation, before any sampling
         for mode in modes:
             for _, chunks in args.cell_distances:

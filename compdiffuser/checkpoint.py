@@ -70,6 +70,14 @@ class PlanningDefaults(BaseModel):
     denoise_steps: int = Field(20, ge=1)
     guidance_weight: float = 2.0
     blend_beta: float = 2.0
+    obstacle_guidance: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="map-aware planning (compdiffuser.obstacles): weight of the push of every step's x0 estimate "
+        "out of the maze's walls, with wall-violation-first candidate ranking; 0 = off (the reference method)",
+    )
+    obstacle_margin: float = Field(0.7, ge=0.0, description="clearance from walls, world units (the agent radius)")
     input_margin: float = Field(0.1, ge=0.0, description="allowed excess beyond the data range, as a fraction of it")
 
 

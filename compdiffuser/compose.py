@@ -31,6 +31,10 @@ MONOLITHIC_MODE = "monolithic"
 StepHook = Callable[[int, int], None]
 """Called as ``hook(step_index, total_steps)`` before every denoising step; raise to abort sampling."""
 
+X0Refiner = Callable[[torch.Tensor], torch.Tensor]
+"""Maps every step's (clamped) x0 estimate (rows, horizon, dim), normalized, to a corrected one before the
+DDIM update, e.g. ``compdiffuser.obstacles`` guidance."""
+
 
 def _chunk_conditions(
     chunks: list[torch.Tensor], k: int, overlap: int, start_level: int, end_level: int, use_overlaps: bool
@@ -66,10 +70,12 @@ def compose(
     noise: torch.Tensor,
     guidance_weight: float = 2.0,
     on_step: StepHook | None = None,
+    refine_x0: X0Refiner | None = None,
 ) -> torch.Tensor:
     """Sample ``num_chunks`` mutually conditioned chunks for every row.
 
     starts, goals: (rows, dim) normalized; noise: (num_chunks, rows, horizon, dim) initial samples.
+    ``refine_x0``, if given, corrects every x0 estimate before its DDIM update.
     Returns (num_chunks, rows, horizon, dim) normalized, with the start and goal written exactly at the
     first frame of chunk 0 and the last frame of chunk n-1.
     """
@@ -97,6 +103,8 @@ def compose(
             x0 = guided_x0(model, x_in, t_vec, cond, guidance_weight)
         else:
             x0 = model(x_in, t_vec, cond).clamp(-1.0, 1.0)
+        if refine_x0 is not None:
+            x0 = refine_x0(x0)
         updated = sampler.step(x_in, x0, t, t_prev).split(starts.shape[0])
         for k, x in zip(indices, updated, strict=True):
             chunks[k] = x
@@ -137,6 +145,7 @@ def sample_monolithic(
     denoise_steps: int,
     noise: torch.Tensor,
     on_step: StepHook | None = None,
+    refine_x0: X0Refiner | None = None,
 ) -> torch.Tensor:
     """Decision-Diffuser baseline: one sample at the full horizon of ``noise`` (rows, horizon, dim), start
     and goal inpainted before every step and once more at the end (method.md §6.1)."""
@@ -147,7 +156,8 @@ def sample_monolithic(
             on_step(index, len(pairs))
         x[:, 0], x[:, -1] = starts, goals
         t_vec = torch.full((x.shape[0],), t, dtype=torch.long)
-        x = sampler.step(x, model(x, t_vec).clamp(-1.0, 1.0), t, t_prev)
+        x0 = model(x, t_vec).clamp(-1.0, 1.0)
+        x = sampler.step(x, x0 if refine_x0 is None else refine_x0(x0), t, t_prev)
     x[:, 0], x[:, -1] = starts, goals
     return x
 
@@ -161,9 +171,13 @@ def junction_scores(chunks: torch.Tensor, overlap: int) -> torch.Tensor:
     return ((tails - heads) ** 2).mean(dim=(2, 3)).sum(dim=0)
 
 
-def rank_candidates(scores: torch.Tensor) -> torch.Tensor:
-    """Candidate indices, most consistent (lowest score) first; ties keep the original order."""
-    return torch.sort(scores, stable=True).indices
+def rank_candidates(scores: torch.Tensor, violations: torch.Tensor | None = None) -> torch.Tensor:
+    """Candidate indices, most consistent (lowest score) first; ties keep the original order. With
+    ``violations`` (rows,) (map-aware ranking), fewer violations come first and the score breaks ties."""
+    order = torch.sort(scores, stable=True).indices
+    if violations is None:
+        return order
+    return order[torch.sort(violations[order], stable=True).indices]
 
 
 def blend_weights(overlap: int, beta: float = 2.0) -> torch.Tensor:

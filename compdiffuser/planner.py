@@ -32,6 +32,7 @@ from compdiffuser.compose import (
     MODES,
     MONOLITHIC_MODE,
     StepHook,
+    X0Refiner,
     blend_chunks,
     compose,
     junction_scores,
@@ -39,7 +40,9 @@ from compdiffuser.compose import (
     sample_monolithic,
 )
 from compdiffuser.diffusion import DDIMSampler, NoiseSchedule
+from compdiffuser.mazes import get_maze
 from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser
+from compdiffuser.obstacles import ClearanceField
 from compdiffuser.windows import Normalizer, WindowGeometry
 
 MAX_SEED = 2**63 - 1
@@ -112,6 +115,7 @@ class PlanSettings:
     mode: str
     num_candidates: int
     denoise_steps: int
+    obstacle_guidance: float = 0.0
 
 
 class Planner:
@@ -142,6 +146,7 @@ class Planner:
         low, high = np.asarray(self.normalizer.low), np.asarray(self.normalizer.high)
         margin = self.limits.input_margin * (high - low)
         self.accepted_low, self.accepted_high = low - margin, high + margin
+        self._clearance: ClearanceField | None = None
 
     # ---------------------------------------------------------------- loading
     @classmethod
@@ -237,8 +242,15 @@ class Planner:
         mode: str | None = None,
         num_candidates: int | None = None,
         denoise_steps: int | None = None,
+        obstacle_guidance: float | None = None,
     ) -> PlanSettings:
         """Apply defaults and caps; raises ``PlanArgumentError`` for anything out of range."""
+        if obstacle_guidance is None:
+            obstacle_guidance = self.limits.obstacle_guidance
+        if isinstance(obstacle_guidance, bool) or not isinstance(obstacle_guidance, int | float | np.number):
+            raise PlanArgumentError("obstacle_guidance", "a number in [0, 1]", repr(obstacle_guidance))
+        if not 0.0 <= obstacle_guidance <= 1.0:  # also refuses NaN
+            raise PlanArgumentError("obstacle_guidance", "a number in [0, 1]", obstacle_guidance)
         limits = self.limits
         default_mode = limits.default_mode if self.manifest.architecture == "chunk" else MONOLITHIC_MODE
         mode = default_mode if mode is None else mode
@@ -262,6 +274,7 @@ class Planner:
                 1,
                 self.sampler.schedule.steps,
             ),
+            obstacle_guidance=float(obstacle_guidance),
         )
 
     def problem(self, start: object, goal: object, seed: int | None = None) -> Problem:
@@ -282,11 +295,13 @@ class Planner:
         seed: int | None = None,
         return_chunks: bool = True,
         on_step: StepHook | None = None,
+        obstacle_guidance: float | None = None,
     ) -> PlanResult:
         """Plan from ``start`` to ``goal`` (world units). ``None`` arguments take the model's defaults;
         ``seed=None`` draws one, reported in the result. ``on_step`` is called before each denoising step
-        and may raise to abandon the plan."""
-        settings = self.settings(num_chunks, mode, num_candidates, denoise_steps)
+        and may raise to abandon the plan. ``obstacle_guidance`` > 0 plans with the maze's wall map
+        (``compdiffuser.obstacles``)."""
+        settings = self.settings(num_chunks, mode, num_candidates, denoise_steps, obstacle_guidance)
         problem = self.problem(start, goal, seed)
         return self.plan_batch([problem], settings, return_chunks=return_chunks, on_step=on_step)[0]
 
@@ -312,11 +327,12 @@ class Planner:
         starts_n = self.normalizer.normalize(starts).repeat_interleave(c, dim=0)
         goals_n = self.normalizer.normalize(goals).repeat_interleave(c, dim=0)
 
+        refine = self._obstacle_refiner(settings.obstacle_guidance) if settings.obstacle_guidance > 0 else None
         if settings.mode == MONOLITHIC_MODE:
             horizon = self.plan_length(n)
             noise = torch.cat([self._noise(p.seed, (c, horizon, dim)) for p in problems])
             samples = sample_monolithic(
-                self._network, self.sampler, starts_n, goals_n, settings.denoise_steps, noise, on_step
+                self._network, self.sampler, starts_n, goals_n, settings.denoise_steps, noise, on_step, refine
             )[None]
         else:
             horizon = self.geometry.horizon
@@ -332,6 +348,7 @@ class Planner:
                 noise,
                 self.limits.guidance_weight,
                 on_step,
+                refine,
             )
         sampled = time.perf_counter()
 
@@ -342,17 +359,16 @@ class Planner:
         results = []
         for index, problem in enumerate(problems):
             chunks = world[:, index]  # (n, candidates, H, D)
-            scores = (
-                junction_scores(chunks, self.geometry.overlap) if settings.mode != MONOLITHIC_MODE else torch.zeros(c)
-            )
-            best = int(rank_candidates(scores)[0])
-            chosen = chunks[:, best]
-            trajectory = (
-                chosen[0]
-                if settings.mode == MONOLITHIC_MODE
-                else blend_chunks(chosen, self.geometry.overlap, self.limits.blend_beta)
-            )
-            results.append((problem, chosen, trajectory, scores, best))
+            if settings.mode == MONOLITHIC_MODE:
+                scores, merged = torch.zeros(c), chunks[0]
+            else:
+                scores = junction_scores(chunks, self.geometry.overlap)
+                merged = blend_chunks(chunks, self.geometry.overlap, self.limits.blend_beta)  # (candidates, T, D)
+            violations = None
+            if settings.obstacle_guidance > 0:
+                violations = self.clearance.violations(merged, self.limits.obstacle_margin)
+            best = int(rank_candidates(scores, violations)[0])
+            results.append((problem, chunks[:, best], merged[best], scores, best))
         ranked = time.perf_counter()
 
         trajectories = torch.stack([r[2] for r in results])
@@ -385,6 +401,22 @@ class Planner:
             )
             for i, (problem, chosen, trajectory, scores, best) in enumerate(results)
         ]
+
+    @property
+    def clearance(self) -> ClearanceField:
+        """The signed-distance field of the model's maze, built on first use (about a second)."""
+        if self._clearance is None:
+            self._clearance = ClearanceField(get_maze(self.manifest.data.maze))
+        return self._clearance
+
+    def _obstacle_refiner(self, weight: float) -> X0Refiner:
+        field, margin, normalizer = self.clearance, self.limits.obstacle_margin, self.normalizer
+
+        def refine(x0: torch.Tensor) -> torch.Tensor:
+            world = field.project(normalizer.unnormalize(x0), margin, weight)
+            return normalizer.normalize(world).clamp(-1.0, 1.0)
+
+        return refine
 
     @staticmethod
     def _noise(seed: int, shape: tuple[int, ...]) -> torch.Tensor:

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from client import card, evaluate, grid
 from compdiffuser.planner import Planner
 
@@ -82,3 +84,13 @@ def test_grid_writes_every_cell_and_resumes(model_dir, tmp_path, capsys):
     capsys.readouterr()
     assert grid.main(args) == 0  # every cell exists: nothing reruns, the table is rebuilt from the files
     assert "candidates, " not in capsys.readouterr().out and "| 1 | 42 % · " in (out / "table.md").read_text()
+
+
+def test_command_line_overrides_of_the_planning_defaults(model_dir):
+    planner = Planner.load(model_dir)
+    evaluate.override_limits(planner, guidance_weight=1.0, obstacle_guidance=0.5)
+    assert (planner.limits.guidance_weight, planner.limits.obstacle_guidance) == (1.0, 0.5)
+    assert planner.settings().obstacle_guidance == 0.5  # what every plan of the run then uses
+    for guidance, obstacle in ((-1.0, None), (None, 1.5), (None, float("nan"))):
+        with pytest.raises(SystemExit, match="expected a number"):
+            evaluate.override_limits(planner, guidance, obstacle)
