@@ -144,6 +144,7 @@ class PlannerClient:
         model: str | None = None,
         version: str | None = None,
         timeout: float | None = None,
+        obstacle_guidance: float | None = None,
     ) -> PlanResult:
         """Same arguments and result as ``Planner.plan``; ``None`` means the model's default."""
         if mode is not None and mode not in NAME_TO_MODE:
@@ -163,6 +164,8 @@ class PlannerClient:
         )
         if seed is not None:
             request.seed = seed
+        if obstacle_guidance is not None:
+            request.obstacle_guidance = obstacle_guidance
         began = time.perf_counter()
         response = self._call(self._stub.Plan, request, timeout)
         return PlanResult(
@@ -186,6 +189,7 @@ class PlannerClient:
                 "batch_size": float(response.batch_size),
             },
             request_id=response.request_id,
+            obstacle_guidance=response.obstacle_guidance,
         )
 
     def list_models(self) -> list[pb.ModelInfo]:

@@ -106,9 +106,10 @@ def run_episode(
     replan: ReplanPolicy | None = None,
     max_steps: int = 1000,
     env=None,
+    obstacle_guidance: float | None = None,
 ) -> EpisodeResult:
     """Reset OGBench task ``task_id`` under ``seed`` (start and goal get OGBench's reset noise), plan,
-    and drive the point for up to ``max_steps`` steps."""
+    and drive the point for up to ``max_steps`` steps. ``None`` settings take the planner's defaults."""
     if control not in CONTROLS:
         raise ValueError(f"control: expected one of {list(CONTROLS)}, got {control!r}")
     replan = REPLAN_POLICIES[maze] if replan is None else replan
@@ -138,6 +139,7 @@ def run_episode(
             num_candidates=num_candidates,
             denoise_steps=denoise_steps,
             seed=seed + len(plans),
+            **({} if obstacle_guidance is None else {"obstacle_guidance": obstacle_guidance}),
         )
         plan_seconds.append(time.perf_counter() - began)
         if not plans:
@@ -146,6 +148,7 @@ def run_episode(
                 num_chunks=result.num_chunks,
                 num_candidates=result.num_candidates,
                 denoise_steps=result.denoise_steps,
+                obstacle_guidance=getattr(result, "obstacle_guidance", 0.0),
             )
         plans.append((step, result.trajectory))
         return densify(result.trajectory, result.stride), result.actions, result.stride, result.num_chunks

@@ -71,6 +71,7 @@ def evaluate(
     replan: ReplanPolicy | None = None,
     figures: Path | None = None,
     progress: bool = True,
+    obstacle_guidance: float | None = None,
 ) -> dict:
     maze_name = facts.maze
     maze = get_maze(maze_name)
@@ -99,6 +100,7 @@ def evaluate(
                         denoise_steps=denoise_steps,
                         replan=replan,
                         env=env,
+                        obstacle_guidance=obstacle_guidance,
                     )
                     latencies.extend(result.plan_seconds)
                     settings = settings or result.settings
@@ -202,18 +204,13 @@ def replay(
     return 0
 
 
-def override_limits(planner: Planner, guidance_weight: float | None, obstacle_guidance: float | None) -> None:
-    """Command-line overrides of a loaded model's planning defaults, checked like the manifest's own."""
-    update = {}
-    if guidance_weight is not None:
-        if not guidance_weight >= 0:
-            raise SystemExit(f"--guidance-weight: expected a number >= 0, got {guidance_weight}")
-        update["guidance_weight"] = guidance_weight
-    if obstacle_guidance is not None:
-        if not 0 <= obstacle_guidance <= 1:
-            raise SystemExit(f"--obstacle-guidance: expected a number in [0, 1], got {obstacle_guidance}")
-        update["obstacle_guidance"] = obstacle_guidance
-    planner.limits = planner.limits.model_copy(update=update)
+def override_limits(planner: Planner, guidance_weight: float | None) -> None:
+    """``--guidance-weight``: overrides a loaded model's CFG weight, checked like the manifest's own."""
+    if guidance_weight is None:
+        return
+    if not guidance_weight >= 0:
+        raise SystemExit(f"--guidance-weight: expected a number >= 0, got {guidance_weight}")
+    planner.limits = planner.limits.model_copy(update={"guidance_weight": guidance_weight})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -238,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
         "--obstacle-guidance",
         type=float,
         default=None,
-        help="map-aware planning weight in [0, 1] (compdiffuser.obstacles; in-process only; default: the model's)",
+        help="map-aware planning weight in [0, 1] (compdiffuser.obstacles; default: the model's)",
     )
     parser.add_argument(
         "--compute-dtype",
@@ -259,19 +256,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     torch.set_num_threads(available_cpus())
+    if args.obstacle_guidance is not None and not 0 <= args.obstacle_guidance <= 1:
+        parser.error(f"--obstacle-guidance: expected a number in [0, 1], got {args.obstacle_guidance}")
 
     if args.target:
         planner = PlannerClient(args.target, model=args.model, timeout=300)
         info = planner.get_model()
         facts = ModelFacts(info.name, info.version, info.maze)
-        if args.guidance_weight is not None or args.obstacle_guidance is not None or args.compute_dtype != "float32":
-            raise SystemExit(
-                "--guidance-weight, --obstacle-guidance, --compute-dtype: only for an in-process model "
-                "(without --target)"
-            )
+        if args.guidance_weight is not None or args.compute_dtype != "float32":
+            raise SystemExit("--guidance-weight, --compute-dtype: only for an in-process model (without --target)")
     else:
         planner = Planner.load(resolve_model_dir(Path(args.model)), compute_dtype=args.compute_dtype)
-        override_limits(planner, args.guidance_weight, args.obstacle_guidance)
+        override_limits(planner, args.guidance_weight)
         facts = ModelFacts.of(planner)
     replan = None
     if args.max_replans is not None:
@@ -284,6 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         "num_candidates": args.num_candidates,
         "denoise_steps": args.denoise_steps,
         "replan": replan,
+        "obstacle_guidance": args.obstacle_guidance,
     }
     if args.replay is not None:
         if args.figures is None:
@@ -301,7 +298,6 @@ def main(argv: list[str] | None = None) -> int:
     )
     if not args.target:
         report["guidance_weight"] = planner.limits.guidance_weight
-        report["obstacle_guidance"] = planner.limits.obstacle_guidance
         report["compute_dtype"] = args.compute_dtype
     report["command"] = "python -m client.evaluate " + " ".join(argv if argv is not None else sys.argv[1:])
     print_report(report)

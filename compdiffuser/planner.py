@@ -87,6 +87,7 @@ class PlanResult:
     version: str
     timings: dict[str, float] = field(default_factory=dict)
     request_id: str = ""  # set by the service's client: the server-side id of the call that produced it
+    obstacle_guidance: float = 0.0  # the map-aware planning weight the plan used (0 = off)
 
 
 COMPUTE_DTYPES = ("float32", "bfloat16")
@@ -398,6 +399,7 @@ class Planner:
                 model=self.name,
                 version=self.version,
                 timings=dict(timings),
+                obstacle_guidance=settings.obstacle_guidance,
             )
             for i, (problem, chosen, trajectory, scores, best) in enumerate(results)
         ]

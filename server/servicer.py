@@ -96,6 +96,7 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
             mode=mode,
             num_candidates=request.num_candidates or None,
             denoise_steps=request.denoise_steps or None,
+            obstacle_guidance=request.obstacle_guidance if request.HasField("obstacle_guidance") else None,
         )
         seed = request.seed if request.HasField("seed") else None
         problem = planner.problem(list(request.start), list(request.goal), seed)
@@ -155,6 +156,7 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
             batch_size=pending.batch_size,
             candidate_scores=result.candidate_scores.tolist(),
             request_id=request_id,
+            obstacle_guidance=result.obstacle_guidance,
         )
         if result.chunks is not None:
             response.chunks.CopyFrom(to_tensor(result.chunks))

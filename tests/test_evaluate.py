@@ -86,11 +86,12 @@ def test_grid_writes_every_cell_and_resumes(model_dir, tmp_path, capsys):
     assert "candidates, " not in capsys.readouterr().out and "| 1 | 42 % · " in (out / "table.md").read_text()
 
 
-def test_command_line_overrides_of_the_planning_defaults(model_dir):
+def test_command_line_overrides_are_checked(model_dir):
     planner = Planner.load(model_dir)
-    evaluate.override_limits(planner, guidance_weight=1.0, obstacle_guidance=0.5)
-    assert (planner.limits.guidance_weight, planner.limits.obstacle_guidance) == (1.0, 0.5)
-    assert planner.settings().obstacle_guidance == 0.5  # what every plan of the run then uses
-    for guidance, obstacle in ((-1.0, None), (None, 1.5), (None, float("nan"))):
-        with pytest.raises(SystemExit, match="expected a number"):
-            evaluate.override_limits(planner, guidance, obstacle)
+    evaluate.override_limits(planner, guidance_weight=1.0)
+    assert planner.limits.guidance_weight == 1.0
+    with pytest.raises(SystemExit, match="--guidance-weight: expected a number >= 0"):
+        evaluate.override_limits(planner, -1.0)
+    for bad in ("1.5", "nan", "-0.1"):
+        with pytest.raises(SystemExit):
+            evaluate.main(["--model", str(model_dir), "--obstacle-guidance", bad])

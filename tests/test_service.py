@@ -101,6 +101,15 @@ def test_served_plan_equals_the_in_process_plan(server, client):
     np.testing.assert_allclose(remote.actions, local.actions, atol=1e-5)
 
 
+def test_map_aware_plan_over_the_wire(server, client):
+    default = client.plan(START, GOAL, num_chunks=2, num_candidates=2, denoise_steps=3, seed=1)
+    guided = client.plan(START, GOAL, num_chunks=2, num_candidates=2, denoise_steps=3, seed=1, obstacle_guidance=1.0)
+    assert (default.obstacle_guidance, guided.obstacle_guidance) == (0.0, 1.0)
+    local = server.repository.get("tiny").planner.plan(START, GOAL, 2, None, 2, 3, seed=1, obstacle_guidance=1.0)
+    np.testing.assert_allclose(guided.trajectory, local.trajectory, atol=1e-5)
+    assert not np.allclose(guided.trajectory, default.trajectory)
+
+
 def test_monolithic_model_and_defaults(client):
     result = client.plan(START, GOAL, model="tiny-dd", return_chunks=False)
     assert result.mode == "monolithic" and result.chunks is None
@@ -148,6 +157,8 @@ def test_reflection_lists_the_service(server):
         ({"num_candidates": 65}, InvalidArgument, "num_candidates: expected an integer in [1, 64], got 65"),
         ({"denoise_steps": 513}, InvalidArgument, "denoise_steps: expected an integer in [1, 512], got 513"),
         ({"mode": "monolithic"}, InvalidArgument, "mode: expected one of ['parallel'"),
+        ({"obstacle_guidance": 1.5}, InvalidArgument, "obstacle_guidance: expected a number in [0, 1], got 1.5"),
+        ({"obstacle_guidance": float("nan")}, InvalidArgument, "obstacle_guidance: expected a number in [0, 1]"),
         ({"model": "nope"}, NotFound, "model: expected one of ['tiny', 'tiny-dd'], got 'nope'"),
         ({"version": "v7"}, NotFound, "version: model tiny serves version 'v1', got 'v7'"),
     ],

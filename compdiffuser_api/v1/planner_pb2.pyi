@@ -32,7 +32,7 @@ class Tensor(_message.Message):
     def __init__(self, shape: _Optional[_Iterable[int]] = ..., values: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class PlanRequest(_message.Message):
-    __slots__ = ("model", "version", "start", "goal", "num_chunks", "mode", "num_candidates", "denoise_steps", "seed", "return_chunks")
+    __slots__ = ("model", "version", "start", "goal", "num_chunks", "mode", "num_candidates", "denoise_steps", "seed", "return_chunks", "obstacle_guidance")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     START_FIELD_NUMBER: _ClassVar[int]
@@ -43,6 +43,7 @@ class PlanRequest(_message.Message):
     DENOISE_STEPS_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     RETURN_CHUNKS_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLE_GUIDANCE_FIELD_NUMBER: _ClassVar[int]
     model: str
     version: str
     start: _containers.RepeatedScalarFieldContainer[float]
@@ -53,10 +54,11 @@ class PlanRequest(_message.Message):
     denoise_steps: int
     seed: int
     return_chunks: bool
-    def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ..., start: _Optional[_Iterable[float]] = ..., goal: _Optional[_Iterable[float]] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., seed: _Optional[int] = ..., return_chunks: _Optional[bool] = ...) -> None: ...
+    obstacle_guidance: float
+    def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ..., start: _Optional[_Iterable[float]] = ..., goal: _Optional[_Iterable[float]] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., seed: _Optional[int] = ..., return_chunks: _Optional[bool] = ..., obstacle_guidance: _Optional[float] = ...) -> None: ...
 
 class PlanResponse(_message.Message):
-    __slots__ = ("trajectory", "actions", "chunks", "score", "model", "version", "seed", "num_chunks", "mode", "num_candidates", "denoise_steps", "stride", "queue_seconds", "compute_seconds", "batch_size", "candidate_scores", "request_id")
+    __slots__ = ("trajectory", "actions", "chunks", "score", "model", "version", "seed", "num_chunks", "mode", "num_candidates", "denoise_steps", "stride", "queue_seconds", "compute_seconds", "batch_size", "candidate_scores", "request_id", "obstacle_guidance")
     TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     CHUNKS_FIELD_NUMBER: _ClassVar[int]
@@ -74,6 +76,7 @@ class PlanResponse(_message.Message):
     BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
     CANDIDATE_SCORES_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLE_GUIDANCE_FIELD_NUMBER: _ClassVar[int]
     trajectory: Tensor
     actions: Tensor
     chunks: Tensor
@@ -91,7 +94,8 @@ class PlanResponse(_message.Message):
     batch_size: int
     candidate_scores: _containers.RepeatedScalarFieldContainer[float]
     request_id: str
-    def __init__(self, trajectory: _Optional[_Union[Tensor, _Mapping]] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., chunks: _Optional[_Union[Tensor, _Mapping]] = ..., score: _Optional[float] = ..., model: _Optional[str] = ..., version: _Optional[str] = ..., seed: _Optional[int] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., stride: _Optional[int] = ..., queue_seconds: _Optional[float] = ..., compute_seconds: _Optional[float] = ..., batch_size: _Optional[int] = ..., candidate_scores: _Optional[_Iterable[float]] = ..., request_id: _Optional[str] = ...) -> None: ...
+    obstacle_guidance: float
+    def __init__(self, trajectory: _Optional[_Union[Tensor, _Mapping]] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., chunks: _Optional[_Union[Tensor, _Mapping]] = ..., score: _Optional[float] = ..., model: _Optional[str] = ..., version: _Optional[str] = ..., seed: _Optional[int] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., stride: _Optional[int] = ..., queue_seconds: _Optional[float] = ..., compute_seconds: _Optional[float] = ..., batch_size: _Optional[int] = ..., candidate_scores: _Optional[_Iterable[float]] = ..., request_id: _Optional[str] = ..., obstacle_guidance: _Optional[float] = ...) -> None: ...
 
 class ListModelsRequest(_message.Message):
     __slots__ = ()
