@@ -25,9 +25,12 @@ def evaluation_section(reports: list[dict]) -> str:
         "1000 steps; success is the mean over seeds of each seed's rate over its tasks × N episodes, ± the std "
         "over seeds.",
         "",
-        "| mode | control | n | candidates | denoising steps | guidance | seeds × episodes/task | success % | "
-        "task 1 | task 2 | task 3 | task 4 | task 5 | plan p50 s | plan p95 s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "Obstacle guidance > 0 is map-aware planning (`compdiffuser.obstacles`): the maze's wall map steers "
+        "every denoising step and ranks the candidates; 0 is the method as published.",
+        "",
+        "| mode | control | n | candidates | denoising steps | guidance | obstacle guidance | seeds × episodes/task | "
+        "success % | task 1 | task 2 | task 3 | task 4 | task 5 | plan p50 s | plan p95 s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in reports:
         by_task = r["success_by_task"]
@@ -35,7 +38,7 @@ def evaluation_section(reports: list[dict]) -> str:
         guidance = r.get("guidance_weight", "model's")  # reports before the field ran the model's weight
         lines.append(
             f"| {r['mode']} | {r['control']} | {r['num_chunks']} | {r['num_candidates']} | {r['denoise_steps']} | "
-            f"{guidance} | "
+            f"{guidance} | {r.get('obstacle_guidance', 0.0):g} | "
             f"{len(r['seeds'])} × {r['episodes_per_task']} | {r['success_mean']:.1f} ± {r['success_std']:.1f} | "
             f"{tasks} | {r['plan_latency_p50_s']:.3f} | {r['plan_latency_p95_s']:.3f} |"
         )

@@ -150,6 +150,7 @@ def evaluate(
         "num_chunks": settings["num_chunks"],  # of each episode's first plan; replans may use fewer
         "num_candidates": settings["num_candidates"],
         "denoise_steps": settings["denoise_steps"],
+        "obstacle_guidance": settings.get("obstacle_guidance", 0.0),
         "seeds": seeds,
         "episodes_per_task": episodes_per_task,
         "success_by_task": {str(t): float(np.mean(v)) for t, v in per_task.items()},

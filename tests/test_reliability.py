@@ -52,6 +52,8 @@ def plan_requests(draw) -> pb.PlanRequest:
     )
     if draw(st.booleans()):
         request.seed = draw(st.integers(0, 2**64 - 1))
+    if draw(st.integers(0, 3)) == 0:  # map-aware planning: in [0, 1], else INVALID_ARGUMENT
+        request.obstacle_guidance = draw(st.one_of(floats, st.sampled_from([0.0, 0.5, 1.0, 1.0000001, -1e-9])))
     # Keep the valid ones cheap (the fuzzer is about input handling) and the invalid ones invalid.
     if 0 < request.denoise_steps <= 512:
         request.denoise_steps = min(request.denoise_steps, 3)

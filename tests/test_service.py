@@ -426,12 +426,14 @@ def test_sighup_reloads_a_new_version(repo):
         process.wait(timeout=30)
 
 
-def wait_for_ports(process: subprocess.Popen) -> tuple[int, int]:
-    """The gRPC and metrics ports from the server's "serving on H:P, metrics on H:P" line."""
+def wait_for_ports(process: subprocess.Popen) -> tuple[int, int | None]:
+    """The gRPC and metrics ports from the server's "serving on H:P, metrics on H:P" line (metrics None
+    with --no-metrics)."""
     for line in process.stderr:
         if line.startswith("serving on"):
             words = line.split()
-            return int(words[2].rsplit(":", 1)[1].rstrip(",")), int(words[5].rsplit(":", 1)[1])
+            metrics = words[5].rsplit(":", 1)[1]
+            return int(words[2].rsplit(":", 1)[1].rstrip(",")), None if metrics == "None" else int(metrics)
     raise AssertionError("server did not start")
 
 
