@@ -96,6 +96,8 @@ def test_soak_runs_mixed_traffic_and_reloads_halfway(tmp_path, capsys):
     report = json.loads(out.read_text())
     assert report["reload"]["loaded"] == ["tiny/v1-soak"] and not report["reload"]["failed"]
     assert report["plans_served"] > 0 and not report["unexpected"]
-    assert {key.split("/")[0] for key in report["calls"]} == {"plan", "bad_plan", "query", "health"}
+    # 15 s of slow plans is a few dozen calls, so a kind drawn 10 % of the time may not come up at all.
+    kinds = {key.split("/")[0] for key in report["calls"]}
+    assert {"plan"} <= kinds <= {"plan", "bad_plan", "query", "health"} and len(kinds) >= 2
     assert report["rss_mib"]["end"] > 0 and report["threads"]["end"] > 0
     assert (tmp_path / "models" / "tiny").is_dir() and not (tmp_path / "models" / "tiny" / "v1-soak").exists()
