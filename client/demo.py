@@ -28,6 +28,13 @@ from client.plots import plot_plan
 from compdiffuser.mazes import get_maze, make_env
 
 
+def serving_ports(line: str) -> tuple[int, int | None]:
+    """(gRPC port, metrics port or None with --no-metrics) from the server's "serving on H:P, metrics on H:P"."""
+    words = line.split()
+    metrics = words[5].rsplit(":", 1)[1]
+    return int(words[2].rsplit(":", 1)[1].rstrip(",")), None if metrics == "None" else int(metrics)
+
+
 def start_server(
     models: Path, extra_args: tuple[str, ...] = (), startup_timeout: float = 300.0
 ) -> tuple[subprocess.Popen, int]:
@@ -45,7 +52,7 @@ def start_server(
         assert process.stderr is not None
         for line in process.stderr:
             if line.startswith("serving on") and "port" not in found:
-                found["port"] = int(line.split()[2].rsplit(":", 1)[1].rstrip(","))
+                found["port"] = serving_ports(line)[0]
             elif not line.startswith("serving on"):
                 sys.stderr.write(line)
 

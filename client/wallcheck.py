@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from client.episodes import densify
 from client.evaluate import resolve_model_dir
 from compdiffuser.mazes import MazeSpec, cell_to_xy, get_maze
 from compdiffuser.planner import PlanArgumentError, Planner
@@ -35,14 +36,6 @@ from compdiffuser.train import available_cpus
 
 RESET_NOISE = 1.0  # OGBench's per-axis reset noise, unit / 4 (method.md §9.3)
 SUBSTEPS = 4  # points checked per plan segment, so a jump across a wall between two clear frames counts
-
-
-def densify_segments(trajectory: np.ndarray, substeps: int) -> np.ndarray:
-    """(frames, 2) -> ((frames - 1) * substeps + 1, 2): ``substeps`` evenly spaced points per segment."""
-    a, b = trajectory[:-1], trajectory[1:]
-    fractions = np.arange(substeps) / substeps
-    dense = a[:, None] + fractions[None, :, None] * (b - a)[:, None]
-    return np.concatenate([dense.reshape(-1, trajectory.shape[1]), trajectory[-1:]])
 
 
 def parse_row(text: str) -> tuple[int, int]:
@@ -77,7 +70,7 @@ def check_row(planner: Planner, maze: MazeSpec, pairs: list[tuple], chunks: int 
         began = time.perf_counter()
         result = planner.plan(start, goal, num_chunks=chunks, mode=mode, seed=index, return_chunks=False, **settings)
         latencies.append(time.perf_counter() - began)
-        inside = maze.xy_in_wall(densify_segments(result.trajectory, SUBSTEPS))
+        inside = maze.xy_in_wall(densify(result.trajectory, SUBSTEPS))
         crossed.append(bool(inside.any()))
         shares.append(float(inside.mean()))
     return {

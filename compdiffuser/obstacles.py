@@ -54,7 +54,6 @@ class ClearanceField:
         signed = _box_distance(points, walls, half) - _box_distance(points, free, half)
         signed = signed.reshape(gx.shape)
         grad_y, grad_x = np.gradient(signed, resolution)
-        self.maze = maze
         self.low = torch.tensor(low, dtype=torch.float32)
         self.high = torch.tensor([xs[-1], ys[-1]], dtype=torch.float32)
         # (1, 3, rows, cols): signed distance and its x, y derivatives, for one grid_sample call

@@ -360,16 +360,16 @@ class Planner:
         results = []
         for index, problem in enumerate(problems):
             chunks = world[:, index]  # (n, candidates, H, D)
-            if settings.mode == MONOLITHIC_MODE:
-                scores, merged = torch.zeros(c), chunks[0]
+            monolithic = settings.mode == MONOLITHIC_MODE
+            scores = torch.zeros(c) if monolithic else junction_scores(chunks, self.geometry.overlap)
+            if settings.obstacle_guidance > 0:  # map-aware ranking looks at every candidate's merged plan
+                merged = chunks[0] if monolithic else self._merge(chunks)
+                best = int(rank_candidates(scores, self.clearance.violations(merged, self.limits.obstacle_margin))[0])
+                trajectory = merged[best]
             else:
-                scores = junction_scores(chunks, self.geometry.overlap)
-                merged = blend_chunks(chunks, self.geometry.overlap, self.limits.blend_beta)  # (candidates, T, D)
-            violations = None
-            if settings.obstacle_guidance > 0:
-                violations = self.clearance.violations(merged, self.limits.obstacle_margin)
-            best = int(rank_candidates(scores, violations)[0])
-            results.append((problem, chunks[:, best], merged[best], scores, best))
+                best = int(rank_candidates(scores)[0])
+                trajectory = chunks[0, best] if monolithic else self._merge(chunks[:, best])
+            results.append((problem, chunks[:, best], trajectory, scores, best))
         ranked = time.perf_counter()
 
         trajectories = torch.stack([r[2] for r in results])
@@ -403,6 +403,10 @@ class Planner:
             )
             for i, (problem, chosen, trajectory, scores, best) in enumerate(results)
         ]
+
+    def _merge(self, chunks: torch.Tensor) -> torch.Tensor:
+        """Blend chunks (n, ..., H, D) into plans (..., T, D)."""
+        return blend_chunks(chunks, self.geometry.overlap, self.limits.blend_beta)
 
     @property
     def clearance(self) -> ClearanceField:

@@ -29,6 +29,7 @@ from client.client import (
     Unauthenticated,
     Unavailable,
 )
+from client.demo import serving_ports
 from client.episodes import run_episode
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
@@ -427,13 +428,9 @@ def test_sighup_reloads_a_new_version(repo):
 
 
 def wait_for_ports(process: subprocess.Popen) -> tuple[int, int | None]:
-    """The gRPC and metrics ports from the server's "serving on H:P, metrics on H:P" line (metrics None
-    with --no-metrics)."""
     for line in process.stderr:
         if line.startswith("serving on"):
-            words = line.split()
-            metrics = words[5].rsplit(":", 1)[1]
-            return int(words[2].rsplit(":", 1)[1].rstrip(",")), None if metrics == "None" else int(metrics)
+            return serving_ports(line)
     raise AssertionError("server did not start")
 
 
