@@ -336,8 +336,12 @@ class Trainer:
         return (
             f"# {cfg.name} {version or cfg.version}\n\n"
             + unfinished
-            + f"CompDiffuser {'chunk denoiser' if cfg.architecture == 'chunk' else 'monolithic baseline'} for "
-            f"OGBench pointmaze-{cfg.data.maze}-{cfg.data.kind}, with an inverse-dynamics head.\n\n"
+            + (
+                "CompDiffuser chunk denoiser"
+                if cfg.architecture == "chunk"
+                else "Decision-Diffuser baseline (one monolithic denoiser, no composition)"
+            )
+            + f" for OGBench pointmaze-{cfg.data.maze}-{cfg.data.kind}, with an inverse-dynamics head.\n\n"
             "## Training\n\n"
             f"- data: {self.episodes} episodes regenerated with `python -m compdiffuser.data generate "
             f"--maze {cfg.data.maze} --kind {cfg.data.kind} --seed {cfg.data.seed}`\n"

@@ -1,0 +1,60 @@
+"""The models the repository ships (models/) and its Decision-Diffuser baselines (baselines/): each one loads
+with its hashes verified, its card states the parameter count the weights really have and the config that
+reproduces it, and it plans an OGBench task of its maze (short settings: this checks the weights are wired
+up, not how good the plan is)."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from compdiffuser.checkpoint import find_model_dirs
+from compdiffuser.mazes import get_maze
+from compdiffuser.planner import Planner
+
+ROOT = Path(__file__).resolve().parent.parent
+SHIPPED = [
+    pytest.param(versions[-1], id=f"{repo}/{name}")
+    for repo in ("models", "baselines")
+    for name, versions in find_model_dirs(ROOT / repo).items()
+]
+
+
+def test_the_default_model_of_the_quick_start_is_shipped():
+    names = {param.values[0].parent.name for param in SHIPPED}
+    assert "pointmaze-medium-stitch" in names, names
+
+
+@pytest.mark.parametrize("directory", SHIPPED)
+def test_a_shipped_model_loads_and_its_card_matches_its_weights(directory: Path):
+    planner = Planner.load(directory)  # verifies every file's sha256 against the manifest
+    card = (directory / "card.md").read_text()
+    stated = re.search(r"planner: ([\d,]+) parameters", card)
+    assert stated, f"{directory}/card.md does not state the planner's parameter count"
+    actual = sum(p.numel() for p in planner.denoiser.parameters())
+    assert int(stated.group(1).replace(",", "")) == actual
+    recipe = tomllib.loads((directory / "config.toml").read_text())
+    assert recipe["name"] == planner.name
+    assert recipe["data"]["maze"] == planner.manifest.data.maze
+    steps = re.search(r"planner: [\d,]+ parameters, ([\d,]+) steps", card)
+    assert steps and int(steps.group(1).replace(",", "")) == recipe["planner"]["steps"], "a shipped run is finished"
+    # The recipe in configs/ is the one the model was trained with (comments aside).
+    recipe_file = ROOT / "configs" / f"{planner.name}.toml"
+    assert recipe_file.exists(), f"no recipe {recipe_file.relative_to(ROOT)} for {planner.name}"
+    assert tomllib.loads(recipe_file.read_text()) == recipe
+
+
+@pytest.mark.parametrize("directory", SHIPPED)
+def test_a_shipped_model_plans_a_task_of_its_maze(directory: Path):
+    planner = Planner.load(directory)
+    start, goal = get_maze(planner.manifest.data.maze).task_xy(1)
+    result = planner.plan(start, goal, num_chunks=2, num_candidates=1, denoise_steps=4, seed=0)
+    assert result.trajectory.shape == (planner.plan_length(2), planner.state_dim)
+    assert np.isfinite(result.trajectory).all() and np.isfinite(result.actions).all()
+    np.testing.assert_allclose(result.trajectory[0], start, atol=1e-4)
+    np.testing.assert_allclose(result.trajectory[-1], goal, atol=1e-4)
+    assert np.abs(result.actions).max() <= 1.0
