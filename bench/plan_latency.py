@@ -10,9 +10,8 @@ speed-up over a reference-size network on the same plan — all measured side by
    the same run (utilisation %), and the default plan in float32 against bfloat16 autocast.
 4. The giant plan with the reference's 92.9M-parameter denoiser (method.md §2.8, random weights: only time is
    measured) at its own geometry (160-frame chunks, stride 1), beside ours on the same problem, chunk count,
-   mode, candidates and steps: our speed-up. The reference network needs minutes for a default plan on 2
-   cores, so both run with --reference-candidates (1) and --reference-steps (5) unless told otherwise; its
-   time grows about linearly in both, ours less than linearly, so the speed-up at the defaults is larger.
+   mode, candidates and steps (the model's defaults; --reference-candidates / --reference-steps shrink both
+   sides alike where a reference-size plan would take too long): our speed-up.
 The last line is the headline: the shipped giant default plan's p50 and the speed-up.
 """
 
@@ -98,8 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--models", type=Path, default=Path("models"))
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--reference-repeats", type=int, default=2)
-    parser.add_argument("--reference-candidates", type=int, default=1, help="candidates of the reference comparison")
-    parser.add_argument("--reference-steps", type=int, default=5, help="denoising steps of the reference comparison")
+    parser.add_argument("--reference-candidates", type=int, default=None, help="candidates of the reference plan")
+    parser.add_argument("--reference-steps", type=int, default=None, help="denoising steps of the reference plan")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--chunks", type=int, nargs="+", default=list(CHUNKS))
     parser.add_argument("--candidates", type=int, nargs="+", default=list(CANDIDATES))
@@ -175,7 +174,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"headline: {giant.name} default plan p50 {p50:.3f} s (reference-size comparison skipped)")
         return _write(args.json, report)
     reference = reference_planner(giant)
-    same = {"num_candidates": args.reference_candidates, "denoise_steps": args.reference_steps}
+    same = {
+        "num_candidates": args.reference_candidates or giant.candidate_limits[0],
+        "denoise_steps": args.reference_steps or giant.limits.denoise_steps,
+    }
     ours, theirs = measure([(giant, same), (reference, same)], args.reference_repeats)
     speedup = statistics.median(theirs) / statistics.median(ours)
     report["reference"] = {
@@ -187,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(
         f"\nsame plan ({giant.name}, {giant.limits.default_mode}, n = {giant.limits.default_num_chunks}, "
-        f"{args.reference_candidates} candidate(s) × {args.reference_steps} steps) with the reference-size "
+        f"{same['num_candidates']} candidates × {same['denoise_steps']} steps) with the reference-size "
         f"denoiser: {statistics.median(theirs):.2f} s vs ours {statistics.median(ours):.3f} s"
     )
     print(
