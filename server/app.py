@@ -77,6 +77,7 @@ class PlanningServer:
         self._batcher = Batcher(
             self.metrics, s.queue_size, s.batch_window_ms / 1000, s.max_batch_requests, s.max_batch_candidates
         )
+        self.repository.runner = self._batcher.run  # one thread runs PyTorch (server/batching.py)
         servicer = PlannerServicer(self.repository, self._batcher, s, reload=self.reload)
         planner_pb2_grpc.add_PlannerServicer_to_server(servicer, self._grpc)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self._grpc)

@@ -6,6 +6,13 @@ oldest request, waits up to the batch window for more requests with the same mod
 batched denoising pass; each request keeps its own seed, result and error. A caller who leaves — cancels
 or runs out of deadline — is withdrawn at once if still queued (its slot is freed), and between denoising
 steps a running batch drops such requests and stops computing when none is left.
+
+The compute thread is the only thread of the server that runs PyTorch: model loading and warm-up are handed
+to it too (``run``), between batches. With OpenMP (the CPU wheels), every thread that runs a parallel
+region keeps a team of worker threads for as long as it lives; once two such teams exist on a machine with
+fewer cores than their threads, OpenMP stops spinning at its barriers and every parallel region pays for
+a sleep and a wake-up. Measured on 2 cores, the default medium plan took 1.7 s on a second thread against
+0.5 s on the first (`tests/test_batching.py::test_torch_runs_only_on_the_compute_thread` guards this).
 """
 
 from __future__ import annotations
@@ -13,7 +20,9 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from compdiffuser.planner import PlanResult, PlanSettings, Problem
 from server.errors import Cancelled, DeadlineExceeded, QueueFull, Unavailable
@@ -73,6 +82,16 @@ class PendingPlan:
         self.done.set()
 
 
+@dataclass(eq=False)
+class _Job:
+    """Work other than a batch handed to the compute thread (loading and warming up a model)."""
+
+    fn: Callable[[], Any]
+    result: Any = None
+    error: BaseException | None = None
+    done: threading.Event = field(default_factory=threading.Event)
+
+
 class Batcher:
     def __init__(
         self, metrics: ServiceMetrics, queue_size: int, window_s: float, max_batch: int, max_batch_candidates: int
@@ -81,6 +100,7 @@ class Batcher:
         self.queue_size, self.window_s = queue_size, window_s
         self.max_batch, self.max_batch_candidates = max_batch, max_batch_candidates
         self._queue: list[PendingPlan] = []
+        self._jobs: list[_Job] = []
         self._admitted = 0  # queued + computing
         self._cond = threading.Condition()
         self._running = True
@@ -98,6 +118,32 @@ class Batcher:
             self._admitted += 1
             self._update_gauges()
             self._cond.notify()
+
+    def run(self, fn: Callable[[], Any]) -> Any:
+        """Run ``fn`` on the compute thread, between batches, and return its result (or raise its error).
+        Batches queued meanwhile wait until it returns."""
+        if threading.current_thread() is self._thread:
+            return fn()
+        job = _Job(fn)
+        with self._cond:
+            if not self._running:
+                raise Unavailable("the server is shutting down")
+            self._jobs.append(job)
+            self._cond.notify()
+        job.done.wait()
+        if job.error is not None:
+            raise job.error
+        return job.result
+
+    def _run_jobs(self) -> None:
+        with self._cond:
+            jobs, self._jobs = self._jobs, []
+        for job in jobs:
+            try:
+                job.result = job.fn()
+            except BaseException as error:  # handed back to the caller of run()
+                job.error = error
+            job.done.set()
 
     def withdraw(self, pending: PendingPlan, deadline_passed: bool) -> None:
         """The caller left: answer it and free its slot now if it is still queued; a running batch notices
@@ -122,8 +168,10 @@ class Batcher:
     # ---------------------------------------------------------------- compute
     def _take_batch(self) -> list[PendingPlan] | None:
         with self._cond:
-            while self._running and not self._queue:
+            while self._running and not self._queue and not self._jobs:
                 self._cond.wait()
+            if self._jobs:
+                return []  # other work first
             if not self._queue:
                 return None
             batch = [self._queue.pop(0)]
@@ -151,6 +199,9 @@ class Batcher:
             batch = self._take_batch()
             if batch is None:
                 return
+            if not batch:
+                self._run_jobs()
+                continue
             try:
                 self._compute(batch)
             except Exception as error:  # never let one batch take the compute thread down

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from compdiffuser.checkpoint import ModelLoadError, find_model_dirs
 from compdiffuser.planner import Planner
@@ -53,6 +55,9 @@ class ModelRepository:
         self.compute_dtype = compute_dtype
         self.pins = dict(pins or {})
         self.warmup = warmup
+        # Where loading and warm-up run: the server hands them to its compute thread (``Batcher.run``), so
+        # that one thread runs PyTorch (see server/batching.py); by default, the calling thread.
+        self.runner: Callable[[Callable[[], Any]], Any] = lambda fn: fn()
         self._served: dict[str, ServedModel] = {}
         self._lock = threading.Lock()  # serializes loads; reads of _served need no lock (atomic swap)
 
@@ -88,7 +93,7 @@ class ModelRepository:
                     if current is not None and current.directory == directory:
                         break  # already serving the best candidate
                     try:
-                        model = self._load(directory)
+                        model = self.runner(lambda directory=directory: self._load(directory))
                     except Exception as error:  # any failure of one version must not stop the others
                         failed.append(f"{key}: {error}")
                         log.error(
