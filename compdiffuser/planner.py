@@ -155,8 +155,8 @@ class Planner:
         """Load and verify ``models/<name>/<version>/``; raises ``ModelLoadError`` naming the bad file.
 
         ``compute_dtype="bfloat16"`` runs the denoiser's convolutions and matmuls under bfloat16 autocast
-        (weights and the sampler's arithmetic stay float32): faster on CPUs with AMX / AVX512-BF16, much
-        slower on CPUs without them."""
+        (weights and the sampler's arithmetic stay float32). It needs AMX / AVX512-BF16 to be fast at all, and
+        even with AMX the shipped models' default plans measured 0.88-0.91x float32 (docs/BENCHMARKS.md)."""
         directory = Path(directory)
         if not directory.is_dir():
             raise ModelLoadError(f"{directory}: not a directory")

@@ -38,8 +38,8 @@ class ServerSettings(BaseSettings):
     compute_threads: int | None = Field(None, ge=1, description="torch threads (default: the CPUs available)")
     compute_dtype: Literal["float32", "bfloat16"] = Field(
         "float32",
-        description="denoiser precision: bfloat16 autocast is faster only on CPUs with AMX or AVX512-BF16 "
-        "(docs/BENCHMARKS.md)",
+        description="denoiser precision: bfloat16 autocast needs AMX or AVX512-BF16 to be fast, and even with "
+        "AMX it measured slower than float32 on the shipped models (docs/BENCHMARKS.md)",
     )
     queue_size: int = Field(
         32, ge=1, description="admitted Plan requests waiting or computing; more get RESOURCE_EXHAUSTED"
