@@ -11,7 +11,7 @@ mkdir -p "$out"
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=(plan_latency service_overhead throughput)
 for name in "${names[@]}"; do
-  echo "== python -m bench.$name --json $out/$name.json ($(date -u +%FT%TZ), $(git rev-parse --short HEAD))" \
+  echo "== python -m bench.$name --json $out/$name.json ($(date -u +%FT%TZ), $(git describe --always --dirty))" \
     | tee "$out/$name.txt"
   $py -m bench."$name" --json "$out/$name.json" 2>&1 | tee -a "$out/$name.txt"
 done

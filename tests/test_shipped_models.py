@@ -14,6 +14,7 @@ import pytest
 
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.mazes import get_maze
+from compdiffuser.networks import count_parameters
 from compdiffuser.planner import Planner
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -35,8 +36,7 @@ def test_a_shipped_model_loads_and_its_card_matches_its_weights(directory: Path)
     card = (directory / "card.md").read_text()
     stated = re.search(r"planner: ([\d,]+) parameters", card)
     assert stated, f"{directory}/card.md does not state the planner's parameter count"
-    actual = sum(p.numel() for p in planner.denoiser.parameters())
-    assert int(stated.group(1).replace(",", "")) == actual
+    assert int(stated.group(1).replace(",", "")) == count_parameters(planner.denoiser)
     recipe = tomllib.loads((directory / "config.toml").read_text())
     assert recipe["name"] == planner.name
     assert recipe["data"]["maze"] == planner.manifest.data.maze
