@@ -8,6 +8,9 @@ speed-up over a reference-size network on the same plan — all measured side by
 2. For every model's default mode and chunk count: candidates {1, 5, 10, 40} × denoising steps {10, 20, 50}.
 3. Achieved FLOP/s of the denoiser during a default plan against this CPU's fp32 matmul peak, measured in
    the same run (utilisation %), and the default plan in float32 against bfloat16 autocast.
+   Interleaved with the default plan as well: the same plan with map-aware planning (``obstacle_guidance``
+   1, compdiffuser.obstacles), and the same plan with PyTorch's own Mish kernel instead of ours
+   (compdiffuser.networks.Mish), at the default and at 8 batched problems (what the server's batcher builds).
 4. The giant plan with the reference's 92.9M-parameter denoiser (method.md §2.8, random weights: only time is
    measured) at its own geometry (160-frame chunks, stride 1), beside ours on the same problem, chunk count,
    mode, candidates and steps (the model's defaults; --reference-candidates / --reference-steps shrink both
@@ -29,13 +32,14 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.mazes import get_maze
-from compdiffuser.networks import ChunkDenoiser, DenoiserConfig
+from compdiffuser.networks import ChunkDenoiser, DenoiserConfig, mish_kernel
 from compdiffuser.planner import Planner
 from compdiffuser.train import available_cpus
 
 CHUNKS = (1, 2, 4, 8, 12, 16)
 CANDIDATES = (1, 5, 10, 40)
 STEPS = (10, 20, 50)
+SECTIONS = ("sweeps", "flops", "bfloat16", "map-aware", "mish", "reference")
 
 
 def problem(planner: Planner) -> tuple[np.ndarray, np.ndarray]:
@@ -43,7 +47,10 @@ def problem(planner: Planner) -> tuple[np.ndarray, np.ndarray]:
     return get_maze(planner.manifest.data.maze).task_xy(1)
 
 
-def time_plan(planner: Planner, **settings) -> float:
+def time_plan(planner: Planner, batch: int = 0, **settings) -> float:
+    """Seconds of one plan, or with ``batch`` > 0 of one batched pass over that many problems."""
+    if batch:
+        return time_batch(planner, batch)
     start, goal = problem(planner)
     began = time.perf_counter()
     planner.plan(start, goal, seed=0, return_chunks=False, **settings)
@@ -59,6 +66,33 @@ def measure(configs: list[tuple[Planner, dict]], repeats: int) -> list[list[floa
         for index, (planner, settings) in enumerate(configs):
             times[index].append(time_plan(planner, **settings))
     return times
+
+
+class AtenMish:
+    """A planner whose plans run with PyTorch's own Mish kernel (for the side-by-side row)."""
+
+    def __init__(self, planner: Planner):
+        self.planner = planner
+
+    def __getattr__(self, name: str):
+        return getattr(self.planner, name)
+
+    def plan(self, *args, **kwargs):
+        with mish_kernel("aten"):
+            return self.planner.plan(*args, **kwargs)
+
+    def plan_batch(self, *args, **kwargs):
+        with mish_kernel("aten"):
+            return self.planner.plan_batch(*args, **kwargs)
+
+
+def time_batch(planner: Planner, problems: int) -> float:
+    """One batched sampling pass of ``problems`` copies of the benchmark problem at the model's defaults."""
+    start, goal = problem(planner)
+    batch = [planner.problem(start, goal, seed) for seed in range(problems)]
+    began = time.perf_counter()
+    planner.plan_batch(batch, planner.settings(), return_chunks=False)
+    return time.perf_counter() - began
 
 
 def summary(samples: list[float]) -> dict:
@@ -92,6 +126,51 @@ def reference_planner(like: Planner) -> Planner:
     return Planner(manifest, denoiser, like.invdyn)
 
 
+def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
+    peak = matmul_peak()
+    report["matmul_peak_flops"] = peak
+    print(f"\nfp32 matmul peak of this CPU: {peak / 1e9:.1f} GFLOP/s")
+    for planner in planners:
+        flops = plan_flops(planner)
+        p50 = statistics.median(measure([(planner, {})], repeats)[0])
+        utilisation = flops / p50 / peak
+        report["models"][planner.name].update(default_plan_flops=flops, default_plan_p50_s=p50, utilisation=utilisation)
+        print(
+            f"{planner.name:<28} default plan {flops / 1e9:8.2f} GFLOP in {p50:.3f} s = "
+            f"{flops / p50 / 1e9:6.1f} GFLOP/s ({utilisation:.0%} of peak)"
+        )
+
+
+def bfloat16_section(planners: list[Planner], report: dict, repeats: int) -> None:
+    print("\ndefault plan p50, float32 vs bfloat16 autocast (interleaved)")
+    for planner in planners:
+        fast = Planner(planner.manifest, planner.denoiser, planner.invdyn, planner.directory, "bfloat16")
+        exact, bf16 = (statistics.median(t) for t in measure([(planner, {}), (fast, {})], repeats))
+        report["models"][planner.name]["bfloat16"] = {"float32_p50_s": exact, "bfloat16_p50_s": bf16}
+        print(f"{planner.name:<28} {exact:.3f} s vs {bf16:.3f} s: {exact / bf16:.2f}x")
+
+
+def map_aware_section(planners: list[Planner], report: dict, repeats: int) -> None:
+    print("\ndefault plan p50 without vs with map-aware planning (obstacle_guidance 1, interleaved)")
+    for planner in planners:
+        pair = [(planner, {"obstacle_guidance": 0.0}), (planner, {"obstacle_guidance": 1.0})]
+        plain, aware = (statistics.median(t) for t in measure(pair, repeats))
+        report["models"][planner.name]["map_aware"] = {"off_p50_s": plain, "on_p50_s": aware}
+        print(f"{planner.name:<28} {plain:.3f} s vs {aware:.3f} s: {aware / plain:.2f}x the time")
+
+
+def mish_section(planners: list[Planner], report: dict, repeats: int) -> None:
+    print("\nMish kernel: PyTorch's vs ours (compdiffuser.networks.Mish), p50, interleaved")
+    for planner in planners:
+        aten = AtenMish(planner)
+        for batch in (0, 8):
+            pair = [(aten, {"batch": batch}), (planner, {"batch": batch})]
+            theirs, ours = (statistics.median(t) for t in measure(pair, repeats))
+            label = "default plan" if not batch else f"{batch} problems batched"
+            report["models"][planner.name].setdefault("mish", {})[label] = {"aten_p50_s": theirs, "ours_p50_s": ours}
+            print(f"{planner.name:<28} {label:<20} {theirs:.3f} s vs {ours:.3f} s: {theirs / ours:.2f}x")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.plan_latency", description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", type=Path, default=Path("models"))
@@ -104,6 +183,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--candidates", type=int, nargs="+", default=list(CANDIDATES))
     parser.add_argument("--steps", type=int, nargs="+", default=list(STEPS))
     parser.add_argument("--no-reference", action="store_true", help="skip the reference-size network")
+    parser.add_argument(
+        "--sections",
+        nargs="+",
+        choices=SECTIONS,
+        default=list(SECTIONS),
+        help="run only these parts (default: all); the headline needs 'flops' and 'reference'",
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     threads = args.threads or available_cpus()
@@ -117,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
 
     for planner in planners:
         entry: dict = {"version": planner.version, "chunks": {}, "grid": {}}
+        report["models"][planner.name] = entry
+        if "sweeps" not in args.sections:
+            continue
         configs = [(planner, {"mode": m, "num_chunks": n}) for m in planner.modes for n in args.chunks]
         for (_, s), samples in zip(configs, measure(configs, args.repeats), strict=True):
             entry["chunks"].setdefault(s["mode"], {})[s["num_chunks"]] = summary(samples)
@@ -146,32 +235,21 @@ def main(argv: list[str] | None = None) -> int:
             row = [entry["grid"].get(f"{c}x{k}", {}).get("p50_s") for k in args.steps]
             if row[0] is not None:
                 print(f"{c:<12}" + "".join(f"{v:>8.3f}" for v in row))
-        report["models"][planner.name] = entry
 
-    peak = matmul_peak()
-    report["matmul_peak_flops"] = peak
-    print(f"\nfp32 matmul peak of this CPU: {peak / 1e9:.1f} GFLOP/s")
-    for planner in planners:
-        flops = plan_flops(planner)
-        p50 = statistics.median(measure([(planner, {})], args.repeats)[0])
-        utilisation = flops / p50 / peak
-        report["models"][planner.name].update(default_plan_flops=flops, default_plan_p50_s=p50, utilisation=utilisation)
-        print(
-            f"{planner.name:<28} default plan {flops / 1e9:8.2f} GFLOP in {p50:.3f} s = "
-            f"{flops / p50 / 1e9:6.1f} GFLOP/s ({utilisation:.0%} of peak)"
-        )
-
-    print("\ndefault plan p50, float32 vs bfloat16 autocast (interleaved)")
-    for planner in planners:
-        fast = Planner(planner.manifest, planner.denoiser, planner.invdyn, planner.directory, "bfloat16")
-        exact, bf16 = (statistics.median(t) for t in measure([(planner, {}), (fast, {})], args.repeats))
-        report["models"][planner.name]["bfloat16"] = {"float32_p50_s": exact, "bfloat16_p50_s": bf16}
-        print(f"{planner.name:<28} {exact:.3f} s vs {bf16:.3f} s: {exact / bf16:.2f}x")
+    if "flops" in args.sections:
+        flops_section(planners, report, args.repeats)
+    if "bfloat16" in args.sections:
+        bfloat16_section(planners, report, args.repeats)
+    if "map-aware" in args.sections:
+        map_aware_section(planners, report, args.repeats)
+    if "mish" in args.sections:
+        mish_section(planners, report, args.repeats)
 
     giant = next((p for p in planners if p.manifest.data.maze == "giant"), planners[-1])
-    if args.no_reference:
-        p50 = report["models"][giant.name]["default_plan_p50_s"]
-        print(f"headline: {giant.name} default plan p50 {p50:.3f} s (reference-size comparison skipped)")
+    p50 = report["models"][giant.name].get("default_plan_p50_s")
+    if args.no_reference or "reference" not in args.sections:
+        if p50 is not None:
+            print(f"headline: {giant.name} default plan p50 {p50:.3f} s (reference-size comparison skipped)")
         return _write(args.json, report)
     reference = reference_planner(giant)
     same = {
@@ -192,10 +270,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{same['num_candidates']} candidates × {same['denoise_steps']} steps) with the reference-size "
         f"denoiser: {statistics.median(theirs):.2f} s vs ours {statistics.median(ours):.3f} s"
     )
-    print(
-        f"headline: {giant.name} default plan p50 {report['models'][giant.name]['default_plan_p50_s']:.3f} s, "
-        f"{speedup:.1f}x faster than the reference-size network on the same plan"
-    )
+    p50_text = f"default plan p50 {p50:.3f} s, " if p50 is not None else ""
+    print(f"headline: {giant.name} {p50_text}{speedup:.1f}x faster than the reference-size network on the same plan")
     return _write(args.json, report)
 
 

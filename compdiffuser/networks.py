@@ -7,11 +7,14 @@ rebuilds the reference's 92.9M-parameter network, and the tests pin its paramete
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from itertools import pairwise
 
 import torch
+import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
@@ -58,11 +61,45 @@ class FourierFeatures(nn.Module):
         return torch.cat([x, angles.sin(), angles.cos()], dim=-1)
 
 
+MISH_KERNELS = ("sigmoid", "aten")
+_mish_kernel = "sigmoid"
+
+
+@contextlib.contextmanager
+def mish_kernel(name: str) -> Iterator[None]:
+    """Run the block with another inference Mish kernel (``"aten"``: PyTorch's own), for side-by-side timing."""
+    global _mish_kernel
+    if name not in MISH_KERNELS:
+        raise ValueError(f"mish kernel: expected one of {list(MISH_KERNELS)}, got {name!r}")
+    previous, _mish_kernel = _mish_kernel, name
+    try:
+        yield
+    finally:
+        _mish_kernel = previous
+
+
+class Mish(nn.Module):
+    """Mish, ``x tanh(softplus(x))``, evaluated without gradients as ``x s (2 - s) / (1 + (1 - s)^2)`` with
+    ``s = sigmoid(x)``: the same function (tanh(log u) = (u^2 - 1)/(u^2 + 1) with u = 1 + e^x = 1/(1 - s)),
+    within 1e-6 of ``F.mish`` in float32 over all inputs, written as one sigmoid and a few in-place
+    passes. PyTorch's CPU Mish kernel is about ten times slower than its SiLU; this form makes a batched
+    denoiser forward about 10 % faster (``python -m bench.plan_latency`` times both). Training, where
+    autograd needs the intermediate values, uses ``F.mish``. No parameters, so checkpoints are unaffected.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _mish_kernel == "aten" or (x.requires_grad and torch.is_grad_enabled()):
+            return F.mish(x)
+        s = torch.sigmoid(x)
+        denominator = torch.sub(1.0, s).square_().add_(1.0)
+        return s.mul_(torch.sub(2.0, s)).div_(denominator).mul_(x)
+
+
 class ConvNormMish(nn.Sequential):
     """Conv1d (same padding) -> GroupNorm(8) -> Mish."""
 
     def __init__(self, cin: int, cout: int, kernel: int):
-        super().__init__(nn.Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(GROUPS, cout), nn.Mish())
+        super().__init__(nn.Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(GROUPS, cout), Mish())
 
 
 class ConditionedResBlock(nn.Module):
@@ -72,7 +109,7 @@ class ConditionedResBlock(nn.Module):
         super().__init__()
         self.block1 = ConvNormMish(cin, cout, kernel)
         self.block2 = ConvNormMish(cout, cout, kernel)
-        self.cond = nn.Sequential(nn.Linear(cond_dim, cond_hidden), nn.Mish(), nn.Linear(cond_hidden, cout))
+        self.cond = nn.Sequential(nn.Linear(cond_dim, cond_hidden), Mish(), nn.Linear(cond_hidden, cout))
         self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -159,9 +196,9 @@ class TemporalUNet(nn.Module):
 
 
 def _time_mlp(embed_dim: int, hidden: int, out_dim: int, depth: int) -> nn.Sequential:
-    layers: list[nn.Module] = [SinusoidalEmbedding(embed_dim), nn.Linear(embed_dim, hidden), nn.Mish()]
+    layers: list[nn.Module] = [SinusoidalEmbedding(embed_dim), nn.Linear(embed_dim, hidden), Mish()]
     for _ in range(depth - 2):
-        layers += [nn.Linear(hidden, hidden), nn.Mish()]
+        layers += [nn.Linear(hidden, hidden), Mish()]
     layers.append(nn.Linear(hidden, out_dim))
     return nn.Sequential(*layers)
 
@@ -209,7 +246,7 @@ class OverlapEncoder(nn.Module):
         for i, (din, dout) in enumerate(pairwise(dims)):
             head.append(nn.Linear(din, dout))
             if i < len(dims) - 2:
-                head.append(nn.Mish())
+                head.append(Mish())
         self.head = nn.Sequential(*head)
 
     def forward(self, overlap: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

@@ -5,7 +5,7 @@ import json
 import pytest
 from conftest import build_model_dir
 
-from bench import plan_latency, service_overhead, throughput, train_throughput
+from bench import forward_backends, plan_latency, service_overhead, throughput, train_throughput
 
 
 def test_train_throughput_runs(tmp_path):
@@ -56,6 +56,18 @@ def test_plan_latency_runs(tmp_path):
     assert set(report["models"]["tiny"]["chunks"]) == {"parallel", "autoregressive", "backward_autoregressive", "gsc"}
     assert 0 < report["models"]["tiny"]["utilisation"] < 1
     assert set(report["models"]["tiny"]["bfloat16"]) == {"float32_p50_s", "bfloat16_p50_s"}
+    assert report["models"]["tiny"]["map_aware"]["on_p50_s"] > 0
+    assert set(report["models"]["tiny"]["mish"]) == {"default plan", "8 problems batched"}
+
+
+def test_plan_latency_runs_only_the_sections_asked_for(tmp_path):
+    build_model_dir(tmp_path / "models")
+    out = tmp_path / "latency.json"
+    args = ["--models", str(tmp_path / "models"), "--repeats", "1", "--sections", "map-aware", "--json", str(out)]
+    assert plan_latency.main(args) == 0
+    tiny = json.loads(out.read_text())["models"]["tiny"]
+    assert "map_aware" in tiny
+    assert not tiny["chunks"] and "mish" not in tiny and "utilisation" not in tiny
 
 
 @pytest.mark.parametrize("bench", ["service_overhead", "throughput"])
@@ -101,3 +113,13 @@ def test_soak_runs_mixed_traffic_and_reloads_halfway(tmp_path, capsys):
     assert {"plan"} <= kinds <= {"plan", "bad_plan", "query", "health"} and len(kinds) >= 2
     assert report["rss_mib"]["end"] > 0 and report["threads"]["end"] > 0
     assert (tmp_path / "models" / "tiny").is_dir() and not (tmp_path / "models" / "tiny" / "v1-soak").exists()
+
+
+def test_forward_backends_runs_and_checks_outputs(tmp_path):
+    build_model_dir(tmp_path / "models")
+    out = tmp_path / "backends.json"
+    args = ["--models", str(tmp_path / "models"), "--rows", "3", "6", "--backends", "script", "--repeats", "2"]
+    assert forward_backends.main([*args, "--json", str(out)]) == 0
+    tiny = json.loads(out.read_text())["models"]["tiny"]
+    assert set(tiny["startup_s"]) == {"eager", "script"}
+    assert tiny["max_abs_diff"] < 1e-4  # the traced network computes the same function

@@ -11,10 +11,12 @@ from compdiffuser.networks import (
     FourierFeatures,
     InverseDynamics,
     InverseDynamicsConfig,
+    Mish,
     MonolithicConfig,
     MonolithicDenoiser,
     SinusoidalEmbedding,
     count_parameters,
+    mish_kernel,
 )
 
 
@@ -114,3 +116,40 @@ def test_monolithic_and_inverse_dynamics_shapes():
     assert mono(torch.randn(2, 24, 2), torch.tensor([1, 2])).shape == (2, 24, 2)
     inv = InverseDynamics(2, 2, InverseDynamicsConfig(hidden_dim=16, hidden_layers=2))
     assert inv(torch.randn(5, 2), torch.randn(5, 2)).shape == (5, 2)
+
+
+def test_inference_mish_is_torchs_mish():
+    x = torch.cat([torch.linspace(-60.0, 60.0, 200_001), torch.tensor([0.0, -0.0, 1e-30, -1e-30, 88.0, -104.0])])
+    exact = torch.nn.functional.mish(x)
+    with torch.inference_mode():
+        fast = Mish()(x)
+        with mish_kernel("aten"):
+            assert torch.equal(Mish()(x), exact)
+    assert (fast - exact).abs().max().item() <= 2e-6
+    far = (x.abs() > 1e-3) & (x.abs() < 20.0)  # relative error where mish(x) is well away from 0
+    assert ((fast - exact).abs()[far] / exact.abs()[far]).max().item() <= 1e-5
+    assert torch.isnan(Mish()(torch.tensor([float("nan")]))).all()
+
+
+def test_mish_gradients_are_torchs_and_the_input_is_untouched():
+    x = torch.randn(4, 8, 10, requires_grad=True)
+    before = x.detach().clone()
+    Mish()(x).sum().backward()
+    y = before.clone().requires_grad_(True)
+    torch.nn.functional.mish(y).sum().backward()
+    assert torch.equal(x.grad, y.grad)
+    with torch.no_grad():
+        Mish()(x)
+    assert torch.equal(x.detach(), before)
+
+
+def test_denoiser_output_does_not_depend_on_the_mish_kernel():
+    model = tiny_denoiser().eval()
+    x, t = torch.randn(3, HORIZON, 2), torch.full((3,), 40)
+    with torch.inference_mode():
+        fast = model(x, t, conditions(3))
+        with mish_kernel("aten"):
+            exact = model(x, t, conditions(3))
+    assert (fast - exact).abs().max().item() < 1e-5
+    with pytest.raises(ValueError, match="mish kernel: expected one of"), mish_kernel("tanh"):
+        pass

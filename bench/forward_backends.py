@@ -1,0 +1,144 @@
+"""Does a compiler pay for the denoiser on this CPU? One forward pass of each shipped model's chunk denoiser,
+eager against ``torch.compile`` (inductor) and frozen TorchScript, side by side in one run.
+
+    python -m bench.forward_backends [--models models] [--rows 30 240] [--backends eager compile script]
+
+Rows: 30 is one default plan's pass (10 candidates × 3 chunks, GSC), 240 what the server's batcher builds
+from 8 such requests. Every backend's output is checked against eager (max abs difference), and its start-up
+cost (compilation, tracing, first calls) is printed: a server pays it at every load and reload. It also
+prints how eager cost grows from the smallest to the largest row count, the ceiling on what batching
+requests can gain for a compute-bound plan. The last
+line is the headline: the best backend's speed-up over eager at the largest row count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from compdiffuser.checkpoint import find_model_dirs
+from compdiffuser.networks import ChunkConditions, ChunkDenoiser
+from compdiffuser.planner import Planner
+from compdiffuser.train import available_cpus
+
+BACKENDS = ("eager", "compile", "script")
+
+
+class FlatDenoiser(torch.nn.Module):
+    """The denoiser with its conditions as plain tensors, which tracing needs."""
+
+    def __init__(self, network: ChunkDenoiser):
+        super().__init__()
+        self.network = network
+
+    def forward(self, x, t, start_overlap, start_t, use_start, end_overlap, end_t, use_end, start_in, end_in):
+        conditions = ChunkConditions(start_overlap, start_t, use_start, end_overlap, end_t, use_end, start_in, end_in)
+        return self.network(x, t, conditions)
+
+
+def inputs(network: ChunkDenoiser, rows: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """A middle chunk's call at t = 250: both overlaps conditioned, nothing inpainted."""
+    g = torch.Generator().manual_seed(seed)
+    dim, horizon, overlap = network.state_dim, network.horizon, network.overlap
+    level = torch.full((rows,), 250, dtype=torch.long)
+    yes, no = torch.ones(rows, dtype=torch.bool), torch.zeros(rows, dtype=torch.bool)
+    x = torch.randn(rows, horizon, dim, generator=g)
+    start, end = torch.randn(rows, overlap, dim, generator=g), torch.randn(rows, overlap, dim, generator=g)
+    return x, level, start, level, yes, end, level, yes, no, no
+
+
+def build(backend: str, flat: FlatDenoiser, rows: list[int]):
+    """The backend's callable and its start-up seconds (including two calls at every row count)."""
+    began = time.perf_counter()
+    if backend == "eager":
+        fn = flat
+    elif backend == "compile":
+        fn = torch.compile(flat, dynamic=True)
+    else:
+        fn = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(flat, inputs(flat.network, rows[0]))))
+    for r in rows:
+        fn(*inputs(flat.network, r))
+        fn(*inputs(flat.network, r))
+    return fn, time.perf_counter() - began
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.forward_backends", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--models", type=Path, default=Path("models"))
+    parser.add_argument("--rows", type=int, nargs="+", default=[30, 240])
+    parser.add_argument("--backends", nargs="+", choices=BACKENDS, default=list(BACKENDS))
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(available_cpus())
+    backends = ["eager", *[b for b in args.backends if b != "eager"]]
+
+    planners = [Planner.load(v[-1]) for v in find_model_dirs(args.models).values()]
+    planners = [p for p in planners if isinstance(p.denoiser, ChunkDenoiser)]
+    if not planners:
+        raise SystemExit(f"no chunk models under {args.models}/")
+    report: dict = {"threads": torch.get_num_threads(), "repeats": args.repeats, "models": {}}
+    print(f"denoiser forward on {torch.get_num_threads()} CPU threads, medians of {args.repeats} interleaved calls")
+    best = ("eager", 1.0)
+    with torch.no_grad():
+        for planner in planners:
+            flat = FlatDenoiser(planner.denoiser).eval()
+            built = {b: build(b, flat, args.rows) for b in backends}
+            entry: dict = {"startup_s": {b: s for b, (_, s) in built.items()}, "rows": {}}
+            print(
+                f"\n{planner.name} {planner.version}: start-up "
+                + ", ".join(f"{b} {s:.1f} s" for b, (_, s) in built.items())
+            )
+            print(
+                f"{'rows':>6}"
+                + "".join(f"{b + ' ms':>14}" for b in backends)
+                + "".join(f"{b + ' x':>12}" for b in backends[1:])
+            )
+            for rows in args.rows:
+                a = inputs(planner.denoiser, rows, seed=1)
+                exact = flat(*a)
+                times: dict[str, list[float]] = {b: [] for b in backends}
+                for _ in range(args.repeats):
+                    for b in backends:
+                        began = time.perf_counter()
+                        built[b][0](*a)
+                        times[b].append(time.perf_counter() - began)
+                p50 = {b: statistics.median(v) for b, v in times.items()}
+                error = {b: float((built[b][0](*a) - exact).abs().max()) for b in backends}
+                entry["rows"][rows] = {"p50_s": p50, "max_abs_diff": error}
+                speedups = [p50["eager"] / p50[b] for b in backends[1:]]
+                print(
+                    f"{rows:>6}"
+                    + "".join(f"{p50[b] * 1e3:>14.2f}" for b in backends)
+                    + "".join(f"{x:>12.2f}" for x in speedups)
+                )
+                if rows == max(args.rows):
+                    for b, x in zip(backends[1:], speedups, strict=True):
+                        if x > best[1]:
+                            best = (b, x)
+            small, large = min(args.rows), max(args.rows)
+            if large > small:  # the most a batcher can gain when the plan is all network calls
+                eager = {r: entry["rows"][r]["p50_s"]["eager"] for r in (small, large)}
+                gain = large / small * eager[small] / eager[large]
+                entry["eager_batch_gain"] = gain
+                print(
+                    f"eager: {large} rows cost {eager[large] / eager[small]:.2f}x {small} rows, so batching "
+                    f"{large // small} passes into one gives at most {gain:.2f}x the throughput"
+                )
+            entry["max_abs_diff"] = max(max(r["max_abs_diff"].values()) for r in entry["rows"].values())
+            report["models"][planner.name] = entry
+    report["headline"] = {"backend": best[0], "speedup": best[1]}
+    print(f"headline: best backend at {max(args.rows)} rows is {best[0]}, {best[1]:.2f}x eager")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
