@@ -62,6 +62,8 @@ class FourierFeatures(nn.Module):
 
 
 MISH_KERNELS = ("sigmoid", "aten")
+MISH_MIN_ELEMENTS = 4096
+"""Below this size PyTorch's single kernel beats our five small ones (crossover measured at 2-4k elements)."""
 _mish_kernel = "sigmoid"
 
 
@@ -82,13 +84,14 @@ class Mish(nn.Module):
     """Mish, ``x tanh(softplus(x))``, evaluated without gradients as ``x s (2 - s) / (1 + (1 - s)^2)`` with
     ``s = sigmoid(x)``: the same function (tanh(log u) = (u^2 - 1)/(u^2 + 1) with u = 1 + e^x = 1/(1 - s)),
     within 1e-6 of ``F.mish`` in float32 over all inputs, written as one sigmoid and a few in-place
-    passes. PyTorch's CPU Mish kernel is about ten times slower than its SiLU; this form makes a batched
-    denoiser forward about 10 % faster (``python -m bench.plan_latency`` times both). Training, where
-    autograd needs the intermediate values, uses ``F.mish``. No parameters, so checkpoints are unaffected.
+    passes. PyTorch's CPU Mish kernel is about ten times slower than its SiLU; on tensors of a few thousand
+    elements and more this form is 2-2.5x faster than it (``python -m bench.plan_latency`` times whole plans
+    with both). Smaller tensors (the conditioning MLPs), and training, where autograd needs the intermediate
+    values, use ``F.mish``. No parameters, so checkpoints are unaffected.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if _mish_kernel == "aten" or (x.requires_grad and torch.is_grad_enabled()):
+        if _mish_kernel == "aten" or x.numel() < MISH_MIN_ELEMENTS or (x.requires_grad and torch.is_grad_enabled()):
             return F.mish(x)
         s = torch.sigmoid(x)
         denominator = torch.sub(1.0, s).square_().add_(1.0)

@@ -128,7 +128,10 @@ def test_inference_mish_is_torchs_mish():
     assert (fast - exact).abs().max().item() <= 2e-6
     far = (x.abs() > 1e-3) & (x.abs() < 20.0)  # relative error where mish(x) is well away from 0
     assert ((fast - exact).abs()[far] / exact.abs()[far]).max().item() <= 1e-5
-    assert torch.isnan(Mish()(torch.tensor([float("nan")]))).all()
+    with torch.inference_mode():
+        assert torch.isnan(Mish()(torch.full((8192,), float("nan")))).all()
+        small = torch.linspace(-5.0, 5.0, 100)  # below MISH_MIN_ELEMENTS: PyTorch's kernel, bit for bit
+        assert torch.equal(Mish()(small), torch.nn.functional.mish(small))
 
 
 def test_mish_gradients_are_torchs_and_the_input_is_untouched():
@@ -145,11 +148,13 @@ def test_mish_gradients_are_torchs_and_the_input_is_untouched():
 
 def test_denoiser_output_does_not_depend_on_the_mish_kernel():
     model = tiny_denoiser().eval()
-    x, t = torch.randn(3, HORIZON, 2), torch.full((3,), 40)
+    rows = 64  # enough that the first blocks' activations take the fast path (MISH_MIN_ELEMENTS)
+    x, t = torch.randn(rows, HORIZON, 2, generator=torch.Generator().manual_seed(0)), torch.full((rows,), 40)
     with torch.inference_mode():
-        fast = model(x, t, conditions(3))
+        fast = model(x, t, conditions(rows))
         with mish_kernel("aten"):
-            exact = model(x, t, conditions(3))
+            exact = model(x, t, conditions(rows))
+    assert not torch.equal(fast, exact)  # the two kernels did run (they round differently)
     assert (fast - exact).abs().max().item() < 1e-5
     with pytest.raises(ValueError, match="mish kernel: expected one of"), mish_kernel("tanh"):
         pass
