@@ -69,7 +69,8 @@ _mish_kernel = "sigmoid"
 
 @contextlib.contextmanager
 def mish_kernel(name: str) -> Iterator[None]:
-    """Run the block with another inference Mish kernel (``"aten"``: PyTorch's own), for side-by-side timing."""
+    """Run the block with another inference Mish kernel (``"aten"``: PyTorch's own), for side-by-side timing.
+    The switch is process-wide (every thread), so it is for benchmarks, not for a serving process."""
     global _mish_kernel
     if name not in MISH_KERNELS:
         raise ValueError(f"mish kernel: expected one of {list(MISH_KERNELS)}, got {name!r}")
@@ -87,11 +88,16 @@ class Mish(nn.Module):
     passes. PyTorch's CPU Mish kernel is about ten times slower than its SiLU; on tensors of a few thousand
     elements and more this form is 2-2.5x faster than it (``python -m bench.plan_latency`` times whole plans
     with both). Smaller tensors (the conditioning MLPs), and training, where autograd needs the intermediate
-    values, use ``F.mish``. No parameters, so checkpoints are unaffected.
+    values, use ``F.mish``, as do bfloat16 inputs. No parameters, so checkpoints are unaffected.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if _mish_kernel == "aten" or x.numel() < MISH_MIN_ELEMENTS or (x.requires_grad and torch.is_grad_enabled()):
+        if (
+            _mish_kernel == "aten"
+            or x.dtype != torch.float32  # bfloat16 would round at every one of the five passes
+            or x.numel() < MISH_MIN_ELEMENTS
+            or (x.requires_grad and torch.is_grad_enabled())
+        ):
             return F.mish(x)
         s = torch.sigmoid(x)
         denominator = torch.sub(1.0, s).square_().add_(1.0)

@@ -132,6 +132,8 @@ def test_inference_mish_is_torchs_mish():
         assert torch.isnan(Mish()(torch.full((8192,), float("nan")))).all()
         small = torch.linspace(-5.0, 5.0, 100)  # below MISH_MIN_ELEMENTS: PyTorch's kernel, bit for bit
         assert torch.equal(Mish()(small), torch.nn.functional.mish(small))
+        half = x.to(torch.bfloat16)  # bfloat16 too
+        assert torch.equal(Mish()(half), torch.nn.functional.mish(half))
 
 
 def test_mish_gradients_are_torchs_and_the_input_is_untouched():
