@@ -36,8 +36,10 @@ def evaluation_section(reports: list[dict]) -> str:
         by_task = r["success_by_task"]
         tasks = " | ".join(f"{by_task[str(t)]:.0f}" if str(t) in by_task else "—" for t in range(1, 6))
         guidance = r.get("guidance_weight", "model's")  # reports before the field ran the model's weight
-        if r["mode"] == "monolithic":
-            guidance = "none"  # the Decision-Diffuser baseline has no condition to guide (method.md §6.1)
+        if r["mode"] == "monolithic" or guidance is None:
+            # The Decision-Diffuser baseline has no condition to guide (method.md §6.1). Its reports before
+            # the field was null carry the manifest's unused weight.
+            guidance = "none"
         lines.append(
             f"| {r['mode']} | {r['control']} | {r['num_chunks']} | {r['num_candidates']} | {r['denoise_steps']} | "
             f"{guidance} | {r.get('obstacle_guidance', 0.0):g} | "

@@ -209,6 +209,10 @@ def override_limits(planner: Planner, guidance_weight: float | None) -> None:
     """``--guidance-weight``: overrides a loaded model's CFG weight, checked like the manifest's own."""
     if guidance_weight is None:
         return
+    if planner.manifest.architecture != "chunk":
+        raise SystemExit(
+            "--guidance-weight: this model is monolithic (the Decision-Diffuser baseline) and has no guidance"
+        )
     if not guidance_weight >= 0:
         raise SystemExit(f"--guidance-weight: expected a number >= 0, got {guidance_weight}")
     planner.limits = planner.limits.model_copy(update={"guidance_weight": guidance_weight})
@@ -298,7 +302,9 @@ def main(argv: list[str] | None = None) -> int:
         **episode_settings,
     )
     if not args.target:
-        report["guidance_weight"] = planner.limits.guidance_weight
+        # A monolithic model has no condition to guide (method.md §6.1): no weight, rather than the manifest's.
+        monolithic = planner.manifest.architecture != "chunk"
+        report["guidance_weight"] = None if monolithic else planner.limits.guidance_weight
         report["compute_dtype"] = args.compute_dtype
     report["command"] = "python -m client.evaluate " + " ".join(argv if argv is not None else sys.argv[1:])
     print_report(report)

@@ -95,3 +95,17 @@ def test_command_line_overrides_are_checked(model_dir):
     for bad in ("1.5", "nan", "-0.1"):
         with pytest.raises(SystemExit):
             evaluate.main(["--model", str(model_dir), "--obstacle-guidance", bad])
+
+
+def test_monolithic_reports_have_no_guidance_weight(monolithic_dir, tmp_path):
+    out = tmp_path / "report.json"
+    args = ["--model", str(monolithic_dir), "--tasks", "1", "--seeds", "0", "--episodes-per-task", "1"]
+    args += ["--num-candidates", "1", "--denoise-steps", "1", "--no-progress"]
+    assert evaluate.main([*args, "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["mode"] == "monolithic" and report["guidance_weight"] is None
+    assert card.main([str(monolithic_dir), str(out)]) == 0
+    assert "| monolithic | waypoints | " in (monolithic_dir / "card.md").read_text()
+    assert "| none |" in (monolithic_dir / "card.md").read_text()
+    with pytest.raises(SystemExit, match="--guidance-weight: this model is monolithic"):
+        evaluate.main([*args, "--guidance-weight", "1.0"])
