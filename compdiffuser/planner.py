@@ -9,8 +9,10 @@ This is the library's public entry point and the only object the gRPC service wr
 
 from __future__ import annotations
 
+import logging
 import math
 import secrets
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -46,6 +48,45 @@ from compdiffuser.obstacles import ClearanceField
 from compdiffuser.windows import Normalizer, WindowGeometry
 
 MAX_SEED = 2**63 - 1
+
+log = logging.getLogger(__name__)
+
+
+class _PlanningThreads:
+    """Warns once per process when plans run on a second live thread.
+
+    With PyTorch's OpenMP CPU builds every thread that runs a parallel region keeps its own team of worker
+    threads. Two teams on a machine with few cores make OpenMP stop spinning at its barriers, and every plan
+    got 2-3x slower here (docs/BENCHMARKS.md, "Service overhead"). The server plans on one compute thread;
+    library users get this warning instead of a silent slowdown.
+    """
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._threads: dict[int, threading.Thread] = {}
+        self.warned = False
+
+    def note(self) -> None:
+        current = threading.current_thread()
+        with self._lock:
+            if current.ident in self._threads and self._threads[current.ident] is current:
+                return
+            others = [t for t in self._threads.values() if t is not current and t.is_alive()]
+            self._threads = {t.ident: t for t in others if t.ident is not None}
+            self._threads[current.ident] = current
+            if not others or self.warned or torch.get_num_threads() == 1:
+                return
+            self.warned = True
+        log.warning(
+            "planning on thread %r while thread %r, which also planned, is alive: with PyTorch's OpenMP CPU "
+            "builds each such thread keeps its own worker team, which can make every plan 2-3x slower on few "
+            "cores; plan from one thread (as the server does) or set torch.set_num_threads(1)",
+            current.name,
+            others[0].name,
+        )
+
+
+PLANNING_THREADS = _PlanningThreads()
 
 
 class PlanArgumentError(ValueError):
@@ -320,6 +361,7 @@ class Planner:
         float32 rounding (batched kernels sum in another order; the guided denoising steps amplify that to
         about 1e-2 world units after 20 steps; in float64 batched and single plans are bitwise equal).
         """
+        PLANNING_THREADS.note()
         began = time.perf_counter()
         n, c = settings.num_chunks, settings.num_candidates
         dim = self.state_dim

@@ -1,6 +1,11 @@
+import logging
+import threading
+
 import numpy as np
 import pytest
+import torch
 
+import compdiffuser.planner as planner_module
 from compdiffuser.compose import MODES
 from compdiffuser.planner import PlanArgumentError, Planner
 
@@ -141,3 +146,31 @@ def test_bfloat16_compute_plans_close_to_float32(model_dir, monolithic_dir, mode
 def test_unknown_compute_dtype_is_refused(model_dir):
     with pytest.raises(ValueError, match="compute_dtype: expected one of"):
         Planner.load(model_dir, compute_dtype="float16")
+
+
+def _plan_on_thread(planner, name):
+    worker = threading.Thread(target=lambda: planner.plan([0.0, 0.0], [4.0, 4.0], seed=0), name=name)
+    worker.start()
+    worker.join()
+
+
+def test_planning_on_a_second_live_thread_warns_once(planner, monkeypatch, caplog):
+    monkeypatch.setattr(planner_module, "PLANNING_THREADS", planner_module._PlanningThreads())
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
+    planner.plan([0.0, 0.0], [4.0, 4.0], seed=0)
+    with caplog.at_level(logging.WARNING, logger="compdiffuser.planner"):
+        _plan_on_thread(planner, "worker-1")
+        _plan_on_thread(planner, "worker-2")
+    warnings = [r.getMessage() for r in caplog.records if r.name == "compdiffuser.planner"]
+    assert len(warnings) == 1
+    assert "'worker-1'" in warnings[0] and "'MainThread'" in warnings[0] and "2-3x slower" in warnings[0]
+
+
+def test_threads_that_plan_one_after_another_do_not_warn(planner, monkeypatch, caplog):
+    monkeypatch.setattr(planner_module, "PLANNING_THREADS", planner_module._PlanningThreads())
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
+    with caplog.at_level(logging.WARNING, logger="compdiffuser.planner"):
+        _plan_on_thread(planner, "first")  # it has exited (and its OpenMP team with it) before the next one
+        _plan_on_thread(planner, "second")
+        planner.plan([0.0, 0.0], [4.0, 4.0], seed=0)  # main is alive, but "second" has exited too
+    assert not [r for r in caplog.records if r.name == "compdiffuser.planner"]
