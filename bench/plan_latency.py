@@ -9,8 +9,8 @@ speed-up over a reference-size network on the same plan — all measured side by
 3. Achieved FLOP/s of the denoiser during a default plan against this CPU's fp32 matmul peak, measured in
    the same run (utilisation %), and the default plan in float32 against bfloat16 autocast.
    Interleaved with the default plan as well: the same plan with map-aware planning (``obstacle_guidance``
-   1, compdiffuser.obstacles), and the same plan with PyTorch's own Mish kernel instead of ours
-   (compdiffuser.networks.Mish), at the default and at 8 batched problems (what the server's batcher builds).
+   1, compdiffuser.obstacles), and the same plan without, with some and with all of the inference shortcuts
+   (compdiffuser.networks.InferenceShortcuts), alone and as 8 batched problems (what the batcher builds).
 4. The giant plan with the reference's 92.9M-parameter denoiser (method.md §2.8, random weights: only time is
    measured) at its own geometry (160-frame chunks, stride 1), beside ours on the same problem, chunk count,
    mode, candidates and steps (the model's defaults; --reference-candidates / --reference-steps shrink both
@@ -32,14 +32,14 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.mazes import get_maze
-from compdiffuser.networks import ChunkDenoiser, DenoiserConfig, mish_kernel
+from compdiffuser.networks import ChunkDenoiser, DenoiserConfig, inference_shortcuts
 from compdiffuser.planner import Planner
 from compdiffuser.train import available_cpus
 
 CHUNKS = (1, 2, 4, 8, 12, 16)
 CANDIDATES = (1, 5, 10, 40)
 STEPS = (10, 20, 50)
-SECTIONS = ("sweeps", "flops", "bfloat16", "map-aware", "mish", "reference")
+SECTIONS = ("sweeps", "flops", "bfloat16", "map-aware", "shortcuts", "reference")
 
 
 def problem(planner: Planner) -> tuple[np.ndarray, np.ndarray]:
@@ -68,21 +68,21 @@ def measure(configs: list[tuple[Planner, dict]], repeats: int) -> list[list[floa
     return times
 
 
-class AtenMish:
-    """A planner whose plans run with PyTorch's own Mish kernel (for the side-by-side row)."""
+class WithShortcuts:
+    """A planner whose plans run with the given inference shortcuts (compdiffuser.networks) on or off."""
 
-    def __init__(self, planner: Planner):
-        self.planner = planner
+    def __init__(self, planner: Planner, mish: bool, skip_unused_encoders: bool):
+        self.planner, self.flags = planner, {"mish": mish, "skip_unused_encoders": skip_unused_encoders}
 
     def __getattr__(self, name: str):
         return getattr(self.planner, name)
 
     def plan(self, *args, **kwargs):
-        with mish_kernel("aten"):
+        with inference_shortcuts(**self.flags):
             return self.planner.plan(*args, **kwargs)
 
     def plan_batch(self, *args, **kwargs):
-        with mish_kernel("aten"):
+        with inference_shortcuts(**self.flags):
             return self.planner.plan_batch(*args, **kwargs)
 
 
@@ -159,16 +159,26 @@ def map_aware_section(planners: list[Planner], report: dict, repeats: int) -> No
         print(f"{planner.name:<28} {plain:.3f} s vs {aware:.3f} s: {aware / plain:.2f}x the time")
 
 
-def mish_section(planners: list[Planner], report: dict, repeats: int) -> None:
-    print("\nMish kernel: PyTorch's vs ours (compdiffuser.networks.Mish), p50, interleaved")
+SHORTCUT_SETS = {"none": (False, False), "mish": (True, False), "mish + encoders": (True, True)}
+
+
+def shortcuts_section(planners: list[Planner], report: dict, repeats: int) -> None:
+    print(
+        "\ninference shortcuts (compdiffuser.networks.InferenceShortcuts): none, our Mish, our Mish + skipping "
+        "unused overlap encoders; p50 s, interleaved"
+    )
+    print(f"{'model':<28} {'plan':<20}" + "".join(f"{k:>17}" for k in SHORTCUT_SETS) + f"{'all / none':>12}")
     for planner in planners:
-        aten = AtenMish(planner)
         for batch in (0, 8):
-            pair = [(aten, {"batch": batch}), (planner, {"batch": batch})]
-            theirs, ours = (statistics.median(t) for t in measure(pair, repeats))
+            configs = [(WithShortcuts(planner, *flags), {"batch": batch}) for flags in SHORTCUT_SETS.values()]
+            p50 = [statistics.median(t) for t in measure(configs, repeats)]
             label = "default plan" if not batch else f"{batch} problems batched"
-            report["models"][planner.name].setdefault("mish", {})[label] = {"aten_p50_s": theirs, "ours_p50_s": ours}
-            print(f"{planner.name:<28} {label:<20} {theirs:.3f} s vs {ours:.3f} s: {theirs / ours:.2f}x")
+            report["models"][planner.name].setdefault("shortcuts", {})[label] = dict(
+                zip(SHORTCUT_SETS, p50, strict=True)
+            )
+            print(
+                f"{planner.name:<28} {label:<20}" + "".join(f"{v:>17.3f}" for v in p50) + f"{p50[0] / p50[-1]:>11.2f}x"
+            )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -242,8 +252,8 @@ def main(argv: list[str] | None = None) -> int:
         bfloat16_section(planners, report, args.repeats)
     if "map-aware" in args.sections:
         map_aware_section(planners, report, args.repeats)
-    if "mish" in args.sections:
-        mish_section(planners, report, args.repeats)
+    if "shortcuts" in args.sections:
+        shortcuts_section(planners, report, args.repeats)
 
     giant = next((p for p in planners if p.manifest.data.maze == "giant"), planners[-1])
     p50 = report["models"][giant.name].get("default_plan_p50_s")

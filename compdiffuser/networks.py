@@ -61,24 +61,36 @@ class FourierFeatures(nn.Module):
         return torch.cat([x, angles.sin(), angles.cos()], dim=-1)
 
 
-MISH_KERNELS = ("sigmoid", "aten")
 MISH_MIN_ELEMENTS = 4096
 """Below this size PyTorch's single kernel beats our five small ones (crossover measured at 2-4k elements)."""
-_mish_kernel = "sigmoid"
+
+
+@dataclass
+class InferenceShortcuts:
+    """Inference-only ways of computing the same function faster, both on by default.
+
+    ``mish``: ``Mish`` in its sigmoid form instead of PyTorch's kernel. ``skip_unused_encoders``: an overlap
+    encoder runs only on the rows that use its features (none in GSC, half of a guided batch) instead of on
+    every row with the unused ones zeroed afterwards.
+    """
+
+    mish: bool = True
+    skip_unused_encoders: bool = True
+
+
+SHORTCUTS = InferenceShortcuts()
 
 
 @contextlib.contextmanager
-def mish_kernel(name: str) -> Iterator[None]:
-    """Run the block with another inference Mish kernel (``"aten"``: PyTorch's own), for side-by-side timing.
+def inference_shortcuts(mish: bool = True, skip_unused_encoders: bool = True) -> Iterator[None]:
+    """Run the block with the given shortcuts on or off, for side-by-side timing (``bench.plan_latency``).
     The switch is process-wide (every thread), so it is for benchmarks, not for a serving process."""
-    global _mish_kernel
-    if name not in MISH_KERNELS:
-        raise ValueError(f"mish kernel: expected one of {list(MISH_KERNELS)}, got {name!r}")
-    previous, _mish_kernel = _mish_kernel, name
+    previous = (SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders)
+    SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders = mish, skip_unused_encoders
     try:
         yield
     finally:
-        _mish_kernel = previous
+        SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders = previous
 
 
 class Mish(nn.Module):
@@ -93,7 +105,7 @@ class Mish(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if (
-            _mish_kernel == "aten"
+            not SHORTCUTS.mish
             or x.dtype != torch.float32  # bfloat16 would round at every one of the five passes
             or x.numel() < MISH_MIN_ELEMENTS
             or (x.requires_grad and torch.is_grad_enabled())
@@ -228,6 +240,7 @@ class OverlapEncoder(nn.Module):
         input_octaves: int = 0,
     ):
         super().__init__()
+        self.out_dim = out_dim
         self.time = _time_mlp(time_dim, 4 * time_dim, time_dim, depth=2)
         self.features = FourierFeatures(state_dim, input_octaves)
         channels = [self.features.out_dim, *[base_dim * m for m in dim_mults]]
@@ -340,6 +353,25 @@ class ChunkConditions:
         )
 
 
+def _overlap_features(encoder: OverlapEncoder, overlap: torch.Tensor, t: torch.Tensor, use: torch.Tensor):
+    """(batch, out_dim) features of the rows with ``use``, zeros for the others.
+
+    With gradients (training) the encoder runs on every row and the unused rows are zeroed, as the reference
+    does. Without, it runs only on the rows that use it, which gives the same result (every layer works per
+    row) without the wasted work: in GSC no row uses an overlap, in a guided batch half of them do not.
+    """
+    if SHORTCUTS.skip_unused_encoders and not torch.is_grad_enabled():
+        rows = use.nonzero().squeeze(1)
+        if rows.numel() < use.numel():
+            if not rows.numel():
+                return overlap.new_zeros(use.shape[0], encoder.out_dim)
+            features = encoder(overlap[rows], t[rows])
+            out = features.new_zeros(use.shape[0], features.shape[1])
+            out[rows] = features
+            return out
+    return encoder(overlap, t) * use[:, None]
+
+
 class ChunkDenoiser(nn.Module):
     """Predicts the clean chunk x0 from a noisy chunk, its step t and the neighbours' noisy overlaps.
 
@@ -378,8 +410,8 @@ class ChunkDenoiser(nn.Module):
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, cond: ChunkConditions) -> torch.Tensor:
         """x: (batch, horizon, state_dim) noisy chunk, t: (batch,) -> x0 prediction of the same shape."""
-        start = self.start_encoder(cond.start_overlap, cond.start_t) * cond.use_start[:, None]
-        end = self.end_encoder(cond.end_overlap, cond.end_t) * cond.use_end[:, None]
+        start = _overlap_features(self.start_encoder, cond.start_overlap, cond.start_t, cond.use_start)
+        end = _overlap_features(self.end_encoder, cond.end_overlap, cond.end_t, cond.use_end)
         start_token = cond.start_inpainted[:, None] * self.token_on[None, :]
         end_token = cond.end_inpainted[:, None] * self.token_on[None, :]
         vector = torch.cat([self.time(t), start, end, start_token, end_token], dim=-1)

@@ -57,7 +57,8 @@ def test_plan_latency_runs(tmp_path):
     assert 0 < report["models"]["tiny"]["utilisation"] < 1
     assert set(report["models"]["tiny"]["bfloat16"]) == {"float32_p50_s", "bfloat16_p50_s"}
     assert report["models"]["tiny"]["map_aware"]["on_p50_s"] > 0
-    assert set(report["models"]["tiny"]["mish"]) == {"default plan", "8 problems batched"}
+    assert set(report["models"]["tiny"]["shortcuts"]) == {"default plan", "8 problems batched"}
+    assert set(report["models"]["tiny"]["shortcuts"]["default plan"]) == {"none", "mish", "mish + encoders"}
 
 
 def test_plan_latency_runs_only_the_sections_asked_for(tmp_path):
@@ -67,7 +68,7 @@ def test_plan_latency_runs_only_the_sections_asked_for(tmp_path):
     assert plan_latency.main(args) == 0
     tiny = json.loads(out.read_text())["models"]["tiny"]
     assert "map_aware" in tiny
-    assert not tiny["chunks"] and "mish" not in tiny and "utilisation" not in tiny
+    assert not tiny["chunks"] and "shortcuts" not in tiny and "utilisation" not in tiny
 
 
 @pytest.mark.parametrize("bench", ["service_overhead", "throughput"])

@@ -16,7 +16,7 @@ from compdiffuser.networks import (
     MonolithicDenoiser,
     SinusoidalEmbedding,
     count_parameters,
-    mish_kernel,
+    inference_shortcuts,
 )
 
 
@@ -123,7 +123,7 @@ def test_inference_mish_is_torchs_mish():
     exact = torch.nn.functional.mish(x)
     with torch.inference_mode():
         fast = Mish()(x)
-        with mish_kernel("aten"):
+        with inference_shortcuts(mish=False):
             assert torch.equal(Mish()(x), exact)
     assert (fast - exact).abs().max().item() <= 2e-6
     far = (x.abs() > 1e-3) & (x.abs() < 20.0)  # relative error where mish(x) is well away from 0
@@ -148,15 +148,40 @@ def test_mish_gradients_are_torchs_and_the_input_is_untouched():
     assert torch.equal(x.detach(), before)
 
 
-def test_denoiser_output_does_not_depend_on_the_mish_kernel():
+@pytest.mark.parametrize("shortcuts", [(True, False), (False, True), (True, True)])
+def test_inference_shortcuts_compute_the_same_function(shortcuts):
     model = tiny_denoiser().eval()
-    rows = 64  # enough that the first blocks' activations take the fast path (MISH_MIN_ELEMENTS)
-    x, t = torch.randn(rows, HORIZON, 2, generator=torch.Generator().manual_seed(0)), torch.full((rows,), 40)
+    rows = 64  # enough that the first blocks' activations take the fast Mish (MISH_MIN_ELEMENTS)
+    g = torch.Generator().manual_seed(0)
+    x, t = torch.randn(rows, HORIZON, 2, generator=g), torch.randint(0, 512, (rows,), generator=g)
+    cond = conditions(rows)
+    # every mix of sides: both overlaps, one, none (GSC), and inpainted ends in place of an overlap
+    cond.use_start[::2] = False
+    cond.use_end[::3] = False
+    cond.start_inpainted[::4] = True
+    cond.use_start[::4] = False
+    seen = []
+    model.start_encoder.register_forward_pre_hook(lambda module, args: seen.append(args[0].shape[0]))
     with torch.inference_mode():
-        fast = model(x, t, conditions(rows))
-        with mish_kernel("aten"):
-            exact = model(x, t, conditions(rows))
-    assert not torch.equal(fast, exact)  # the two kernels did run (they round differently)
+        with inference_shortcuts(*shortcuts):
+            fast = model(x, t, cond)
+        assert seen == [int(cond.use_start.sum()) if shortcuts[1] else rows]  # unused rows skipped, or not
+        with inference_shortcuts(False, False):
+            exact = model(x, t, cond)
+        none_used = cond.without_overlaps()
+        with inference_shortcuts(*shortcuts):
+            fast_none = model(x, t, none_used)
+        with inference_shortcuts(False, False):
+            exact_none = model(x, t, none_used)
+    if shortcuts[0]:
+        assert not torch.equal(fast, exact)  # our Mish did run (it rounds differently)
     assert (fast - exact).abs().max().item() < 1e-5
-    with pytest.raises(ValueError, match="mish kernel: expected one of"), mish_kernel("tanh"):
-        pass
+    assert (fast_none - exact_none).abs().max().item() < 1e-5
+    assert model.training is False
+
+
+def test_training_runs_every_encoder_row_with_gradients():
+    model = tiny_denoiser().train()
+    x, t, cond = torch.randn(4, HORIZON, 2), torch.full((4,), 40), conditions(4, use_start=False)
+    model(x, t, cond).sum().backward()
+    assert all(p.grad is not None for p in model.start_encoder.parameters())  # zeroed rows, but on the graph
