@@ -167,17 +167,20 @@ def shortcuts_section(planners: list[Planner], report: dict, repeats: int) -> No
         "\ninference shortcuts (compdiffuser.networks.InferenceShortcuts): none, our Mish, our Mish + skipping "
         "unused overlap encoders; p50 s, interleaved"
     )
-    print(f"{'model':<28} {'plan':<20}" + "".join(f"{k:>17}" for k in SHORTCUT_SETS) + f"{'all / none':>12}")
+    print(f"{'model':<28} {'plan':<26}" + "".join(f"{k:>17}" for k in SHORTCUT_SETS) + f"{'all / none':>12}")
     for planner in planners:
-        for batch in (0, 8):
-            configs = [(WithShortcuts(planner, *flags), {"batch": batch}) for flags in SHORTCUT_SETS.values()]
+        default = planner.settings().mode
+        modes = [default, *[m for m in ("parallel", "autoregressive") if m in planner.modes and m != default]]
+        cases = [(f"{m} plan" + (" (default)" if m == default else ""), {"mode": m}) for m in modes]
+        cases.append(("8 problems batched", {"batch": 8}))
+        for label, settings in cases:
+            configs = [(WithShortcuts(planner, *flags), settings) for flags in SHORTCUT_SETS.values()]
             p50 = [statistics.median(t) for t in measure(configs, repeats)]
-            label = "default plan" if not batch else f"{batch} problems batched"
             report["models"][planner.name].setdefault("shortcuts", {})[label] = dict(
                 zip(SHORTCUT_SETS, p50, strict=True)
             )
             print(
-                f"{planner.name:<28} {label:<20}" + "".join(f"{v:>17.3f}" for v in p50) + f"{p50[0] / p50[-1]:>11.2f}x"
+                f"{planner.name:<28} {label:<26}" + "".join(f"{v:>17.3f}" for v in p50) + f"{p50[0] / p50[-1]:>11.2f}x"
             )
 
 

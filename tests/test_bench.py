@@ -57,8 +57,9 @@ def test_plan_latency_runs(tmp_path):
     assert 0 < report["models"]["tiny"]["utilisation"] < 1
     assert set(report["models"]["tiny"]["bfloat16"]) == {"float32_p50_s", "bfloat16_p50_s"}
     assert report["models"]["tiny"]["map_aware"]["on_p50_s"] > 0
-    assert set(report["models"]["tiny"]["shortcuts"]) == {"default plan", "8 problems batched"}
-    assert set(report["models"]["tiny"]["shortcuts"]["default plan"]) == {"none", "mish", "mish + encoders"}
+    shortcuts = report["models"]["tiny"]["shortcuts"]
+    assert set(shortcuts) == {"autoregressive plan (default)", "parallel plan", "8 problems batched"}
+    assert all(set(row) == {"none", "mish", "mish + encoders"} for row in shortcuts.values())
 
 
 def test_plan_latency_runs_only_the_sections_asked_for(tmp_path):
