@@ -14,13 +14,13 @@ line is the headline: the best backend's speed-up over eager at the largest row 
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
 
 import torch
 
+from bench import write_report
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.networks import ChunkConditions, ChunkDenoiser
 from compdiffuser.planner import Planner
@@ -134,9 +134,7 @@ def main(argv: list[str] | None = None) -> int:
             report["models"][planner.name] = entry
     report["headline"] = {"backend": best[0], "speedup": best[1]}
     print(f"headline: best backend at {max(args.rows)} rows is {best[0]}, {best[1]:.2f}x eager")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    write_report(args.json, report)
     return 0
 
 

@@ -21,7 +21,6 @@ The last line is the headline: the shipped giant default plan's p50 and the spee
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
@@ -30,6 +29,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from bench import write_report
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.mazes import get_maze
 from compdiffuser.networks import ChunkDenoiser, DenoiserConfig, inference_shortcuts
@@ -263,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.no_reference or "reference" not in args.sections:
         if p50 is not None:
             print(f"headline: {giant.name} default plan p50 {p50:.3f} s (reference-size comparison skipped)")
-        return _write(args.json, report)
+        write_report(args.json, report)
+        return 0
     reference = reference_planner(giant)
     same = {
         "num_candidates": args.reference_candidates or giant.candidate_limits[0],
@@ -285,13 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p50_text = f"default plan p50 {p50:.3f} s, " if p50 is not None else ""
     print(f"headline: {giant.name} {p50_text}{speedup:.1f}x faster than the reference-size network on the same plan")
-    return _write(args.json, report)
-
-
-def _write(path: Path | None, report: dict) -> int:
-    if path:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(report, indent=2) + "\n")
+    write_report(args.json, report)
     return 0
 
 

@@ -11,13 +11,13 @@ remote / in-process of each model's default plan (target ≤ 1.05).
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
 
 import torch
 
+from bench import write_report
 from client.client import PlannerClient
 from client.demo import start_server
 from compdiffuser.checkpoint import find_model_dirs
@@ -65,9 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['model']:<28} {r['in_process_p50_s']:>17.4f} {r['grpc_p50_s']:>11.4f} {r['ratio']:>7.3f}")
     worst = max(rows, key=lambda r: r["ratio"])
     print(f"headline: gRPC / in-process p50 ratio {worst['ratio']:.3f} (worst model: {worst['model']}; target <= 1.05)")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"repeats": args.repeats, "rows": rows}, indent=2) + "\n")
+    write_report(args.json, {"repeats": args.repeats, "rows": rows})
     return 0
 
 

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import write_report
 from client.client import PlannerClient, PlannerError
 from client.demo import start_server
 from compdiffuser.checkpoint import find_model_dirs, read_manifest
@@ -185,9 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         "unexpected": unexpected,
     }
     print(json.dumps(report, indent=2))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    write_report(args.json, report)
     rss = report["rss_mib"]
     print(
         f"soak {elapsed / 60:.1f} min, {args.clients} clients: {sum(counts.values())} calls, "

@@ -12,7 +12,6 @@ is the headline: requests/s with batching over without at 8 clients (target ≥ 
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import threading
 import time
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import write_report
 from client.client import PlannerClient
 from client.demo import start_server
 from compdiffuser.mazes import get_maze
@@ -110,9 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         f"headline: batching gives {ratio:.2f}x the requests/s at {on8['clients']} clients (target >= 2.5); "
         f"p99 {on8['p99_s']:.3f} s {'<=' if fair else '>'} 8 x single-client p50 {8 * single:.3f} s"
     )
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"model": args.model, "seconds": args.seconds, **results}, indent=2) + "\n")
+    write_report(args.json, {"model": args.model, "seconds": args.seconds, **results})
     return 0
 
 

@@ -12,13 +12,13 @@ A row with the medium network at stride 1 shows what temporal striding saves on 
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
 
 import torch
 
+from bench import write_report
 from compdiffuser.config import TrainConfig, load_config
 from compdiffuser.diffusion import NoiseSchedule, chunk_denoiser_loss, monolithic_loss
 from compdiffuser.networks import (
@@ -162,9 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             f"headline: {shipped['config']} trains {ratio:.1f}x the samples/s of the reference-size network "
             f"({shipped['planner_samples_per_s']:.0f} vs {reference['planner_samples_per_s']:.1f})"
         )
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    write_report(args.json, result)
     return 0
 
 
