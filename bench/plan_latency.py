@@ -233,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             entry.setdefault("slope_s_per_chunk", {})[mode] = slope
             print(f"{mode:<24}" + "".join(f"{v:>8.3f}" for v in p50) + f"{slope:>10.4f}")
 
-        default_mode = planner.modes[0] if planner.manifest.architecture != "chunk" else planner.limits.default_mode
+        default_mode = planner.settings().mode
         grid = [
             (planner, {"mode": default_mode, "num_candidates": c, "denoise_steps": k})
             for c in args.candidates

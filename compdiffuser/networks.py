@@ -62,7 +62,7 @@ class FourierFeatures(nn.Module):
 
 
 MISH_MIN_ELEMENTS = 4096
-"""Below this size PyTorch's single kernel beats our five small ones (crossover measured at 2-4k elements)."""
+"""Below this size PyTorch's single kernel beats our five small ones (``python -m bench.denoiser_parts``)."""
 
 
 @dataclass
@@ -97,7 +97,7 @@ class Mish(nn.Module):
     """Mish, ``x tanh(softplus(x))``, evaluated without gradients as ``x s (2 - s) / (1 + (1 - s)^2)`` with
     ``s = sigmoid(x)``: the same function (tanh(log u) = (u^2 - 1)/(u^2 + 1) with u = 1 + e^x = 1/(1 - s)),
     within 1e-6 of ``F.mish`` in float32 over all inputs, written as one sigmoid and a few in-place
-    passes. PyTorch's CPU Mish kernel is about ten times slower than its SiLU; on tensors of a few thousand
+    passes. PyTorch's CPU Mish kernel is 8-9x slower than its SiLU; on tensors of a few thousand
     elements and more this form is 2-2.5x faster than it (``python -m bench.plan_latency`` times whole plans
     with both). Smaller tensors (the conditioning MLPs), and training, where autograd needs the intermediate
     values, use ``F.mish``, as do bfloat16 inputs. No parameters, so checkpoints are unaffected.
@@ -111,9 +111,14 @@ class Mish(nn.Module):
             or (x.requires_grad and torch.is_grad_enabled())
         ):
             return F.mish(x)
-        s = torch.sigmoid(x)
-        denominator = torch.sub(1.0, s).square_().add_(1.0)
-        return s.mul_(torch.sub(2.0, s)).div_(denominator).mul_(x)
+        return mish_sigmoid_form(x)
+
+
+def mish_sigmoid_form(x: torch.Tensor) -> torch.Tensor:
+    """``Mish``'s inference formula at any size: ``x s (2 - s) / (1 + (1 - s)^2)``, s = sigmoid(x)."""
+    s = torch.sigmoid(x)
+    denominator = torch.sub(1.0, s).square_().add_(1.0)
+    return s.mul_(torch.sub(2.0, s)).div_(denominator).mul_(x)
 
 
 class ConvNormMish(nn.Sequential):

@@ -63,17 +63,18 @@ class _PlanningThreads:
 
     def __init__(self):
         self._lock = threading.Lock()
-        self._threads: dict[int, threading.Thread] = {}
+        self._threads: list[threading.Thread] = []  # threads that planned, as last seen alive
         self.warned = False
 
     def note(self) -> None:
+        if self.warned:
+            return
         current = threading.current_thread()
         with self._lock:
-            if current.ident in self._threads and self._threads[current.ident] is current:
+            if current in self._threads:
                 return
-            others = [t for t in self._threads.values() if t is not current and t.is_alive()]
-            self._threads = {t.ident: t for t in others if t.ident is not None}
-            self._threads[current.ident] = current
+            others = [t for t in self._threads if t.is_alive()]
+            self._threads = [*others, current]
             if not others or self.warned or torch.get_num_threads() == 1:
                 return
             self.warned = True

@@ -5,7 +5,7 @@ import json
 import pytest
 from conftest import build_model_dir
 
-from bench import forward_backends, plan_latency, service_overhead, throughput, train_throughput
+from bench import denoiser_parts, forward_backends, plan_latency, service_overhead, throughput, train_throughput
 
 
 def test_train_throughput_runs(tmp_path):
@@ -125,3 +125,15 @@ def test_forward_backends_runs_and_checks_outputs(tmp_path):
     tiny = json.loads(out.read_text())["models"]["tiny"]
     assert set(tiny["startup_s"]) == {"eager", "script"}
     assert tiny["max_abs_diff"] < 1e-4  # the traced network computes the same function
+
+
+def test_denoiser_parts_runs(tmp_path):
+    build_model_dir(tmp_path / "models")
+    out = tmp_path / "parts.json"
+    assert (
+        denoiser_parts.main(["--models", str(tmp_path / "models"), "--rows", "4", "--repeats", "2", "--json", str(out)])
+        == 0
+    )
+    report = json.loads(out.read_text())
+    assert 0 < report["models"]["tiny"]["4"]["encoders_share"] < 1
+    assert set(report["mish_us"]["4096"]) == {"mish", "ours", "silu"}
