@@ -20,7 +20,7 @@ import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from compdiffuser.planner import PlanResult
-from compdiffuser_api.convert import MODE_TO_NAME, NAME_TO_MODE, from_tensor
+from compdiffuser_api.convert import MODE_TO_NAME, NAME_TO_MODE, NAME_TO_ROUTE, ROUTE_TO_NAME, from_tensor
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 
@@ -145,11 +145,16 @@ class PlannerClient:
         version: str | None = None,
         timeout: float | None = None,
         obstacle_guidance: float | None = None,
+        route: str | None = None,
     ) -> PlanResult:
         """Same arguments and result as ``Planner.plan``; ``None`` means the model's default."""
         if mode is not None and mode not in NAME_TO_MODE:
             raise InvalidArgument(
                 grpc.StatusCode.INVALID_ARGUMENT, f"mode: expected one of {sorted(NAME_TO_MODE)}, got {mode!r}"
+            )
+        if route is not None and route not in NAME_TO_ROUTE:
+            raise InvalidArgument(
+                grpc.StatusCode.INVALID_ARGUMENT, f"route: expected one of {sorted(NAME_TO_ROUTE)}, got {route!r}"
             )
         request = pb.PlanRequest(
             model=self.model if model is None else model,
@@ -161,6 +166,7 @@ class PlannerClient:
             num_candidates=num_candidates or 0,
             denoise_steps=denoise_steps or 0,
             return_chunks=return_chunks,
+            route=NAME_TO_ROUTE[route] if route else pb.ROUTE_UNSPECIFIED,
         )
         if seed is not None:
             request.seed = seed
@@ -190,6 +196,8 @@ class PlannerClient:
             },
             request_id=response.request_id,
             obstacle_guidance=response.obstacle_guidance,
+            route=ROUTE_TO_NAME.get(response.route, "off"),
+            waypoints=from_tensor(response.waypoints) if response.HasField("waypoints") else None,
         )
 
     def list_models(self) -> list[pb.ModelInfo]:

@@ -107,9 +107,13 @@ def run_episode(
     max_steps: int = 1000,
     env=None,
     obstacle_guidance: float | None = None,
+    route: str | None = None,
 ) -> EpisodeResult:
     """Reset OGBench task ``task_id`` under ``seed`` (start and goal get OGBench's reset noise), plan,
-    and drive the point for up to ``max_steps`` steps. ``None`` settings take the planner's defaults."""
+    and drive the point for up to ``max_steps`` steps. ``None`` settings take the planner's defaults.
+    A replan of a route plan (``route``, or the model's default route) recomputes the route from where the
+    agent is, with the first plan's chunks per segment; a plain plan replans with fewer chunks as it
+    progresses (the reference's rule)."""
     if control not in CONTROLS:
         raise ValueError(f"control: expected one of {list(CONTROLS)}, got {control!r}")
     replan = REPLAN_POLICIES[maze] if replan is None else replan
@@ -140,6 +144,7 @@ def run_episode(
             denoise_steps=denoise_steps,
             seed=seed + len(plans),
             **({} if obstacle_guidance is None else {"obstacle_guidance": obstacle_guidance}),
+            **({} if route is None else {"route": route}),
         )
         plan_seconds.append(time.perf_counter() - began)
         if not plans:
@@ -149,6 +154,7 @@ def run_episode(
                 num_candidates=result.num_candidates,
                 denoise_steps=result.denoise_steps,
                 obstacle_guidance=getattr(result, "obstacle_guidance", 0.0),
+                route=getattr(result, "route", "off"),
             )
         plans.append((step, result.trajectory))
         return densify(result.trajectory, result.stride), result.actions, result.stride, result.num_chunks
@@ -168,6 +174,8 @@ def run_episode(
             if drifted or overdue:
                 progress = max(0, step - plan_step - replan.waypoint_discount) / plan_length
                 chunks = max(1, math.ceil((1 - progress) * chunks_used))
+                if settings.get("route", "off") != "off":
+                    chunks = num_chunks  # the route is recomputed from here; segments keep their chunk count
                 new_waypoints, actions, stride, chunks_used = make_plan(step, xy, chunks)
                 fused = np.concatenate([fused[:step], new_waypoints])
                 plan_step, plan_length = step, len(new_waypoints)

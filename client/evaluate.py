@@ -72,6 +72,7 @@ def evaluate(
     figures: Path | None = None,
     progress: bool = True,
     obstacle_guidance: float | None = None,
+    route: str | None = None,
 ) -> dict:
     maze_name = facts.maze
     maze = get_maze(maze_name)
@@ -101,6 +102,7 @@ def evaluate(
                         replan=replan,
                         env=env,
                         obstacle_guidance=obstacle_guidance,
+                        route=route,
                     )
                     latencies.extend(result.plan_seconds)
                     settings = settings or result.settings
@@ -113,6 +115,7 @@ def evaluate(
                             "success": result.success,
                             "success_step": result.success_step,
                             "replans": result.replans,
+                            "steps": result.steps,
                         }
                     )
                     first_episode = seed == seeds[0] and episode == 0
@@ -151,12 +154,15 @@ def evaluate(
         "num_candidates": settings["num_candidates"],
         "denoise_steps": settings["denoise_steps"],
         "obstacle_guidance": settings.get("obstacle_guidance", 0.0),
+        "route": settings.get("route", "off"),
         "seeds": seeds,
         "episodes_per_task": episodes_per_task,
         "success_by_task": {str(t): float(np.mean(v)) for t, v in per_task.items()},
         "success_by_seed": {str(s): float(v) for s, v in per_seed.items()},
         "success_mean": float(np.mean(list(per_seed.values()))),
         "success_std": float(np.std(list(per_seed.values()))),
+        "success_steps_mean": _mean_or_none([r["success_step"] for r in records if r["success"]]),
+        "replans_mean": float(np.mean([r["replans"] for r in records])),
         "plan_latency_p50_s": float(np.percentile(latencies, 50)),
         "plan_latency_p95_s": float(np.percentile(latencies, 95)),
         "plans": len(latencies),
@@ -164,9 +170,14 @@ def evaluate(
     }
 
 
+def _mean_or_none(values: list) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
 def print_report(report: dict) -> None:
     print(
         f"{report['model']} {report['version']} on pointmaze-{report['maze']}-stitch: mode {report['mode']}, "
+        f"route {report.get('route', 'off')}, "
         f"{report['control']} control, n={report['num_chunks']}, {report['num_candidates']} candidates, "
         f"{report['denoise_steps']} denoising steps; seeds {report['seeds']}, "
         f"{report['episodes_per_task']} episodes per task"
@@ -178,7 +189,12 @@ def print_report(report: dict) -> None:
         f"plan latency p50 {report['plan_latency_p50_s']:.3f} s, p95 {report['plan_latency_p95_s']:.3f} s "
         f"over {report['plans']} plans"
     )
-    print(f"overall success {report['success_mean']:.1f} ± {report['success_std']:.1f} % (std over seeds)")
+    steps = report.get("success_steps_mean")
+    print(
+        f"overall success {report['success_mean']:.1f} ± {report['success_std']:.1f} % (std over seeds); "
+        f"mean success step {'—' if steps is None else f'{steps:.0f}'}, "
+        f"mean replans {report.get('replans_mean', 0.0):.2f}"
+    )
 
 
 def replay(
@@ -243,6 +259,12 @@ def main(argv: list[str] | None = None) -> int:
         help="map-aware planning weight in [0, 1] (compdiffuser.obstacles; default: the model's)",
     )
     parser.add_argument(
+        "--route",
+        choices=("off", "segments", "direct"),
+        default=None,
+        help="plan over the model's route graph (compdiffuser.routes; default: the model's)",
+    )
+    parser.add_argument(
         "--compute-dtype",
         choices=COMPUTE_DTYPES,
         default="float32",
@@ -286,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
         "denoise_steps": args.denoise_steps,
         "replan": replan,
         "obstacle_guidance": args.obstacle_guidance,
+        "route": args.route,
     }
     if args.replay is not None:
         if args.figures is None:

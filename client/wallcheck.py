@@ -13,6 +13,10 @@ and the mean share of such points. Rows:
 - ``task<K>`` (with ``--tasks``): OGBench task K's start and goal cells, the same noise, and the model's
   default chunk count (or ``--num-chunks``).
 
+With ``--route segments`` (or ``direct``) every plan goes over the model's route graph (compdiffuser.routes);
+``--route-spacings S ...`` repeats every row with the waypoints S env steps of route cost apart per chunk
+(rows labelled ``<row>@s<S>``), which is how the spacing in a manifest is chosen.
+
 Problems are drawn from ``--seed``, so two models (or two training snapshots) see the same problems.
 """
 
@@ -92,6 +96,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num-candidates", type=int, default=None)
     parser.add_argument("--denoise-steps", type=int, default=None)
     parser.add_argument("--obstacle-guidance", type=float, default=None, help="map-aware planning weight in [0, 1]")
+    parser.add_argument("--route", choices=("off", "segments", "direct"), default=None, help="default: the model's")
+    parser.add_argument(
+        "--route-spacings", type=float, nargs="+", default=None, help="waypoint spacings to compare (env steps)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="draws the problems")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -108,7 +116,10 @@ def main(argv: list[str] | None = None) -> int:
         "num_candidates": args.num_candidates,
         "denoise_steps": args.denoise_steps,
         "obstacle_guidance": args.obstacle_guidance,
+        "route": args.route,
     }
+    if args.route_spacings is not None and any(s <= 0 for s in args.route_spacings):
+        parser.error(f"--route-spacings: expected numbers > 0, got {args.route_spacings}")
     try:  # every setting through the planner's own validation, before any sampling
         for mode in modes:
             for _, chunks in args.cell_distances:
@@ -133,12 +144,23 @@ def main(argv: list[str] | None = None) -> int:
         "command": "python -m client.wallcheck " + " ".join(argv if argv is not None else sys.argv[1:]),
         "rows": {},
     }
+    if args.route_spacings:
+        rows = [
+            (f"{label}@s{spacing:g}", pairs, chunks, spacing)
+            for spacing in args.route_spacings
+            for label, pairs, chunks in rows
+        ]
+    else:
+        rows = [(label, pairs, chunks, None) for label, pairs, chunks in rows]
+    defaults = planner.limits
     work = [(mode, row) for mode in modes for row in rows]
-    for mode, (label, pairs, chunks) in tqdm(work, desc="wallcheck", unit="row"):
+    for mode, (label, pairs, chunks, spacing) in tqdm(work, desc="wallcheck", unit="row"):
+        planner.limits = defaults if spacing is None else defaults.model_copy(update={"route_spacing": spacing})
         report["rows"].setdefault(mode, {})[label] = check_row(planner, maze, pairs, chunks, mode, **settings)
+    planner.limits = defaults
 
     print(f"{planner.name} {planner.version}: % of plans through a wall ({args.problems} problems per row)")
-    labels = [label for label, _, _ in rows]
+    labels = [row[0] for row in rows]
     print("| mode | " + " | ".join(labels) + " |")
     print("|---" * (len(labels) + 1) + "|")
     for mode in modes:

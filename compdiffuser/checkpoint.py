@@ -79,6 +79,17 @@ class PlanningDefaults(BaseModel):
     )
     obstacle_margin: float = Field(0.7, ge=0.0, description="clearance from walls, world units (the agent radius)")
     input_margin: float = Field(0.1, ge=0.0, description="allowed excess beyond the data range, as a fraction of it")
+    route: Literal["off", "segments", "direct"] = Field(
+        "off",
+        description="planning over the model's route graph (compdiffuser.routes; needs routes.safetensors): 'off' = "
+        "plain composition (the method as published), 'segments' = waypoints along the graph's route with composed "
+        "chunks between them, 'direct' = the route itself, no diffusion (the ablation)",
+    )
+    route_segment_chunks: int = Field(1, ge=1, description="default chunks per segment between two waypoints")
+    route_spacing: float = Field(
+        70.0, gt=0.0, description="route cost (env steps) between waypoints, per chunk of a segment"
+    )
+    route_speed: float = Field(0.15, gt=0.0, description="route plans are re-timed to this speed (units per env step)")
 
 
 class DataInfo(BaseModel):

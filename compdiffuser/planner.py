@@ -45,9 +45,11 @@ from compdiffuser.diffusion import DDIMSampler, NoiseSchedule
 from compdiffuser.mazes import get_maze
 from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser
 from compdiffuser.obstacles import ClearanceField
+from compdiffuser.routes import ROUTES_FILE, Route, RouteError, RouteGraph, interpolate_at, retime, waypoints_along
 from compdiffuser.windows import Normalizer, WindowGeometry
 
 MAX_SEED = 2**63 - 1
+ROUTE_MODES = ("off", "segments", "direct")
 
 log = logging.getLogger(__name__)
 
@@ -130,6 +132,8 @@ class PlanResult:
     timings: dict[str, float] = field(default_factory=dict)
     request_id: str = ""  # set by the service's client: the server-side id of the call that produced it
     obstacle_guidance: float = 0.0  # the map-aware planning weight the plan used (0 = off)
+    route: str = "off"  # planning over the route graph: "off", "segments" or "direct" (ROUTE_MODES)
+    waypoints: np.ndarray | None = None  # (segments + 1, state_dim) with a route: start, waypoints, goal
 
 
 COMPUTE_DTYPES = ("float32", "bfloat16")
@@ -159,6 +163,19 @@ class PlanSettings:
     num_candidates: int
     denoise_steps: int
     obstacle_guidance: float = 0.0
+    route: str = "off"
+
+
+@dataclass
+class _Chosen:
+    """One problem's outcome before inverse dynamics: the chosen chunks, the merged (and, with a route,
+    re-timed) trajectory, the candidates' scores and the chosen one's, and the route's waypoints."""
+
+    chunks: torch.Tensor
+    trajectory: torch.Tensor
+    scores: torch.Tensor
+    score: float
+    waypoints: np.ndarray | None = None
 
 
 class Planner:
@@ -190,6 +207,7 @@ class Planner:
         margin = self.limits.input_margin * (high - low)
         self.accepted_low, self.accepted_high = low - margin, high + margin
         self._clearance: ClearanceField | None = None
+        self.routes: RouteGraph | None = None  # the dataset's waypoint graph, if the model directory has one
 
     # ---------------------------------------------------------------- loading
     @classmethod
@@ -216,7 +234,23 @@ class Planner:
         invdyn = InverseDynamics(manifest.state_dim, manifest.action_dim, manifest.invdyn)
         load_weights(directory / PLANNER_WEIGHTS, denoiser)
         load_weights(directory / INVDYN_WEIGHTS, invdyn)
-        return cls(manifest, denoiser, invdyn, directory, compute_dtype)
+        planner = cls(manifest, denoiser, invdyn, directory, compute_dtype)
+        if ROUTES_FILE in manifest.files:
+            try:
+                planner.routes = RouteGraph.load(directory / ROUTES_FILE, manifest.state_dim)
+            except ValueError as error:
+                raise ModelLoadError(f"{directory / ROUTES_FILE}: invalid route graph: {error}") from None
+        if manifest.planning.route != "off" and (planner.routes is None or manifest.architecture != "chunk"):
+            raise ModelLoadError(
+                f"{directory / 'manifest.json'}: planning.route is {manifest.planning.route!r}, which needs a chunk "
+                f"model with {ROUTES_FILE}; this one has none"
+            )
+        if manifest.architecture == "chunk" and manifest.planning.default_mode not in MODES:
+            raise ModelLoadError(
+                f"{directory / 'manifest.json'}: planning.default_mode: expected one of {list(MODES)}, "
+                f"got {manifest.planning.default_mode!r}"
+            )
+        return planner
 
     # ---------------------------------------------------------------- facts
     @property
@@ -238,6 +272,11 @@ class Planner:
     @property
     def modes(self) -> tuple[str, ...]:
         return MODES if self.manifest.architecture == "chunk" else (MONOLITHIC_MODE,)
+
+    @property
+    def route_modes(self) -> tuple[str, ...]:
+        """Route options this model accepts: all of ``ROUTE_MODES`` with a route graph, else ``off``."""
+        return ROUTE_MODES if self.routes is not None and self.manifest.architecture == "chunk" else ("off",)
 
     @property
     def candidate_limits(self) -> tuple[int, int]:
@@ -286,8 +325,14 @@ class Planner:
         num_candidates: int | None = None,
         denoise_steps: int | None = None,
         obstacle_guidance: float | None = None,
+        route: str | None = None,
     ) -> PlanSettings:
-        """Apply defaults and caps; raises ``PlanArgumentError`` for anything out of range."""
+        """Apply defaults and caps; raises ``PlanArgumentError`` for anything out of range. With a route,
+        ``num_chunks`` counts the chunks of each segment between two waypoints."""
+        route = self.limits.route if route is None else route
+        if route not in self.route_modes:
+            why = "" if self.routes is not None else " (this model has no route graph)"
+            raise PlanArgumentError("route", f"one of {list(self.route_modes)}{why}", repr(route))
         if obstacle_guidance is None:
             obstacle_guidance = self.limits.obstacle_guidance
         if isinstance(obstacle_guidance, bool) or not isinstance(obstacle_guidance, int | float | np.number):
@@ -300,10 +345,11 @@ class Planner:
         default_candidates, max_candidates = self.candidate_limits
         if mode not in self.modes:
             raise PlanArgumentError("mode", f"one of {list(self.modes)}", repr(mode))
+        default_chunks = limits.default_num_chunks if route == "off" else limits.route_segment_chunks
         return PlanSettings(
             num_chunks=self._integer(
                 "num_chunks",
-                limits.default_num_chunks if num_chunks is None else num_chunks,
+                default_chunks if num_chunks is None else num_chunks,
                 1,
                 limits.max_num_chunks,
             ),
@@ -318,6 +364,7 @@ class Planner:
                 self.sampler.schedule.steps,
             ),
             obstacle_guidance=float(obstacle_guidance),
+            route=route,
         )
 
     def problem(self, start: object, goal: object, seed: int | None = None) -> Problem:
@@ -339,12 +386,14 @@ class Planner:
         return_chunks: bool = True,
         on_step: StepHook | None = None,
         obstacle_guidance: float | None = None,
+        route: str | None = None,
     ) -> PlanResult:
         """Plan from ``start`` to ``goal`` (world units). ``None`` arguments take the model's defaults;
         ``seed=None`` draws one, reported in the result. ``on_step`` is called before each denoising step
         and may raise to abandon the plan. ``obstacle_guidance`` > 0 plans with the maze's wall map
-        (``compdiffuser.obstacles``)."""
-        settings = self.settings(num_chunks, mode, num_candidates, denoise_steps, obstacle_guidance)
+        (``compdiffuser.obstacles``). ``route`` ("segments" / "direct") plans along the model's route graph
+        (``compdiffuser.routes``); a start or goal the graph cannot route raises ``PlanArgumentError``."""
+        settings = self.settings(num_chunks, mode, num_candidates, denoise_steps, obstacle_guidance, route)
         problem = self.problem(start, goal, seed)
         return self.plan_batch([problem], settings, return_chunks=return_chunks, on_step=on_step)[0]
 
@@ -361,32 +410,73 @@ class Planner:
         Each problem's noise comes from its own seed, so its plan does not depend on its batch mates beyond
         float32 rounding (batched kernels sum in another order; the guided denoising steps amplify that to
         about 1e-2 world units after 20 steps; in float64 batched and single plans are bitwise equal).
+        With a route, every problem's segments are sampled in the same pass. A problem the route graph
+        cannot route raises ``PlanArgumentError`` for the whole batch (the service validates routes at
+        admission, one request at a time, so a batch never meets one).
         """
         PLANNING_THREADS.note()
+        timings: dict[str, float] = {}
         began = time.perf_counter()
-        n, c = settings.num_chunks, settings.num_candidates
-        dim = self.state_dim
-        starts = torch.as_tensor(np.stack([p.start for p in problems]), dtype=torch.float32)
-        goals = torch.as_tensor(np.stack([p.goal for p in problems]), dtype=torch.float32)
-        starts_n = self.normalizer.normalize(starts).repeat_interleave(c, dim=0)
-        goals_n = self.normalizer.normalize(goals).repeat_interleave(c, dim=0)
+        if settings.route == "off":
+            chosen = self._plan_plain(problems, settings, on_step, timings)
+        else:
+            chosen = self._plan_routes(problems, settings, on_step, timings)
+        ranked = time.perf_counter()
 
+        # Inverse dynamics on every consecutive frame pair of every plan, in one call (plans may differ in length).
+        normalized = [self.normalizer.normalize(c.trajectory) for c in chosen]
+        pairs_from = torch.cat([t[:-1] for t in normalized])
+        pairs_to = torch.cat([t[1:] for t in normalized])
+        actions = self.invdyn(pairs_from, pairs_to).clamp(-1.0, 1.0).split([len(t) - 1 for t in normalized])
+        finished = time.perf_counter()
+        timings["rank_blend_s"] = ranked - began - timings.get("sample_s", 0.0) - timings.get("route_s", 0.0)
+        timings.update(invdyn_s=finished - ranked, total_s=finished - began)
+        return [
+            PlanResult(
+                trajectory=c.trajectory.numpy().astype(np.float32),
+                actions=actions[i].numpy().astype(np.float32),
+                chunks=c.chunks.numpy().astype(np.float32) if return_chunks else None,
+                score=c.score,
+                candidate_scores=c.scores.numpy().astype(np.float32),
+                num_chunks=settings.num_chunks,
+                mode=settings.mode,
+                num_candidates=settings.num_candidates,
+                denoise_steps=settings.denoise_steps,
+                seed=problem.seed,
+                stride=self.geometry.stride,
+                model=self.name,
+                version=self.version,
+                timings=dict(timings),
+                obstacle_guidance=settings.obstacle_guidance,
+                route=settings.route,
+                waypoints=None if c.waypoints is None else c.waypoints.astype(np.float32),
+            )
+            for i, (problem, c) in enumerate(zip(problems, chosen, strict=True))
+        ]
+
+    def _sample(
+        self,
+        starts: torch.Tensor,
+        goals: torch.Tensor,
+        noise: torch.Tensor,
+        settings: PlanSettings,
+        on_step: StepHook | None,
+    ) -> torch.Tensor:
+        """One denoising pass over rows of world-unit ``starts``/``goals`` (rows, D), the candidates already
+        repeated; returns world-unit chunks (n, rows, H, D) with the endpoints written exactly."""
+        starts_n, goals_n = self.normalizer.normalize(starts), self.normalizer.normalize(goals)
         refine = self._obstacle_refiner(settings.obstacle_guidance) if settings.obstacle_guidance > 0 else None
         if settings.mode == MONOLITHIC_MODE:
-            horizon = self.plan_length(n)
-            noise = torch.cat([self._noise(p.seed, (c, horizon, dim)) for p in problems])
             samples = sample_monolithic(
                 self._network, self.sampler, starts_n, goals_n, settings.denoise_steps, noise, on_step, refine
             )[None]
         else:
-            horizon = self.geometry.horizon
-            noise = torch.cat([self._noise(p.seed, (n, c, horizon, dim)) for p in problems], dim=1)
             samples = compose(
                 self._network,
                 self.sampler,
                 starts_n,
                 goals_n,
-                n,
+                settings.num_chunks,
                 settings.mode,
                 settings.denoise_steps,
                 noise,
@@ -394,16 +484,31 @@ class Planner:
                 on_step,
                 refine,
             )
-        sampled = time.perf_counter()
-
-        world = self.normalizer.unnormalize(samples).view(samples.shape[0], len(problems), c, horizon, dim)
+        world = self.normalizer.unnormalize(samples)
         # The normalize/unnormalize round trip moves the endpoints by float rounding; put them back exactly.
-        world[0, :, :, 0] = starts[:, None]
-        world[-1, :, :, -1] = goals[:, None]
-        results = []
-        for index, problem in enumerate(problems):
+        world[0, :, 0] = starts
+        world[-1, :, -1] = goals
+        return world
+
+    def _plan_plain(self, problems, settings: PlanSettings, on_step, timings: dict) -> list[_Chosen]:
+        """Plain composition (the method as published): n chunks from start to goal, ranked by junctions."""
+        n, c, dim = settings.num_chunks, settings.num_candidates, self.state_dim
+        began = time.perf_counter()
+        starts = torch.as_tensor(np.stack([p.start for p in problems]), dtype=torch.float32)
+        goals = torch.as_tensor(np.stack([p.goal for p in problems]), dtype=torch.float32)
+        monolithic = settings.mode == MONOLITHIC_MODE
+        if monolithic:
+            horizon = self.plan_length(n)
+            noise = torch.cat([self._noise(p.seed, (c, horizon, dim)) for p in problems])
+        else:
+            horizon = self.geometry.horizon
+            noise = torch.cat([self._noise(p.seed, (n, c, horizon, dim)) for p in problems], dim=1)
+        samples = self._sample(starts.repeat_interleave(c, 0), goals.repeat_interleave(c, 0), noise, settings, on_step)
+        timings["sample_s"] = time.perf_counter() - began
+        world = samples.view(samples.shape[0], len(problems), c, horizon, dim)
+        chosen = []
+        for index in range(len(problems)):
             chunks = world[:, index]  # (n, candidates, H, D)
-            monolithic = settings.mode == MONOLITHIC_MODE
             scores = torch.zeros(c) if monolithic else junction_scores(chunks, self.geometry.overlap)
             if settings.obstacle_guidance > 0:  # map-aware ranking looks at every candidate's merged plan
                 merged = chunks[0] if monolithic else self._merge(chunks)
@@ -412,40 +517,85 @@ class Planner:
             else:
                 best = int(rank_candidates(scores)[0])
                 trajectory = chunks[0, best] if monolithic else self._merge(chunks[:, best])
-            results.append((problem, chunks[:, best], trajectory, scores, best))
-        ranked = time.perf_counter()
+            chosen.append(_Chosen(chunks[:, best], trajectory, scores, float(scores[best])))
+        return chosen
 
-        trajectories = torch.stack([r[2] for r in results])
-        normalized = self.normalizer.normalize(trajectories)
-        actions = self.invdyn(normalized[:, :-1], normalized[:, 1:]).clamp(-1.0, 1.0)
-        finished = time.perf_counter()
+    def route(self, start: np.ndarray, goal: np.ndarray) -> Route:
+        """The route graph's route from ``start`` to ``goal``; ``PlanArgumentError`` naming the field when the
+        graph has none (a point too far from every node, or in a part not connected to the other)."""
+        if self.routes is None:
+            raise PlanArgumentError("route", "'off' (this model has no route graph)", "a route")
+        try:
+            return self.routes.route(start, goal)
+        except RouteError as error:
+            raise PlanArgumentError(error.field, error.expected, error.given) from None
 
-        timings = {
-            "sample_s": sampled - began,
-            "rank_blend_s": ranked - sampled,
-            "invdyn_s": finished - ranked,
-            "total_s": finished - began,
-        }
-        return [
-            PlanResult(
-                trajectory=trajectory.numpy().astype(np.float32),
-                actions=actions[i].numpy().astype(np.float32),
-                chunks=chosen.numpy().astype(np.float32) if return_chunks else None,
-                score=float(scores[best]),
-                candidate_scores=scores.numpy().astype(np.float32),
-                num_chunks=n,
-                mode=settings.mode,
-                num_candidates=c,
-                denoise_steps=settings.denoise_steps,
-                seed=problem.seed,
-                stride=self.geometry.stride,
-                model=self.name,
-                version=self.version,
-                timings=dict(timings),
-                obstacle_guidance=settings.obstacle_guidance,
-            )
-            for i, (problem, chosen, trajectory, scores, best) in enumerate(results)
-        ]
+    def _plan_routes(self, problems, settings: PlanSettings, on_step, timings: dict) -> list[_Chosen]:
+        """Plan along the route graph: waypoints every ``route_spacing`` × n env steps of route cost, one
+        composition of n chunks per segment with both ends pinned at the waypoints (every segment and candidate
+        of every problem in one pass), the best candidate of each segment, segments joined at the waypoints,
+        and the whole re-timed to ``route_speed``. ``direct`` follows the route's own polyline instead."""
+        n, c, dim = settings.num_chunks, settings.num_candidates, self.state_dim
+        began = time.perf_counter()
+        routes = [self.route(p.start, p.goal) for p in problems]
+        spacing = self.limits.route_spacing * n
+        waypoints = [waypoints_along(r, spacing) for r in routes]
+        frame_distance = self.limits.route_speed * self.geometry.stride
+        timings["route_s"] = time.perf_counter() - began
+        if settings.route == "direct":
+            chosen = []
+            for route, points in zip(routes, waypoints, strict=True):
+                trajectory = torch.as_tensor(retime(route.points, frame_distance), dtype=torch.float32)
+                no_chunks = torch.zeros(0, self.geometry.horizon, dim)
+                chosen.append(_Chosen(no_chunks, trajectory, torch.zeros(0), 0.0, points))
+            return chosen
+
+        sampled = time.perf_counter()
+        horizon, overlap = self.geometry.horizon, self.geometry.overlap
+        seg_starts = torch.as_tensor(np.concatenate([w[:-1] for w in waypoints]), dtype=torch.float32)
+        seg_goals = torch.as_tensor(np.concatenate([w[1:] for w in waypoints]), dtype=torch.float32)
+        counts = [len(w) - 1 for w in waypoints]
+        noise = torch.cat(
+            [self._noise(p.seed, (n, k * c, horizon, dim)) for p, k in zip(problems, counts, strict=True)], dim=1
+        )
+        world = self._sample(
+            seg_starts.repeat_interleave(c, 0), seg_goals.repeat_interleave(c, 0), noise, settings, on_step
+        )
+        timings["sample_s"] = time.perf_counter() - sampled
+        world = world.view(n, sum(counts), c, horizon, dim)
+        merged = self._merge(world)  # (segments, candidates, T, D)
+        # Ranking per segment: junction inconsistency (n > 1), wall violations first with map-aware planning,
+        # and the distance from the route between the segment's waypoints to break ties (single chunks).
+        junctions = junction_scores(world.reshape(n, -1, horizon, dim), overlap).view(-1, c)
+        violations = None
+        if settings.obstacle_guidance > 0:
+            violations = self.clearance.violations(merged.reshape(-1, *merged.shape[2:]), self.limits.obstacle_margin)
+            violations = violations.view(-1, c)
+        chosen, first = [], 0
+        for route, points, k in zip(routes, waypoints, counts, strict=True):
+            costs = np.linspace(0.0, route.total_cost, k + 1)
+            pieces, chunks, scores, total = [], [], [], 0.0
+            for j in range(k):
+                segment = first + j
+                reference = torch.as_tensor(
+                    interpolate_at(route.points, route.cost, np.linspace(costs[j], costs[j + 1], 32)),
+                    dtype=torch.float32,
+                )
+                deviation = torch.cdist(merged[segment], reference.expand(c, -1, -1)).min(dim=2).values.mean(dim=1)
+                order = torch.sort(deviation, stable=True).indices
+                order = order[torch.sort(junctions[segment, order], stable=True).indices]
+                if violations is not None:
+                    order = order[torch.sort(violations[segment, order], stable=True).indices]
+                best = int(order[0])
+                pieces.append(merged[segment, best] if j == 0 else merged[segment, best, 1:])
+                chunks.append(world[:, segment, best])
+                scores.append(junctions[segment])
+                total += float(junctions[segment, best])
+            first += k
+            path = torch.cat(pieces).double().numpy()
+            trajectory = torch.as_tensor(retime(path, frame_distance), dtype=torch.float32)
+            chosen.append(_Chosen(torch.cat(chunks), trajectory, torch.cat(scores), total, points))
+        return chosen
 
     def _merge(self, chunks: torch.Tensor) -> torch.Tensor:
         """Blend chunks (n, ..., H, D) into plans (..., T, D)."""

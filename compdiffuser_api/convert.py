@@ -14,6 +14,8 @@ MODE_TO_NAME = {
     pb.MONOLITHIC: "monolithic",
 }
 NAME_TO_MODE = {name: mode for mode, name in MODE_TO_NAME.items()}
+ROUTE_TO_NAME = {pb.ROUTE_OFF: "off", pb.ROUTE_SEGMENTS: "segments", pb.ROUTE_DIRECT: "direct"}
+NAME_TO_ROUTE = {name: route for route, name in ROUTE_TO_NAME.items()}
 
 
 def to_tensor(array: np.ndarray) -> pb.Tensor:

@@ -9,7 +9,7 @@ import uuid
 import grpc
 
 from compdiffuser.planner import PlanArgumentError
-from compdiffuser_api.convert import MODE_TO_NAME, NAME_TO_MODE, to_tensor
+from compdiffuser_api.convert import MODE_TO_NAME, NAME_TO_MODE, NAME_TO_ROUTE, ROUTE_TO_NAME, to_tensor
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 from server.batching import Batcher, PendingPlan
@@ -47,6 +47,10 @@ def model_info(model: ServedModel, settings: ServerSettings) -> pb.ModelInfo:
         state_high=list(planner.accepted_high),
         sha256=dict(manifest.files),
         maze=manifest.data.maze,
+        has_route_graph=planner.routes is not None,
+        route_graph_nodes=0 if planner.routes is None else planner.routes.num_nodes,
+        routes=[NAME_TO_ROUTE[r] for r in planner.route_modes],
+        default_route=NAME_TO_ROUTE[limits.route],
     )
 
 
@@ -84,6 +88,8 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
         if request.mode not in MODE_TO_NAME and request.mode != pb.MODE_UNSPECIFIED:
             raise InvalidArgument(f"mode: expected one of {sorted(NAME_TO_MODE)}, got enum value {request.mode}")
         mode = MODE_TO_NAME.get(request.mode)
+        if request.route not in ROUTE_TO_NAME and request.route != pb.ROUTE_UNSPECIFIED:
+            raise InvalidArgument(f"route: expected one of {sorted(NAME_TO_ROUTE)}, got enum value {request.route}")
         for field, value, server_cap in (
             ("num_chunks", request.num_chunks, self.settings.max_num_chunks),
             ("num_candidates", request.num_candidates, self.settings.max_num_candidates),
@@ -97,9 +103,12 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
             num_candidates=request.num_candidates or None,
             denoise_steps=request.denoise_steps or None,
             obstacle_guidance=request.obstacle_guidance if request.HasField("obstacle_guidance") else None,
+            route=ROUTE_TO_NAME.get(request.route),
         )
         seed = request.seed if request.HasField("seed") else None
         problem = planner.problem(list(request.start), list(request.goal), seed)
+        if settings.route != "off":  # refuse an unroutable start or goal here, not inside a batch
+            planner.route(problem.start, problem.goal)
         return PendingPlan(model, problem, settings, request.return_chunks, request_id, deadline=deadline)
 
     # ---------------------------------------------------------------- RPCs
@@ -157,7 +166,10 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
             candidate_scores=result.candidate_scores.tolist(),
             request_id=request_id,
             obstacle_guidance=result.obstacle_guidance,
+            route=NAME_TO_ROUTE[result.route],
         )
+        if result.waypoints is not None:
+            response.waypoints.CopyFrom(to_tensor(result.waypoints))
         if result.chunks is not None:
             response.chunks.CopyFrom(to_tensor(result.chunks))
         return response

@@ -16,12 +16,23 @@ class Mode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     BACKWARD_AUTOREGRESSIVE: _ClassVar[Mode]
     GSC: _ClassVar[Mode]
     MONOLITHIC: _ClassVar[Mode]
+
+class Route(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    ROUTE_UNSPECIFIED: _ClassVar[Route]
+    ROUTE_OFF: _ClassVar[Route]
+    ROUTE_SEGMENTS: _ClassVar[Route]
+    ROUTE_DIRECT: _ClassVar[Route]
 MODE_UNSPECIFIED: Mode
 PARALLEL: Mode
 AUTOREGRESSIVE: Mode
 BACKWARD_AUTOREGRESSIVE: Mode
 GSC: Mode
 MONOLITHIC: Mode
+ROUTE_UNSPECIFIED: Route
+ROUTE_OFF: Route
+ROUTE_SEGMENTS: Route
+ROUTE_DIRECT: Route
 
 class Tensor(_message.Message):
     __slots__ = ("shape", "values")
@@ -32,7 +43,7 @@ class Tensor(_message.Message):
     def __init__(self, shape: _Optional[_Iterable[int]] = ..., values: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class PlanRequest(_message.Message):
-    __slots__ = ("model", "version", "start", "goal", "num_chunks", "mode", "num_candidates", "denoise_steps", "seed", "return_chunks", "obstacle_guidance")
+    __slots__ = ("model", "version", "start", "goal", "num_chunks", "mode", "num_candidates", "denoise_steps", "seed", "return_chunks", "obstacle_guidance", "route")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     START_FIELD_NUMBER: _ClassVar[int]
@@ -44,6 +55,7 @@ class PlanRequest(_message.Message):
     SEED_FIELD_NUMBER: _ClassVar[int]
     RETURN_CHUNKS_FIELD_NUMBER: _ClassVar[int]
     OBSTACLE_GUIDANCE_FIELD_NUMBER: _ClassVar[int]
+    ROUTE_FIELD_NUMBER: _ClassVar[int]
     model: str
     version: str
     start: _containers.RepeatedScalarFieldContainer[float]
@@ -55,10 +67,11 @@ class PlanRequest(_message.Message):
     seed: int
     return_chunks: bool
     obstacle_guidance: float
-    def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ..., start: _Optional[_Iterable[float]] = ..., goal: _Optional[_Iterable[float]] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., seed: _Optional[int] = ..., return_chunks: _Optional[bool] = ..., obstacle_guidance: _Optional[float] = ...) -> None: ...
+    route: Route
+    def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ..., start: _Optional[_Iterable[float]] = ..., goal: _Optional[_Iterable[float]] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., seed: _Optional[int] = ..., return_chunks: _Optional[bool] = ..., obstacle_guidance: _Optional[float] = ..., route: _Optional[_Union[Route, str]] = ...) -> None: ...
 
 class PlanResponse(_message.Message):
-    __slots__ = ("trajectory", "actions", "chunks", "score", "model", "version", "seed", "num_chunks", "mode", "num_candidates", "denoise_steps", "stride", "queue_seconds", "compute_seconds", "batch_size", "candidate_scores", "request_id", "obstacle_guidance")
+    __slots__ = ("trajectory", "actions", "chunks", "score", "model", "version", "seed", "num_chunks", "mode", "num_candidates", "denoise_steps", "stride", "queue_seconds", "compute_seconds", "batch_size", "candidate_scores", "request_id", "obstacle_guidance", "route", "waypoints")
     TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     CHUNKS_FIELD_NUMBER: _ClassVar[int]
@@ -77,6 +90,8 @@ class PlanResponse(_message.Message):
     CANDIDATE_SCORES_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     OBSTACLE_GUIDANCE_FIELD_NUMBER: _ClassVar[int]
+    ROUTE_FIELD_NUMBER: _ClassVar[int]
+    WAYPOINTS_FIELD_NUMBER: _ClassVar[int]
     trajectory: Tensor
     actions: Tensor
     chunks: Tensor
@@ -95,7 +110,9 @@ class PlanResponse(_message.Message):
     candidate_scores: _containers.RepeatedScalarFieldContainer[float]
     request_id: str
     obstacle_guidance: float
-    def __init__(self, trajectory: _Optional[_Union[Tensor, _Mapping]] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., chunks: _Optional[_Union[Tensor, _Mapping]] = ..., score: _Optional[float] = ..., model: _Optional[str] = ..., version: _Optional[str] = ..., seed: _Optional[int] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., stride: _Optional[int] = ..., queue_seconds: _Optional[float] = ..., compute_seconds: _Optional[float] = ..., batch_size: _Optional[int] = ..., candidate_scores: _Optional[_Iterable[float]] = ..., request_id: _Optional[str] = ..., obstacle_guidance: _Optional[float] = ...) -> None: ...
+    route: Route
+    waypoints: Tensor
+    def __init__(self, trajectory: _Optional[_Union[Tensor, _Mapping]] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., chunks: _Optional[_Union[Tensor, _Mapping]] = ..., score: _Optional[float] = ..., model: _Optional[str] = ..., version: _Optional[str] = ..., seed: _Optional[int] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., stride: _Optional[int] = ..., queue_seconds: _Optional[float] = ..., compute_seconds: _Optional[float] = ..., batch_size: _Optional[int] = ..., candidate_scores: _Optional[_Iterable[float]] = ..., request_id: _Optional[str] = ..., obstacle_guidance: _Optional[float] = ..., route: _Optional[_Union[Route, str]] = ..., waypoints: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class ListModelsRequest(_message.Message):
     __slots__ = ()
@@ -116,7 +133,7 @@ class GetModelRequest(_message.Message):
     def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "architecture", "state_dim", "action_dim", "chunk_frames", "overlap_frames", "stride", "default_num_chunks", "max_num_chunks", "default_num_candidates", "max_num_candidates", "default_denoise_steps", "max_denoise_steps", "modes", "default_mode", "state_low", "state_high", "sha256", "maze")
+    __slots__ = ("name", "version", "architecture", "state_dim", "action_dim", "chunk_frames", "overlap_frames", "stride", "default_num_chunks", "max_num_chunks", "default_num_candidates", "max_num_candidates", "default_denoise_steps", "max_denoise_steps", "modes", "default_mode", "state_low", "state_high", "sha256", "maze", "has_route_graph", "route_graph_nodes", "routes", "default_route")
     class Sha256Entry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -144,6 +161,10 @@ class ModelInfo(_message.Message):
     STATE_HIGH_FIELD_NUMBER: _ClassVar[int]
     SHA256_FIELD_NUMBER: _ClassVar[int]
     MAZE_FIELD_NUMBER: _ClassVar[int]
+    HAS_ROUTE_GRAPH_FIELD_NUMBER: _ClassVar[int]
+    ROUTE_GRAPH_NODES_FIELD_NUMBER: _ClassVar[int]
+    ROUTES_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_ROUTE_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     architecture: str
@@ -164,7 +185,11 @@ class ModelInfo(_message.Message):
     state_high: _containers.RepeatedScalarFieldContainer[float]
     sha256: _containers.ScalarMap[str, str]
     maze: str
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., architecture: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk_frames: _Optional[int] = ..., overlap_frames: _Optional[int] = ..., stride: _Optional[int] = ..., default_num_chunks: _Optional[int] = ..., max_num_chunks: _Optional[int] = ..., default_num_candidates: _Optional[int] = ..., max_num_candidates: _Optional[int] = ..., default_denoise_steps: _Optional[int] = ..., max_denoise_steps: _Optional[int] = ..., modes: _Optional[_Iterable[_Union[Mode, str]]] = ..., default_mode: _Optional[_Union[Mode, str]] = ..., state_low: _Optional[_Iterable[float]] = ..., state_high: _Optional[_Iterable[float]] = ..., sha256: _Optional[_Mapping[str, str]] = ..., maze: _Optional[str] = ...) -> None: ...
+    has_route_graph: bool
+    route_graph_nodes: int
+    routes: _containers.RepeatedScalarFieldContainer[Route]
+    default_route: Route
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., architecture: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk_frames: _Optional[int] = ..., overlap_frames: _Optional[int] = ..., stride: _Optional[int] = ..., default_num_chunks: _Optional[int] = ..., max_num_chunks: _Optional[int] = ..., default_num_candidates: _Optional[int] = ..., max_num_candidates: _Optional[int] = ..., default_denoise_steps: _Optional[int] = ..., max_denoise_steps: _Optional[int] = ..., modes: _Optional[_Iterable[_Union[Mode, str]]] = ..., default_mode: _Optional[_Union[Mode, str]] = ..., state_low: _Optional[_Iterable[float]] = ..., state_high: _Optional[_Iterable[float]] = ..., sha256: _Optional[_Mapping[str, str]] = ..., maze: _Optional[str] = ..., has_route_graph: _Optional[bool] = ..., route_graph_nodes: _Optional[int] = ..., routes: _Optional[_Iterable[_Union[Route, str]]] = ..., default_route: _Optional[_Union[Route, str]] = ...) -> None: ...
 
 class ReloadModelsRequest(_message.Message):
     __slots__ = ()

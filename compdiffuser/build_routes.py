@@ -1,0 +1,81 @@
+"""Build a model's route graph (``compdiffuser.routes``) from the dataset it was trained on.
+
+    python -m compdiffuser.build_routes --model models/pointmaze-giant-stitch/v1 --version v2 [--kind sparse]
+
+The model directory is copied to a new version directory (weights unchanged, so git stores them once) with
+``routes.safetensors`` added and listed, with its sha256, in the manifest; ``--default-route`` also sets the
+manifest's ``planning.route``. The dataset is regenerated first if it is missing (same seed, same episodes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from compdiffuser.routes import GRAPH_KINDS, ROUTES_FILE, GraphSpec, build_graph
+
+
+def build_for_model(model_dir: Path, version: str, spec: GraphSpec, dataset: Path | None, models_dir: Path | None):
+    """Copy ``model_dir`` to a new version directory with a route graph built from the model's own dataset,
+    listed and hashed in its manifest. Returns (directory, graph, build seconds)."""
+    from compdiffuser import data as datasets
+    from compdiffuser.checkpoint import read_manifest, sha256_file, verify_files
+
+    manifest = read_manifest(model_dir)
+    verify_files(model_dir, manifest)
+    d = manifest.data
+    path = dataset or datasets.default_dataset_path(d.maze, d.kind, d.seed)
+    if not Path(path).exists():
+        print(f"dataset {path} missing; generating it (maze {d.maze}, {d.kind}, seed {d.seed})", file=sys.stderr)
+        datasets.save(path, datasets.generate(d.maze, d.kind, seed=d.seed, episodes=d.episodes))
+    episodes = datasets.split_episodes(datasets.load(path), "observations")
+    if len(episodes) != d.episodes:
+        raise SystemExit(f"{path}: {len(episodes)} episodes, the model was trained on {d.episodes}")
+    began = time.perf_counter()
+    graph = build_graph(episodes, spec)
+    seconds = time.perf_counter() - began
+    target = (models_dir or model_dir.parent) / version
+    if target.exists():
+        raise SystemExit(f"{target}: exists; choose another --version")
+    shutil.copytree(model_dir, target)
+    graph.save(target / ROUTES_FILE)
+    manifest.version = version
+    manifest.files[ROUTES_FILE] = sha256_file(target / ROUTES_FILE)
+    (target / "manifest.json").write_text(manifest.model_dump_json(indent=2) + "\n")
+    return target, graph, seconds
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m compdiffuser.build_routes", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", type=Path, required=True, help="models/<name>/<version> to start from")
+    parser.add_argument("--version", required=True, help="the new version directory's name, e.g. v2")
+    parser.add_argument("--models-dir", type=Path, default=None, help="default: beside --model")
+    parser.add_argument("--dataset", type=Path, default=None, help="default: data/pointmaze-<maze>-<kind>-seed<s>.npz")
+    parser.add_argument("--kind", choices=GRAPH_KINDS, default="dense")
+    parser.add_argument("--every", type=int, default=GraphSpec.every, help="dense: env steps between nodes")
+    parser.add_argument("--centres", type=int, default=GraphSpec.centres, help="sparse: k-means centres")
+    parser.add_argument("--link-radius", type=float, default=GraphSpec.link_radius)
+    parser.add_argument("--default-route", choices=("off", "segments", "direct"), default=None)
+    args = parser.parse_args(argv)
+    spec = GraphSpec(kind=args.kind, every=args.every, centres=args.centres, link_radius=args.link_radius)
+    target, graph, seconds = build_for_model(args.model, args.version, spec, args.dataset, args.models_dir)
+    if args.default_route is not None:
+        from compdiffuser.checkpoint import read_manifest
+
+        manifest = read_manifest(target)
+        manifest.planning.route = args.default_route
+        (target / "manifest.json").write_text(manifest.model_dump_json(indent=2) + "\n")
+    size = (target / ROUTES_FILE).stat().st_size
+    print(
+        f"{target}: {graph.num_nodes} nodes, {graph.num_edges} edges, built in {seconds:.1f} s, "
+        f"{ROUTES_FILE} {size / 1e6:.2f} MB",
+        file=sys.stderr,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,341 @@
+"""Routes over the training data: a waypoint graph built from the dataset's own states (map-free).
+
+The diffusion model composes a few chunks reliably; it does not find a route through a maze many times
+longer than its chunks (README, "Giant"). The dataset does know which states are reachable from which:
+consecutive states of one episode are reachable within their step distance. A ``RouteGraph`` stores
+
+- nodes: a subsample of dataset states, either every k-th state of every episode (``dense``) or k-means
+  centres of all states (``sparse``);
+- edges: ``dense``: consecutive nodes of one episode in both directions (cost: the env steps between them)
+  and short links between nearby nodes of different episodes (cost: distance / ``link_speed`` + 1);
+  ``sparse``: centres whose cells an episode passes between, in consecutive states (cost: the centres'
+  distance / ``link_speed``).
+
+Nothing here reads the maze's wall map; ``tests/test_routes.py`` measures with it that no edge cuts a wall.
+``RouteGraph.route`` links a start and a goal to their nearest nodes and runs Dijkstra; the planner then
+places waypoints along the route (``waypoints_along``) and plans every segment between them with the chunk
+model (``compdiffuser.planner``), or follows the route itself (the ablation). ``retime`` re-times a path by
+arc length, so that a plan of many short segments keeps a speed the agent can follow.
+
+Build the graph for an existing model (a new version directory beside it) with ``compdiffuser.build_routes``::
+
+    python -m compdiffuser.build_routes --model models/pointmaze-giant-stitch/v1 --version v2
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from safetensors import SafetensorError, safe_open
+from safetensors.numpy import load_file, save_file
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial import cKDTree
+
+ROUTES_FILE = "routes.safetensors"
+ROUTES_FORMAT = "compdiffuser-routes-1"
+GRAPH_KINDS = ("dense", "sparse")
+
+
+class RouteError(ValueError):
+    """No route for this start or goal; ``field`` names which one (``start``/``goal``) and why."""
+
+    def __init__(self, field: str, expected: str, given: object):
+        self.field, self.expected, self.given = field, expected, given
+        super().__init__(f"{field}: expected {expected}, got {given}")
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    """How a graph is built. ``every``: dense node spacing in env steps; ``centres``: sparse node count."""
+
+    kind: str = "dense"
+    every: int = 20
+    link_radius: float = 0.5
+    max_links: int = 6
+    link_speed: float = 0.2
+    centres: int = 200
+    attach_neighbours: int = 8
+    attach_radius: float = 2.0
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.kind not in GRAPH_KINDS:
+            raise ValueError(f"kind: expected one of {list(GRAPH_KINDS)}, got {self.kind!r}")
+        for name in ("every", "max_links", "centres", "attach_neighbours"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected an integer >= 1, got {getattr(self, name)}")
+        for name in ("link_radius", "link_speed", "attach_radius"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected a number > 0, got {getattr(self, name)}")
+
+
+@dataclass
+class Route:
+    """A route from start to goal: ``points`` (P, D) world units, ``cost`` (P,) cumulative env steps
+    (cost[0] = 0), and the graph ``nodes`` it passes (indices, start and goal excluded)."""
+
+    points: np.ndarray
+    cost: np.ndarray
+    nodes: np.ndarray
+
+    @property
+    def total_cost(self) -> float:
+        return float(self.cost[-1])
+
+
+class RouteGraph:
+    """Nodes (N, D) and a directed edge list in CSR form; see the module docstring."""
+
+    def __init__(self, nodes: np.ndarray, indptr: np.ndarray, indices: np.ndarray, costs: np.ndarray, spec: GraphSpec):
+        self.nodes = np.ascontiguousarray(nodes, dtype=np.float32)
+        self.spec = spec
+        n = len(self.nodes)
+        self.matrix = csr_matrix((costs.astype(np.float64), indices.astype(np.int64), indptr.astype(np.int64)), (n, n))
+        self.tree = cKDTree(self.nodes.astype(np.float64))
+        # Weakly connected components, to tell "not connected" from "too far from the graph".
+        self.components = connected_components(self.matrix, directed=True, connection="weak")[1]
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self.nodes)
+
+    @property
+    def num_edges(self) -> int:
+        return int(self.matrix.nnz)
+
+    # ------------------------------------------------------------------ routing
+    def _attach(self, field: str, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k = min(self.spec.attach_neighbours, self.num_nodes)
+        distances, indices = self.tree.query(point, k=k)
+        distances, indices = np.atleast_1d(distances), np.atleast_1d(indices)
+        keep = distances <= self.spec.attach_radius
+        if not np.any(keep):
+            raise RouteError(
+                field,
+                f"a state within {self.spec.attach_radius:g} of the route graph's {self.num_nodes} dataset states "
+                f"(the nearest is {distances[0]:.3f} away)",
+                np.round(point, 4).tolist(),
+            )
+        return indices[keep], distances[keep]
+
+    def route(self, start: np.ndarray, goal: np.ndarray) -> Route:
+        """Shortest route start -> goal. Raises ``RouteError`` naming ``start`` or ``goal`` when one is too
+        far from every node, or ``goal`` when the two lie in parts of the graph that are not connected."""
+        start, goal = np.asarray(start, dtype=np.float64), np.asarray(goal, dtype=np.float64)
+        s_idx, s_dist = self._attach("start", start)
+        g_idx, g_dist = self._attach("goal", goal)
+        speed = self.spec.link_speed
+        direct = float(np.linalg.norm(goal - start))
+        if direct <= self.spec.attach_radius and direct / speed <= float(
+            (s_dist.min() + g_dist.min()) / speed + 2
+        ):  # closer to each other than to the graph: no detour through it
+            return Route(np.stack([start, goal]), np.array([0.0, direct / speed]), np.zeros(0, dtype=np.int64))
+        if not set(self.components[s_idx]) & set(self.components[g_idx]):
+            raise RouteError(
+                "goal",
+                "a state connected to the start through the route graph (they lie in parts of the dataset no "
+                "episode joins)",
+                np.round(goal, 4).tolist(),
+            )
+        n = self.num_nodes
+        source, sink = n, n + 1
+        rows = np.concatenate([np.full(len(s_idx), source), g_idx])
+        cols = np.concatenate([s_idx, np.full(len(g_idx), sink)])
+        costs = np.concatenate([s_dist / speed + 1.0, g_dist / speed + 1.0])
+        extra = coo_matrix((costs, (rows, cols)), shape=(n + 2, n + 2)).tocsr()
+        base = self.matrix
+        augmented = csr_matrix(
+            (base.data, base.indices, np.concatenate([base.indptr, [base.nnz, base.nnz]])), shape=(n + 2, n + 2)
+        )
+        graph = augmented + extra
+        distances, predecessors = dijkstra(graph, directed=True, indices=source, return_predecessors=True)
+        if not np.isfinite(distances[sink]):
+            raise RouteError("goal", "a state reachable from the start through the route graph", goal.tolist())
+        path = []
+        node = predecessors[sink]
+        while node != source:
+            path.append(node)
+            node = predecessors[node]
+        path = np.asarray(path[::-1], dtype=np.int64)
+        points = np.concatenate([start[None], self.nodes[path].astype(np.float64), goal[None]])
+        cost = np.concatenate([[0.0], distances[path], [distances[sink]]])
+        return Route(points, cost, path)
+
+    # ------------------------------------------------------------------ storage
+    def tensors(self) -> dict[str, np.ndarray]:
+        m = self.matrix
+        return {
+            "nodes": self.nodes,
+            "indptr": m.indptr.astype(np.int32),
+            "indices": m.indices.astype(np.int32),
+            "costs": m.data.astype(np.float32),
+        }
+
+    def save(self, path: Path) -> None:
+        metadata = {"format": ROUTES_FORMAT, "spec": json.dumps(self.spec.__dict__)}
+        save_file(self.tensors(), str(path), metadata=metadata)
+
+    @classmethod
+    def load(cls, path: Path, state_dim: int) -> RouteGraph:
+        """Read and check a graph file; raises ``ValueError`` saying what is wrong (the planner turns it into
+        a ``ModelLoadError`` naming the file)."""
+        try:
+            tensors = load_file(str(path))
+            with safe_open(str(path), "np") as handle:
+                metadata = handle.metadata() or {}
+        except (SafetensorError, OSError) as error:
+            raise ValueError(f"not a readable safetensors file: {error}") from None
+        if metadata.get("format") != ROUTES_FORMAT:
+            raise ValueError(f"expected metadata format {ROUTES_FORMAT!r}, got {metadata.get('format')!r}")
+        try:
+            spec = GraphSpec(**json.loads(metadata["spec"]))
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"invalid build spec in the metadata: {error}") from None
+        expected = {"nodes", "indptr", "indices", "costs"}
+        if set(tensors) != expected:
+            raise ValueError(f"expected tensors {sorted(expected)}, got {sorted(tensors)}")
+        nodes, indptr, indices, costs = (tensors[k] for k in ("nodes", "indptr", "indices", "costs"))
+        n = len(nodes)
+        problems = []
+        if indptr.dtype != np.int32 or indices.dtype != np.int32 or costs.dtype != np.float32:
+            problems.append("expected int32 indptr and indices and float32 costs")
+        elif nodes.ndim != 2 or nodes.shape[1] != state_dim or n < 1 or not np.all(np.isfinite(nodes)):
+            problems.append(f"nodes: expected finite (N >= 1, {state_dim}), got {nodes.shape}")
+        elif indptr.shape != (n + 1,) or indptr[0] != 0 or np.any(np.diff(indptr) < 0) or indptr[-1] != len(indices):
+            problems.append(f"indptr: expected a non-decreasing ({n + 1},) from 0 to {len(indices)}")
+        elif costs.shape != indices.shape or np.any(indices < 0) or np.any(indices >= n):
+            problems.append(f"indices/costs: expected equal lengths and node indices in [0, {n})")
+        elif not np.all(np.isfinite(costs)) or np.any(costs <= 0):
+            problems.append("costs: expected finite positive values")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return cls(nodes, indptr, indices, costs, spec)
+
+
+# ---------------------------------------------------------------------- building
+def _min_csr(rows: np.ndarray, cols: np.ndarray, costs: np.ndarray, n: int) -> csr_matrix:
+    """CSR of directed edges keeping the cheapest of any duplicates (and no self loops)."""
+    keep = rows != cols
+    rows, cols, costs = rows[keep], cols[keep], costs[keep]
+    order = np.lexsort((costs, cols, rows))
+    rows, cols, costs = rows[order], cols[order], costs[order]
+    first = np.ones(len(rows), dtype=bool)
+    first[1:] = (rows[1:] != rows[:-1]) | (cols[1:] != cols[:-1])
+    return coo_matrix((costs[first], (rows[first], cols[first])), shape=(n, n)).tocsr()
+
+
+def build_dense(episodes: list[np.ndarray], spec: GraphSpec) -> RouteGraph:
+    nodes, owner, rows, cols, costs = [], [], [], [], []
+    offset = 0
+    for e, states in enumerate(episodes):
+        picks = np.arange(0, len(states), spec.every)
+        if picks[-1] != len(states) - 1:
+            picks = np.append(picks, len(states) - 1)
+        nodes.append(states[picks])
+        owner.append(np.full(len(picks), e))
+        ids = offset + np.arange(len(picks))
+        gaps = np.diff(picks).astype(np.float64)
+        rows += [ids[:-1], ids[1:]]
+        cols += [ids[1:], ids[:-1]]
+        costs += [gaps, gaps]
+        offset += len(picks)
+    nodes, owner = np.concatenate(nodes).astype(np.float64), np.concatenate(owner)
+    tree = cKDTree(nodes)
+    k = spec.max_links + 1
+    distances, neighbours = tree.query(nodes, k=min(k + 8, len(nodes)), distance_upper_bound=spec.link_radius)
+    link_rows, link_cols, link_costs = [], [], []
+    for column in range(1, neighbours.shape[1]):  # column 0 is the node itself
+        valid = np.isfinite(distances[:, column])
+        valid &= owner[np.minimum(neighbours[:, column], len(nodes) - 1)] != owner
+        link_rows.append(np.nonzero(valid)[0])
+        link_cols.append(neighbours[valid, column])
+        link_costs.append(distances[valid, column] / spec.link_speed + 1.0)
+    link_rows, link_cols, link_costs = map(np.concatenate, (link_rows, link_cols, link_costs))
+    # at most max_links other-episode links per node, nearest first (the query returns them sorted)
+    order = np.lexsort((link_costs, link_rows))
+    link_rows, link_cols, link_costs = link_rows[order], link_cols[order], link_costs[order]
+    rank = np.arange(len(link_rows)) - np.searchsorted(link_rows, link_rows)
+    keep = rank < spec.max_links
+    link_rows, link_cols, link_costs = link_rows[keep], link_cols[keep], link_costs[keep]
+    rows = np.concatenate([*rows, link_rows, link_cols])  # links go both ways
+    cols = np.concatenate([*cols, link_cols, link_rows])
+    costs = np.concatenate([*costs, link_costs, link_costs])
+    m = _min_csr(rows, cols, costs, len(nodes))
+    return RouteGraph(nodes, m.indptr, m.indices, m.data, spec)
+
+
+def kmeans(points: np.ndarray, k: int, seed: int, iterations: int = 30, sample: int = 200_000) -> np.ndarray:
+    """Lloyd's k-means with k-means++ seeding, on a random subsample of at most ``sample`` points."""
+    rng = np.random.default_rng(seed)
+    if len(points) > sample:
+        points = points[rng.choice(len(points), sample, replace=False)]
+    centres = [points[rng.integers(len(points))]]
+    nearest = np.sum((points - centres[0]) ** 2, axis=1)
+    for _ in range(1, k):
+        centres.append(points[rng.choice(len(points), p=nearest / nearest.sum())])
+        nearest = np.minimum(nearest, np.sum((points - centres[-1]) ** 2, axis=1))
+    centres = np.stack(centres)
+    for _ in range(iterations):
+        labels = cKDTree(centres).query(points)[1]
+        counts = np.bincount(labels, minlength=k)
+        sums = np.stack([np.bincount(labels, points[:, d], minlength=k) for d in range(points.shape[1])], axis=1)
+        moved = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], centres)
+        if np.allclose(moved, centres):
+            break
+        centres = moved
+    return centres
+
+
+def build_sparse(episodes: list[np.ndarray], spec: GraphSpec) -> RouteGraph:
+    centres = kmeans(np.concatenate(episodes).astype(np.float64), spec.centres, spec.seed)
+    tree = cKDTree(centres)
+    rows, cols = [], []
+    for states in episodes:
+        labels = tree.query(states)[1]
+        change = labels[1:] != labels[:-1]
+        rows.append(labels[:-1][change])
+        cols.append(labels[1:][change])
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    costs = np.linalg.norm(centres[rows] - centres[cols], axis=1) / spec.link_speed
+    rows, cols, costs = np.concatenate([rows, cols]), np.concatenate([cols, rows]), np.concatenate([costs, costs])
+    m = _min_csr(rows, cols, np.maximum(costs, 1e-3), len(centres))
+    return RouteGraph(centres, m.indptr, m.indices, m.data, spec)
+
+
+def build_graph(episodes: list[np.ndarray], spec: GraphSpec) -> RouteGraph:
+    """Build from the dataset's episodes (a list of (T, D) state arrays, terminal rows included)."""
+    return build_dense(episodes, spec) if spec.kind == "dense" else build_sparse(episodes, spec)
+
+
+# ---------------------------------------------------------------------- along a route
+def interpolate_at(points: np.ndarray, cost: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Positions at cumulative costs ``at`` along the polyline (linear between vertices)."""
+    return np.stack([np.interp(at, cost, points[:, d]) for d in range(points.shape[1])], axis=1)
+
+
+def waypoints_along(route: Route, spacing: float) -> np.ndarray:
+    """Start, evenly spaced points at most ``spacing`` env steps of route cost apart, and goal: (K + 1, D)
+    for K segments."""
+    segments = max(1, int(np.ceil(route.total_cost / spacing - 1e-9)))
+    at = np.linspace(0.0, route.total_cost, segments + 1)
+    waypoints = interpolate_at(route.points, route.cost, at)
+    waypoints[0], waypoints[-1] = route.points[0], route.points[-1]
+    return waypoints
+
+
+def retime(path: np.ndarray, frame_distance: float) -> np.ndarray:
+    """Resample a polyline (P, D) at equal arc length, ``frame_distance`` apart (the last step may be
+    shorter); keeps the first and last point exactly. At least two frames."""
+    path = np.asarray(path, dtype=np.float64)
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(steps)])
+    frames = max(1, int(np.ceil(arc[-1] / frame_distance - 1e-9)))
+    at = np.minimum(np.arange(frames + 1) * frame_distance, arc[-1])
+    keep = np.concatenate([[True], steps > 0])  # np.interp needs increasing arc lengths
+    out = interpolate_at(path[keep], arc[keep], at)
+    out[0], out[-1] = path[0], path[-1]
+    return out

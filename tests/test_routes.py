@@ -1,0 +1,246 @@
+"""The route graph (compdiffuser.routes): built from a real regenerated dataset, never from the wall map; the
+wall map only measures here that its links do not cut walls. Planning over it (every route option), its
+artefact in the model directory (hashed, refused when tampered) and the behaviour for unroutable input."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from compdiffuser import data
+from compdiffuser.build_routes import build_for_model
+from compdiffuser.checkpoint import ModelLoadError, sha256_file
+from compdiffuser.compose import MODES
+from compdiffuser.mazes import get_maze
+from compdiffuser.planner import PlanArgumentError, Planner
+from compdiffuser.routes import (
+    ROUTES_FILE,
+    GraphSpec,
+    RouteError,
+    RouteGraph,
+    build_graph,
+    retime,
+    waypoints_along,
+)
+
+MAZE = get_maze("medium")
+START, GOAL = MAZE.task_xy(1)  # opposite corners of medium: the route has to wind through the maze
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """A real medium-stitch dataset (OGBench's procedure), small enough to build in seconds."""
+    arrays = data.generate("medium", "stitch", seed=5, episodes=150, progress=False)
+    path = tmp_path_factory.mktemp("data") / "medium.npz"
+    data.save(path, arrays)
+    return path, data.split_episodes(arrays, "observations")
+
+
+@pytest.fixture(scope="module")
+def dense(dataset):
+    return build_graph(dataset[1], GraphSpec(kind="dense", every=10))
+
+
+@pytest.fixture(scope="module")
+def sparse(dataset):
+    return build_graph(dataset[1], GraphSpec(kind="sparse", centres=60))
+
+
+def edge_points(graph: RouteGraph, samples: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Every directed edge as ``samples`` points along its straight line, and whether its two ends are
+    consecutive nodes of one episode (cost exactly a whole number of env steps)."""
+    m = graph.matrix.tocoo()
+    a, b = graph.nodes[m.row].astype(np.float64), graph.nodes[m.col].astype(np.float64)
+    t = np.linspace(0.0, 1.0, samples)[None, :, None]
+    return a[:, None] + t * (b - a)[:, None], m.data
+
+
+def test_dense_links_between_episodes_never_enter_a_wall(dense):
+    points, costs = edge_points(dense)
+    links = costs != np.round(costs)  # distance / speed + 1 is fractional; episode edges cost whole steps
+    assert links.sum() > 100
+    assert not MAZE.xy_in_wall(points[links]).any()
+    # Chords between nodes of one episode 10 steps apart may shave a corner, never cross a wall block
+    # deeper than the agent's radius.
+    assert not MAZE.xy_in_wall(points[~links], margin=-0.7).any()
+
+
+def test_dense_graph_routes_a_long_task_through_free_space(dense):
+    route = dense.route(START, GOAL)
+    np.testing.assert_array_equal(route.points[0], START)
+    np.testing.assert_array_equal(route.points[-1], GOAL)
+    assert np.all(np.diff(route.cost) > 0) and len(route.nodes) > 10
+    dense_path = retime(route.points, 0.2)
+    assert not MAZE.xy_in_wall(dense_path, margin=-0.7).any()
+    # the route is no straight line: the straight line crosses walls, the route is much longer
+    assert MAZE.xy_in_wall(np.linspace(START, GOAL, 50)).any()
+    assert np.linalg.norm(np.diff(route.points, axis=0), axis=1).sum() > 1.1 * np.linalg.norm(GOAL - START)
+
+
+def test_sparse_graph_has_its_centres_and_routes(sparse):
+    assert sparse.num_nodes == 60
+    route = sparse.route(START, GOAL)
+    assert len(route.nodes) >= 3
+    path = retime(route.points, 0.2)
+    assert MAZE.xy_in_wall(path).mean() < 0.1  # straight lines between centres may clip corners, rarely
+
+
+def test_far_and_disconnected_points_name_the_field(dense):
+    with pytest.raises(RouteError) as error:
+        dense.route(np.array([100.0, 100.0]), GOAL)
+    assert error.value.field == "start" and "within 2" in str(error.value)
+    with pytest.raises(RouteError) as error:
+        dense.route(START, np.array([-50.0, 3.0]))
+    assert error.value.field == "goal"
+    two_islands = [
+        np.stack([np.linspace(0, 2, 30), np.zeros(30)], 1),
+        np.stack([np.linspace(10, 12, 30), 10 + np.zeros(30)], 1),
+    ]
+    graph = build_graph(two_islands, GraphSpec(every=5))
+    with pytest.raises(RouteError) as error:
+        graph.route(np.array([0.0, 0.0]), np.array([12.0, 10.0]))
+    assert error.value.field == "goal" and "connected" in error.value.expected
+
+
+def test_waypoints_are_evenly_spaced_in_route_cost(dense):
+    route = dense.route(START, GOAL)
+    waypoints = waypoints_along(route, 40.0)
+    assert len(waypoints) - 1 == int(np.ceil(route.total_cost / 40.0))
+    np.testing.assert_array_equal(waypoints[0], START)
+    np.testing.assert_array_equal(waypoints[-1], GOAL)
+
+
+def test_retime_keeps_ends_and_spacing():
+    path = np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 0.0], [3.0, 4.0]])  # a repeated point is tolerated
+    out = retime(path, 0.5)
+    np.testing.assert_array_equal(out[0], path[0])
+    np.testing.assert_array_equal(out[-1], path[-1])
+    steps = np.linalg.norm(np.diff(out, axis=0), axis=1)
+    assert len(out) == 15 and np.all(steps <= 0.5 + 1e-9) and np.allclose(steps[:-1], 0.5, atol=1e-9)
+
+
+def test_save_load_round_trip_and_corrupt_files(tmp_path, dense):
+    path = tmp_path / ROUTES_FILE
+    dense.save(path)
+    loaded = RouteGraph.load(path, state_dim=2)
+    np.testing.assert_array_equal(loaded.nodes, dense.nodes)
+    assert loaded.spec == dense.spec and loaded.num_edges == dense.num_edges
+    np.testing.assert_array_equal(loaded.route(START, GOAL).points, dense.route(START, GOAL).points)
+    with pytest.raises(ValueError, match="nodes"):
+        RouteGraph.load(path, state_dim=3)
+    path.write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match="readable"):
+        RouteGraph.load(path, state_dim=2)
+
+
+# ---------------------------------------------------------------------- the model directory and the planner
+@pytest.fixture(scope="module")
+def routed_dir(tmp_path_factory, dataset):
+    """The tiny test model (medium normalizer) with a route graph built by the CLI's own function."""
+    from tests.conftest import build_model_dir
+
+    root = tmp_path_factory.mktemp("models")
+    source = build_model_dir(root)
+    manifest = json.loads((source / "manifest.json").read_text())
+    manifest["data"]["episodes"] = 150
+    (source / "manifest.json").write_text(json.dumps(manifest))
+    target, graph, seconds = build_for_model(source, "v2", GraphSpec(every=10), dataset[0], None)
+    assert target == source.parent / "v2" and seconds < 30 and graph.num_nodes > 1000
+    return target
+
+
+@pytest.fixture(scope="module")
+def routed(routed_dir):
+    return Planner.load(routed_dir)
+
+
+def test_the_graph_is_listed_hashed_and_reported(routed_dir, routed):
+    manifest = json.loads((routed_dir / "manifest.json").read_text())
+    assert manifest["files"][ROUTES_FILE] == sha256_file(routed_dir / ROUTES_FILE)
+    assert manifest["version"] == "v2"
+    assert routed.routes is not None and routed.route_modes == ("off", "segments", "direct")
+
+
+def test_a_tampered_graph_is_refused(tmp_path, routed_dir):
+    copy = tmp_path / "tiny" / "v2"
+    shutil.copytree(routed_dir, copy)
+    blob = bytearray((copy / ROUTES_FILE).read_bytes())
+    blob[-3] ^= 0xFF
+    (copy / ROUTES_FILE).write_bytes(bytes(blob))
+    with pytest.raises(ModelLoadError, match="sha256 mismatch"):
+        Planner.load(copy)
+
+
+def test_a_default_route_without_a_graph_is_refused_at_load(model_dir):
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    manifest["planning"]["route"] = "segments"
+    (model_dir / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelLoadError, match=r"planning\.route"):
+        Planner.load(model_dir)
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("chunks", [1, 2])
+def test_segments_are_pinned_at_the_waypoints_and_retimed(routed, mode, chunks):
+    result = routed.plan(
+        START, GOAL, route="segments", mode=mode, num_chunks=chunks, num_candidates=3, denoise_steps=3, seed=4
+    )
+    waypoints = result.waypoints
+    segments = len(waypoints) - 1
+    assert segments >= 2 and result.route == "segments" and result.num_chunks == chunks
+    assert result.chunks.shape == (segments * chunks, 16, 2)
+    assert result.candidate_scores.shape == (segments * 3,)
+    # each segment's first chunk starts at its waypoint and its last chunk ends at the next, exactly
+    np.testing.assert_array_equal(result.chunks[::chunks, 0], waypoints[:-1])
+    np.testing.assert_array_equal(result.chunks[chunks - 1 :: chunks, -1], waypoints[1:])
+    np.testing.assert_array_equal(result.trajectory[0], np.float32(START))
+    np.testing.assert_array_equal(result.trajectory[-1], np.float32(GOAL))
+    steps = np.linalg.norm(np.diff(result.trajectory.astype(np.float64), axis=0), axis=1)
+    frame = routed.limits.route_speed * result.stride
+    assert np.all(steps <= frame + 1e-4) and np.median(steps) == pytest.approx(frame, abs=1e-3)  # chords <= arc
+    assert result.actions.shape == (len(result.trajectory) - 1, 2) and np.abs(result.actions).max() <= 1
+    assert {"route_s", "sample_s", "rank_blend_s", "invdyn_s", "total_s"} <= set(result.timings)
+
+
+def test_direct_follows_the_route_without_diffusion(routed):
+    result = routed.plan(START, GOAL, route="direct", seed=0)
+    route = routed.route(np.asarray(START), np.asarray(GOAL))
+    np.testing.assert_allclose(result.trajectory, retime(route.points, routed.limits.route_speed * 4), atol=1e-5)
+    assert result.chunks.shape == (0, 16, 2) and result.waypoints.shape[1] == 2
+
+
+def test_segment_plans_are_reproducible_and_batch(routed):
+    settings = routed.settings(route="segments", num_candidates=2, denoise_steps=2)
+    a = routed.plan_batch([routed.problem(START, GOAL, 3), routed.problem(GOAL, START, 4)], settings)
+    b = routed.plan_batch([routed.problem(START, GOAL, 3)], settings)
+    np.testing.assert_allclose(a[0].trajectory, b[0].trajectory, atol=1e-3)
+    assert len(a[0].waypoints) == len(b[0].waypoints)
+    assert a[1].trajectory[0].tolist() == pytest.approx(list(GOAL))
+
+
+def test_route_arguments_are_validated(routed, model_dir):
+    with pytest.raises(PlanArgumentError, match="route: expected one of"):
+        routed.plan(START, GOAL, route="shortest")
+    with pytest.raises(PlanArgumentError, match="no route graph"):
+        Planner.load(model_dir).plan(START, GOAL, route="segments")
+
+
+def test_an_unroutable_start_is_a_plan_argument_error(routed_dir):
+    planner = Planner.load(routed_dir)
+    planner.routes.spec = dataclasses.replace(planner.routes.spec, attach_radius=1e-3)  # nothing is that close
+    with pytest.raises(PlanArgumentError) as error:
+        planner.plan(START, GOAL, route="segments")
+    assert error.value.field == "start" and "route graph" in str(error.value)
+    assert planner.plan(START, GOAL, route="off", num_candidates=1, denoise_steps=1).route == "off"
+
+
+def test_off_is_plain_composition(routed):
+    plain = routed.plan(START, GOAL, route="off", seed=2, num_candidates=2, denoise_steps=2)
+    assert plain.waypoints is None and plain.route == "off"
+    assert plain.trajectory.shape == (36, 2)  # (H - L) n + L with the manifest's 3 chunks
+    torch.testing.assert_close(torch.as_tensor(plain.trajectory[0]), torch.as_tensor(np.float32(START)))
