@@ -28,9 +28,15 @@ def evaluation_section(reports: list[dict]) -> str:
         "Obstacle guidance > 0 is map-aware planning (`compdiffuser.obstacles`): the maze's wall map steers "
         "every denoising step and ranks the candidates; 0 is the method as published.",
         "",
-        "| mode | control | n | candidates | denoising steps | guidance | obstacle guidance | seeds × episodes/task | "
-        "success % | task 1 | task 2 | task 3 | task 4 | task 5 | plan p50 s | plan p95 s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "Route (`compdiffuser.routes`): off = plain composition from start to goal (the method as published); "
+        "segments = waypoints along the shortest route of the model's dataset graph, n chunks per segment; "
+        "direct = the route itself, no diffusion (mode, candidates and steps do not apply). Mean steps: of the "
+        "successful episodes, to success.",
+        "",
+        "| mode | route | control | n | candidates | denoising steps | guidance | obstacle guidance | "
+        "seeds × episodes/task | success % | task 1 | task 2 | task 3 | task 4 | task 5 | mean steps | "
+        "plan p50 s | plan p95 s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in reports:
         by_task = r["success_by_task"]
@@ -40,11 +46,17 @@ def evaluation_section(reports: list[dict]) -> str:
             # The Decision-Diffuser baseline has no condition to guide (method.md §6.1). Its reports before
             # the field was null carry the manifest's unused weight.
             guidance = "none"
+        route = r.get("route", "off")
+        sampling = (r["mode"], r["num_chunks"], r["num_candidates"], r["denoise_steps"], guidance)
+        if route == "direct":
+            sampling = ("—",) * 5
+        steps = r.get("success_steps_mean")
         lines.append(
-            f"| {r['mode']} | {r['control']} | {r['num_chunks']} | {r['num_candidates']} | {r['denoise_steps']} | "
-            f"{guidance} | {r.get('obstacle_guidance', 0.0):g} | "
+            f"| {sampling[0]} | {route} | {r['control']} | {sampling[1]} | {sampling[2]} | {sampling[3]} | "
+            f"{sampling[4]} | {r.get('obstacle_guidance', 0.0):g} | "
             f"{len(r['seeds'])} × {r['episodes_per_task']} | {r['success_mean']:.1f} ± {r['success_std']:.1f} | "
-            f"{tasks} | {r['plan_latency_p50_s']:.3f} | {r['plan_latency_p95_s']:.3f} |"
+            f"{tasks} | {'—' if steps is None else f'{steps:.0f}'} | {r['plan_latency_p50_s']:.3f} | "
+            f"{r['plan_latency_p95_s']:.3f} |"
         )
     lines += ["", "Commands (seeds as listed; each report's JSON is committed under `results/`):", ""]
     lines += [f"- `{r['command']}`" for r in reports]

@@ -107,8 +107,10 @@ def main(argv: list[str] | None = None) -> int:
                                     result.goal,
                                     args.out / f"{info.name}-task{task}.png",
                                     executed=result.path,
+                                    waypoints=result.plan_waypoints[0],
                                     title=f"{info.name} {info.version} task {task}: "
-                                    f"{'success' if result.success else 'failure'} (over gRPC, seed {result.seed})",
+                                    f"{'success' if result.success else 'failure'} (over gRPC, seed {result.seed}, "
+                                    f"route {result.settings.get('route', 'off')})",
                                 )
                             bar.update(1)
                 remote.close()

@@ -72,6 +72,7 @@ class EpisodeResult:
     path: np.ndarray
     plans: list[tuple[int, np.ndarray]] = field(default_factory=list)
     plan_seconds: list[float] = field(default_factory=list)
+    plan_waypoints: list[np.ndarray | None] = field(default_factory=list)  # each plan's route waypoints, if any
     settings: dict = field(default_factory=dict)  # mode, num_chunks, num_candidates, denoise_steps of plan 0
 
     @property
@@ -131,6 +132,7 @@ def run_episode(
 
     plans: list[tuple[int, np.ndarray]] = []
     plan_seconds: list[float] = []
+    plan_waypoints: list[np.ndarray | None] = []
     settings: dict = {}
 
     def make_plan(step: int, position: np.ndarray, chunks: int | None) -> tuple[np.ndarray, np.ndarray, int, int]:
@@ -157,6 +159,7 @@ def run_episode(
                 route=getattr(result, "route", "off"),
             )
         plans.append((step, result.trajectory))
+        plan_waypoints.append(getattr(result, "waypoints", None))
         return densify(result.trajectory, result.stride), result.actions, result.stride, result.num_chunks
 
     waypoints, actions, stride, chunks_used = make_plan(0, start, num_chunks)
@@ -208,5 +211,6 @@ def run_episode(
         path=np.stack(path),
         plans=plans,
         plan_seconds=plan_seconds,
+        plan_waypoints=plan_waypoints,
         settings=settings,
     )

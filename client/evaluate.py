@@ -129,6 +129,7 @@ def evaluate(
                             result.goal,
                             figures / f"{facts.name}-task{task}{suffix}.png",
                             executed=result.path,
+                            waypoints=result.plan_waypoints[0],
                             title=f"{facts.name} {facts.version} task {task}: "
                             f"{'success' if result.success else 'failure'} ({control}, seed {result.seed}, "
                             f"{result.replans} replans; first plan shown)",
@@ -214,6 +215,7 @@ def replay(
             result.goal,
             figures / f"{facts.name}-seed{seed}-task{task}-episode{episode}-plan{index}.png",
             executed=result.path,
+            waypoints=result.plan_waypoints[index],
             title=f"{facts.name} {facts.version} seed {seed} task {task} episode {episode}: {outcome}; "
             f"plan {index} made at step {step}",
         )

@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", type=int, nargs="+", default=None)
     parser.add_argument("--mode", default=None, help="composition mode (default: the model's)")
     parser.add_argument("--num-chunks", type=int, default=None)
+    parser.add_argument("--route", choices=("off", "segments", "direct"), default=None, help="default: the model's")
     parser.add_argument("--out", type=Path, required=True, help="directory for the cells' JSON and table.md")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -70,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
                 num_chunks=args.num_chunks,
                 num_candidates=c,
                 denoise_steps=k,
+                route=args.route,
                 progress=not args.no_progress,
             )
             path.write_text(json.dumps(report, indent=2) + "\n")
@@ -79,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     first = cells[args.candidates[0], args.steps[0]]
     command = "python -m client.grid " + " ".join(argv if argv is not None else sys.argv[1:])
     text = (
-        f"{facts.name} {facts.version}, mode {first['mode']}, n = {first['num_chunks']}, seeds {first['seeds']}, "
+        f"{facts.name} {facts.version}, mode {first['mode']}, route {first.get('route', 'off')}, "
+        f"n = {first['num_chunks']}, seeds {first['seeds']}, "
         f"{first['episodes_per_task']} episodes per task on tasks {sorted(int(t) for t in first['success_by_task'])}"
         f": success % · plan p50 on {torch.get_num_threads()} CPU threads\n\n"
         + table(cells, args.candidates, args.steps)

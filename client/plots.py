@@ -38,8 +38,10 @@ def plot_plan(
     chunks: np.ndarray | None = None,
     executed: np.ndarray | None = None,
     title: str = "",
+    waypoints: np.ndarray | None = None,
 ) -> Path:
-    """Write a PNG of one plan: chunks (thin, one colour each), the merged plan, the executed path."""
+    """Write a PNG of one plan: chunks (thin, one colour each), the merged plan, the executed path, and the
+    route's waypoints where the plan had a route."""
     fig, ax = plt.subplots(figsize=(maze.grid.shape[1] * 0.45 + 1, maze.grid.shape[0] * 0.45 + 0.6))
     draw_maze(ax, maze)
     if chunks is not None:
@@ -49,6 +51,8 @@ def plot_plan(
     ax.plot(trajectory[:, 0], trajectory[:, 1], color="tab:blue", linewidth=1.8, label="plan")
     if executed is not None:
         ax.plot(executed[:, 0], executed[:, 1], color="tab:orange", linewidth=1.4, linestyle="--", label="executed")
+    if waypoints is not None and len(waypoints) > 2:
+        ax.scatter(waypoints[1:-1, 0], waypoints[1:-1, 1], s=14, color="black", zorder=6, label="waypoints")
     ax.scatter(*start, s=60, color="tab:green", zorder=5, label="start")
     ax.scatter(*goal, s=90, marker="*", color="tab:red", zorder=5, label="goal")
     ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=7, frameon=False)

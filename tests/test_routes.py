@@ -244,3 +244,91 @@ def test_off_is_plain_composition(routed):
     assert plain.waypoints is None and plain.route == "off"
     assert plain.trajectory.shape == (36, 2)  # (H - L) n + L with the manifest's 3 chunks
     torch.testing.assert_close(torch.as_tensor(plain.trajectory[0]), torch.as_tensor(np.float32(START)))
+
+
+# ---------------------------------------------------------------------- over gRPC
+@pytest.fixture(scope="module")
+def routed_server(routed_dir):
+    from server.app import PlanningServer
+    from server.settings import ServerSettings
+
+    settings = ServerSettings(models=routed_dir.parent.parent, port=0, metrics_port=0, grace_seconds=5)
+    running = PlanningServer(settings).start()
+    yield running
+    running.stop(grace=0)
+
+
+@pytest.fixture
+def remote(routed_server):
+    from client.client import PlannerClient
+
+    with PlannerClient(f"127.0.0.1:{routed_server.port}", model="tiny", timeout=60, retries=0) as client:
+        yield client
+
+
+def test_model_info_says_whether_there_is_a_graph(remote, routed):
+    from compdiffuser_api.v1 import planner_pb2 as pb
+
+    info = remote.get_model()
+    assert info.version == "v2" and info.has_route_graph
+    assert info.route_graph_nodes == routed.routes.num_nodes
+    assert list(info.routes) == [pb.ROUTE_OFF, pb.ROUTE_SEGMENTS, pb.ROUTE_DIRECT]
+    assert info.default_route == pb.ROUTE_OFF
+
+
+@pytest.mark.parametrize("route", ["segments", "direct"])
+def test_a_served_route_plan_equals_the_in_process_one(remote, routed, route):
+    served = remote.plan(START, GOAL, route=route, num_candidates=2, denoise_steps=2, seed=9)
+    local = routed.plan(START, GOAL, route=route, num_candidates=2, denoise_steps=2, seed=9)
+    assert served.route == route
+    np.testing.assert_array_equal(served.waypoints, local.waypoints)
+    np.testing.assert_allclose(served.trajectory, local.trajectory, atol=1e-5)
+    np.testing.assert_allclose(served.actions, local.actions, atol=1e-5)
+    assert served.chunks.shape == local.chunks.shape
+
+
+def test_bad_routes_are_invalid_argument_naming_the_field(remote, routed_server):
+    import grpc
+
+    from client.client import InvalidArgument
+    from compdiffuser_api.v1 import planner_pb2 as pb
+    from compdiffuser_api.v1 import planner_pb2_grpc
+
+    with pytest.raises(InvalidArgument, match="route: expected one of"):
+        remote.plan(START, GOAL, route="fastest")
+    with grpc.insecure_channel(f"127.0.0.1:{routed_server.port}") as channel:
+        stub = planner_pb2_grpc.PlannerStub(channel)
+        with pytest.raises(grpc.RpcError) as error:
+            stub.Plan(pb.PlanRequest(model="tiny", start=START, goal=list(GOAL), route=7), timeout=30)
+    assert error.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "route" in error.value.details()
+    planner = routed_server.repository.get("tiny", "").planner
+    spec = planner.routes.spec
+    planner.routes.spec = dataclasses.replace(spec, attach_radius=1e-3)
+    try:
+        with pytest.raises(InvalidArgument, match="start: expected a state within"):
+            remote.plan(START, GOAL, route="segments")
+    finally:
+        planner.routes.spec = spec
+    assert remote.plan(START, GOAL, route="direct").route == "direct"  # the server is still up
+
+
+def test_an_episode_replans_along_the_route_over_grpc(remote):
+    from client.episodes import ReplanPolicy, run_episode
+
+    result = run_episode(
+        remote,
+        "medium",
+        1,
+        seed=3,
+        route="segments",
+        num_candidates=2,
+        denoise_steps=2,
+        max_steps=150,
+        replan=ReplanPolicy(max_replans=3, distance_threshold=0.0),  # replan at steps 1, 2, 3
+    )
+    assert result.settings["route"] == "segments" and result.replans >= 1
+    assert all(w is not None and len(w) >= 2 for w in result.plan_waypoints)
+    # every replan starts its route where the agent was
+    for (step, trajectory), waypoints in zip(result.plans, result.plan_waypoints, strict=True):
+        np.testing.assert_allclose(waypoints[0], result.path[step], atol=1e-5)
+        np.testing.assert_allclose(trajectory[0], result.path[step], atol=1e-5)
