@@ -15,6 +15,9 @@ speed-up over a reference-size network on the same plan — all measured side by
    measured) at its own geometry (160-frame chunks, stride 1), beside ours on the same problem, chunk count,
    mode, candidates and steps (the model's defaults; --reference-candidates / --reference-steps shrink both
    sides alike where a reference-size plan would take too long): our speed-up.
+5. Routes (compdiffuser.routes), for every model with a route graph: the default plan beside plain
+   composition, the route with composed segments and the route alone, interleaved; and every model's default
+   plan side by side with the giant's, as a ratio to the large maze's (the giant target is at most 1.2x).
 The last line is the headline: the shipped giant default plan's p50 and the speed-up.
 """
 
@@ -39,7 +42,7 @@ from compdiffuser.train import available_cpus
 CHUNKS = (1, 2, 4, 8, 12, 16)
 CANDIDATES = (1, 5, 10, 40)
 STEPS = (10, 20, 50)
-SECTIONS = ("sweeps", "flops", "bfloat16", "map-aware", "shortcuts", "reference")
+SECTIONS = ("sweeps", "flops", "bfloat16", "map-aware", "shortcuts", "routes", "reference")
 
 
 def problem(planner: Planner) -> tuple[np.ndarray, np.ndarray]:
@@ -159,6 +162,30 @@ def map_aware_section(planners: list[Planner], report: dict, repeats: int) -> No
         print(f"{planner.name:<28} {plain:.3f} s vs {aware:.3f} s: {aware / plain:.2f}x the time")
 
 
+def routes_section(planners: list[Planner], report: dict, repeats: int) -> None:
+    print("\nroutes: default plan vs plain composition, route + segments, route alone (p50 s, interleaved)")
+    for planner in planners:
+        if planner.routes is None:
+            continue
+        labels = ("default", "off", "segments", "direct")
+        configs = [(planner, {} if label == "default" else {"route": label}) for label in labels]
+        p50 = [statistics.median(t) for t in measure(configs, repeats)]
+        report["models"][planner.name]["routes"] = dict(zip(labels, p50, strict=True))
+        cells = ", ".join(f"{label} {value:.3f}" for label, value in zip(labels, p50, strict=True))
+        print(f"{planner.name:<28} {cells} (default route {planner.limits.route})")
+    large = next((p for p in planners if p.manifest.data.maze == "large"), None)
+    if large is None:
+        return
+    configs = [(planner, {}) for planner in planners]
+    p50 = [statistics.median(t) for t in measure(configs, repeats)]
+    base = p50[planners.index(large)]
+    report["default_plans"] = {p.name: {"p50_s": v, "vs_large": v / base} for p, v in zip(planners, p50, strict=True)}
+    print(
+        "default plans side by side, as a ratio to large's: "
+        + ", ".join(f"{p.name} {v:.3f} s ({v / base:.2f}x)" for p, v in zip(planners, p50, strict=True))
+    )
+
+
 SHORTCUT_SETS = {"none": (False, False), "mish": (True, False), "mish + encoders": (True, True)}
 
 
@@ -219,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         report["models"][planner.name] = entry
         if "sweeps" not in args.sections:
             continue
-        configs = [(planner, {"mode": m, "num_chunks": n}) for m in planner.modes for n in args.chunks]
+        configs = [(planner, {"mode": m, "num_chunks": n, "route": "off"}) for m in planner.modes for n in args.chunks]
         for (_, s), samples in zip(configs, measure(configs, args.repeats), strict=True):
             entry["chunks"].setdefault(s["mode"], {})[s["num_chunks"]] = summary(samples)
         print(
@@ -235,14 +262,18 @@ def main(argv: list[str] | None = None) -> int:
 
         default_mode = planner.settings().mode
         grid = [
-            (planner, {"mode": default_mode, "num_candidates": c, "denoise_steps": k})
+            (planner, {"mode": default_mode, "num_candidates": c, "denoise_steps": k})  # with the default route
             for c in args.candidates
             for k in args.steps
             if c <= planner.candidate_limits[1]
         ]
         for (_, s), samples in zip(grid, measure(grid, args.repeats), strict=True):
             entry["grid"][f"{s['num_candidates']}x{s['denoise_steps']}"] = summary(samples)
-        print(f"{default_mode}, n = {planner.limits.default_num_chunks}: p50 seconds, candidates × denoising steps")
+        default = planner.settings()
+        print(
+            f"default plan ({default.mode}, route {default.route}, n = {default.num_chunks}): p50 seconds, "
+            "candidates × denoising steps"
+        )
         print(f"{'candidates':<12}" + "".join(f"{k:>8}" for k in args.steps))
         for c in args.candidates:
             row = [entry["grid"].get(f"{c}x{k}", {}).get("p50_s") for k in args.steps]
@@ -257,6 +288,8 @@ def main(argv: list[str] | None = None) -> int:
         map_aware_section(planners, report, args.repeats)
     if "shortcuts" in args.sections:
         shortcuts_section(planners, report, args.repeats)
+    if "routes" in args.sections:
+        routes_section(planners, report, args.repeats)
 
     giant = next((p for p in planners if p.manifest.data.maze == "giant"), planners[-1])
     p50 = report["models"][giant.name].get("default_plan_p50_s")
@@ -269,6 +302,7 @@ def main(argv: list[str] | None = None) -> int:
     same = {
         "num_candidates": args.reference_candidates or giant.candidate_limits[0],
         "denoise_steps": args.reference_steps or giant.limits.denoise_steps,
+        "route": "off",  # plain composition on both sides: the reference has no route graph
     }
     ours, theirs = measure([(giant, same), (reference, same)], args.reference_repeats)
     speedup = statistics.median(theirs) / statistics.median(ours)

@@ -104,6 +104,18 @@ class MazeSpec:
         height, width = self.grid.shape
         return [(i, j) for i in range(height) for j in range(width) if self.grid[i, j] == 1]
 
+    def wall_depth(self, xy: np.ndarray) -> np.ndarray:
+        """How far points (..., 2) lie inside a wall block (0 outside any): the distance to the block's edge.
+        One grid lookup per point, so it scales to millions of points (``xy_in_wall`` loops over walls)."""
+        shifted = np.asarray(xy, dtype=np.float64) + MAZE_OFFSET + 0.5 * MAZE_UNIT
+        cell = np.floor(shifted / MAZE_UNIT).astype(np.int64)
+        local = shifted - cell * MAZE_UNIT
+        height, width = self.grid.shape
+        i, j = np.clip(cell[..., 1], 0, height - 1), np.clip(cell[..., 0], 0, width - 1)
+        outside_grid = (cell[..., 1] != i) | (cell[..., 0] != j)  # beyond the outer wall: inside it
+        edge = np.minimum(local, MAZE_UNIT - local).min(axis=-1)
+        return np.where((self.grid[i, j] == 1) & ~outside_grid, edge, np.where(outside_grid, MAZE_UNIT, 0.0))
+
     def xy_in_wall(self, xy: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """Whether points (..., 2) lie inside a wall block grown by ``margin`` (e.g. the agent radius)."""
         xy = np.asarray(xy, dtype=np.float64)

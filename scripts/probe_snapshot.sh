@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Probe an unfinished training run: export its current EMA as a snapshot, then measure how often its plans
 # pass through walls (client.wallcheck) and, with EPISODES > 0, a short episode run per mode.
-#   scripts/probe_snapshot.sh configs/pointmaze-giant-stitch.toml training-state/pointmaze-giant-stitch-v2 gsc parallel
+#   scripts/probe_snapshot.sh configs/pointmaze-giant-stitch-v2.toml training-state/pointmaze-giant-stitch-v2 gsc parallel
 # Writes results/<name>/snapshots/<version>-step<N>/.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -65,3 +65,12 @@ def test_cells_at_distance_and_walls():
 def test_unknown_maze_is_named():
     with pytest.raises(ValueError, match=r"maze: expected one of .*got 'tiny'"):
         get_maze("tiny")
+
+
+def test_wall_depth_agrees_with_the_wall_test():
+    maze = get_maze("giant")
+    points = np.random.default_rng(0).uniform([-6, -6], [62, 46], size=(20_000, 2))
+    depth = maze.wall_depth(points)
+    np.testing.assert_array_equal(depth > 0, maze.xy_in_wall(points) | (depth >= 4.0))
+    assert np.all(maze.wall_depth(np.stack([cell_to_xy(c) for c in maze.free_cells])) == 0)
+    assert maze.wall_depth(cell_to_xy(maze.wall_cells()[0])) == pytest.approx(2.0)

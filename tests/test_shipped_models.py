@@ -52,9 +52,34 @@ def test_a_shipped_model_loads_and_its_card_matches_its_weights(directory: Path)
 def test_a_shipped_model_plans_a_task_of_its_maze(directory: Path):
     planner = Planner.load(directory)
     start, goal = get_maze(planner.manifest.data.maze).task_xy(1)
-    result = planner.plan(start, goal, num_chunks=2, num_candidates=1, denoise_steps=4, seed=0)
+    result = planner.plan(start, goal, num_chunks=2, num_candidates=1, denoise_steps=4, seed=0, route="off")
     assert result.trajectory.shape == (planner.plan_length(2), planner.state_dim)
     assert np.isfinite(result.trajectory).all() and np.isfinite(result.actions).all()
     np.testing.assert_allclose(result.trajectory[0], start, atol=1e-4)
     np.testing.assert_allclose(result.trajectory[-1], goal, atol=1e-4)
     assert np.abs(result.actions).max() <= 1.0
+
+
+ROUTED = [param for param in SHIPPED if (param.values[0] / "routes.safetensors").exists()]
+
+
+def test_the_giant_model_ships_with_a_route_graph():
+    assert any(param.values[0].parent.name == "pointmaze-giant-stitch" for param in ROUTED), ROUTED
+
+
+@pytest.mark.parametrize("directory", ROUTED)
+def test_a_shipped_route_graph_never_links_through_a_wall(directory: Path):
+    """Built without the wall map; measured against it here. Links between episodes (fractional costs) never
+    enter a wall block; chords between nodes of one episode may shave a corner, by less than 0.1."""
+    planner = Planner.load(directory)
+    maze = get_maze(planner.manifest.data.maze)
+    edges = planner.routes.matrix.tocoo()
+    a, b = planner.routes.nodes[edges.row].astype(np.float64), planner.routes.nodes[edges.col].astype(np.float64)
+    along = np.linspace(0.0, 1.0, 16)[None, :, None]
+    depth = maze.wall_depth(a[:, None] + along * (b - a)[:, None]).max(axis=1)
+    links = edges.data != np.round(edges.data)
+    assert links.sum() > 0.5 * planner.routes.num_nodes
+    assert depth[links].max() == 0.0
+    assert depth[~links].max() < 0.1
+    size = (directory / "routes.safetensors").stat().st_size
+    assert size < 8e6, f"routes.safetensors is {size / 1e6:.1f} MB; keep the graph a few MB"
