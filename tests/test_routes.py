@@ -332,3 +332,19 @@ def test_an_episode_replans_along_the_route_over_grpc(remote):
     for (step, trajectory), waypoints in zip(result.plans, result.plan_waypoints, strict=True):
         np.testing.assert_allclose(waypoints[0], result.path[step], atol=1e-5)
         np.testing.assert_allclose(trajectory[0], result.path[step], atol=1e-5)
+
+
+def test_single_chunk_segments_are_the_same_in_every_mode(routed):
+    """A segment of one chunk has no neighbour whose overlap could condition it: every mode runs the same
+    computation (the README's giant rows say so instead of repeating one result four times)."""
+    plans = [
+        routed.plan(START, GOAL, route="segments", mode=mode, num_chunks=1, num_candidates=2, denoise_steps=3, seed=1)
+        for mode in MODES
+    ]
+    for plan in plans[1:]:
+        np.testing.assert_array_equal(plan.trajectory, plans[0].trajectory)
+    two = [
+        routed.plan(START, GOAL, route="segments", mode=mode, num_chunks=2, num_candidates=2, denoise_steps=3, seed=1)
+        for mode in ("gsc", "parallel")
+    ]
+    assert not np.array_equal(two[0].trajectory, two[1].trajectory)
