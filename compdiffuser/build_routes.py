@@ -45,7 +45,50 @@ def build_for_model(model_dir: Path, version: str, spec: GraphSpec, dataset: Pat
     manifest.version = version
     manifest.files[ROUTES_FILE] = sha256_file(target / ROUTES_FILE)
     (target / "manifest.json").write_text(manifest.model_dump_json(indent=2) + "\n")
+    write_card_section(target, graph, seconds, source=model_dir)
     return target, graph, seconds
+
+
+CARD_SECTION = "## Route graph"
+
+
+def write_card_section(directory: Path, graph, seconds: float, source: Path) -> None:
+    """Put a "Route graph" section (what was built, from what, how long it took) before the card's
+    evaluation section, replacing an earlier one; the card's hash in the manifest follows."""
+    from compdiffuser.checkpoint import CARD, write_text_file
+
+    spec = graph.spec
+    if spec.kind == "dense":
+        nodes = f"every {spec.every}th state of every episode (and its last)"
+        edges = (
+            f"consecutive nodes of one episode both ways (cost: env steps), and up to {spec.max_links} links per node "
+            f"to nodes of other episodes within {spec.link_radius:g} units (cost: distance / {spec.link_speed:g} + 1)"
+        )
+    else:
+        nodes = f"{spec.centres} k-means centres of all dataset states (seed {spec.seed})"
+        edges = (
+            "centres whose cells an episode passes between in consecutive states "
+            f"(cost: distance / {spec.link_speed:g})"
+        )
+    size = (directory / ROUTES_FILE).stat().st_size
+    section = (
+        f"{CARD_SECTION}\n\n"
+        f"`{ROUTES_FILE}` ({size / 1e6:.2f} MB, built in {seconds:.1f} s from the training dataset, without the wall "
+        f"map): {graph.num_nodes:,} nodes, {graph.num_edges:,} directed edges. Nodes: {nodes}. Edges: {edges}. "
+        f"Start and goal link to their {spec.attach_neighbours} nearest nodes within {spec.attach_radius:g} units. "
+        f"The planner's weights are those of `{source}`. Rebuild: `python -m compdiffuser.build_routes --model "
+        f"{source} --version {directory.name} --kind {spec.kind}"
+        + (f" --every {spec.every}" if spec.kind == "dense" else f" --centres {spec.centres}")
+        + "`\n\n"
+    )
+    card = (directory / CARD).read_text()
+    if CARD_SECTION in card:
+        before, rest = card.split(CARD_SECTION, 1)
+        after = rest[rest.index("\n## ") + 1 :] if "\n## " in rest else ""
+        card = before + after
+    head, evaluation = card.split("## Evaluation", 1) if "## Evaluation" in card else (card, None)
+    card = head.rstrip() + "\n\n" + section + ("" if evaluation is None else "## Evaluation" + evaluation)
+    write_text_file(directory, CARD, card)
 
 
 def main(argv: list[str] | None = None) -> int:
