@@ -130,9 +130,7 @@ class RouteGraph:
         g_idx, g_dist = self._attach("goal", goal)
         speed = self.spec.link_speed
         direct = float(np.linalg.norm(goal - start))
-        if direct <= self.spec.attach_radius and direct / speed <= float(
-            (s_dist.min() + g_dist.min()) / speed + 2
-        ):  # closer to each other than to the graph: no detour through it
+        if direct <= self.spec.link_radius:  # as close as a link between two episodes: no detour through the graph
             return Route(np.stack([start, goal]), np.array([0.0, direct / speed]), np.zeros(0, dtype=np.int64))
         if not set(self.components[s_idx]) & set(self.components[g_idx]):
             raise RouteError(

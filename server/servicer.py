@@ -142,6 +142,7 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
                 "model": result.model,
                 "version": result.version,
                 "mode": result.mode,
+                "route": result.route,
                 "num_chunks": result.num_chunks,
                 "batch_size": pending.batch_size,
                 "queue_s": round(pending.started - pending.enqueued, 4),

@@ -348,3 +348,12 @@ def test_single_chunk_segments_are_the_same_in_every_mode(routed):
         for mode in ("gsc", "parallel")
     ]
     assert not np.array_equal(two[0].trajectory, two[1].trajectory)
+
+
+def test_a_goal_next_to_the_start_is_reached_directly(dense, routed):
+    near = np.asarray(START) + np.array([0.3, 0.1])
+    route = dense.route(np.asarray(START), near)
+    assert len(route.points) == 2 and len(route.nodes) == 0
+    result = routed.plan(START, near, route="segments", num_candidates=2, denoise_steps=2, seed=0)
+    assert len(result.waypoints) == 2 and len(result.trajectory) >= 2
+    np.testing.assert_array_equal(result.trajectory[-1], np.float32(near))
