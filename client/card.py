@@ -51,8 +51,9 @@ def evaluation_section(reports: list[dict]) -> str:
         if route == "direct":
             sampling = ("—",) * 5
         steps = r.get("success_steps_mean")
+        control = r["control"] + (f", ≤ {r['max_replans']} replans" if r.get("max_replans") else "")
         lines.append(
-            f"| {sampling[0]} | {route} | {r['control']} | {sampling[1]} | {sampling[2]} | {sampling[3]} | "
+            f"| {sampling[0]} | {route} | {control} | {sampling[1]} | {sampling[2]} | {sampling[3]} | "
             f"{sampling[4]} | {r.get('obstacle_guidance', 0.0):g} | "
             f"{len(r['seeds'])} × {r['episodes_per_task']} | {r['success_mean']:.1f} ± {r['success_std']:.1f} | "
             f"{tasks} | {'—' if steps is None else f'{steps:.0f}'} | {r['plan_latency_p50_s']:.3f} | "

@@ -7,7 +7,10 @@ replanning rule on the giant maze. Two ways to act:
 
 - ``waypoints``: the P controller ``clip(5 (wp_i - xy), -1, 1)`` toward the plan's i-th waypoint, the plan
   linearly interpolated to one waypoint per env step (a strided model plans every k-th state);
-- ``actions``: the plan's inverse-dynamics actions, each held for the k env steps between two frames.
+- ``actions``: the plan's inverse-dynamics actions, each held for the k env steps between two frames. They
+  are open loop between plans, so this control replans on drift on every maze (``ACTIONS_REPLAN``, the
+  giant rule): open loop, with the medium and large mazes' rule of one plan, the point drifts off the plan
+  (README, "Actions"). Pass ``replan=ReplanPolicy(max_replans=0)`` for one open-loop plan.
 """
 
 from __future__ import annotations
@@ -57,6 +60,7 @@ REPLAN_POLICIES = {
     "large": ReplanPolicy(max_replans=0),
     "giant": ReplanPolicy(max_replans=10),
 }
+ACTIONS_REPLAN = ReplanPolicy(max_replans=10)  # the actions control's default on every maze
 
 
 @dataclass
@@ -73,7 +77,7 @@ class EpisodeResult:
     plans: list[tuple[int, np.ndarray]] = field(default_factory=list)
     plan_seconds: list[float] = field(default_factory=list)
     plan_waypoints: list[np.ndarray | None] = field(default_factory=list)  # each plan's route waypoints, if any
-    settings: dict = field(default_factory=dict)  # mode, num_chunks, num_candidates, denoise_steps of plan 0
+    settings: dict = field(default_factory=dict)  # mode, num_chunks, ..., of plan 0, and the replan policy
 
     @property
     def replans(self) -> int:
@@ -117,7 +121,8 @@ def run_episode(
     progresses (the reference's rule)."""
     if control not in CONTROLS:
         raise ValueError(f"control: expected one of {list(CONTROLS)}, got {control!r}")
-    replan = REPLAN_POLICIES[maze] if replan is None else replan
+    if replan is None:
+        replan = ACTIONS_REPLAN if control == "actions" else REPLAN_POLICIES[maze]
     own_env = env is None
     env = make_env(maze) if own_env else env
     spec = get_maze(maze)
@@ -157,6 +162,7 @@ def run_episode(
                 denoise_steps=result.denoise_steps,
                 obstacle_guidance=getattr(result, "obstacle_guidance", 0.0),
                 route=getattr(result, "route", "off"),
+                max_replans=replan.max_replans,
             )
         plans.append((step, result.trajectory))
         plan_waypoints.append(getattr(result, "waypoints", None))

@@ -156,6 +156,7 @@ def evaluate(
         "denoise_steps": settings["denoise_steps"],
         "obstacle_guidance": settings.get("obstacle_guidance", 0.0),
         "route": settings.get("route", "off"),
+        "max_replans": settings.get("max_replans"),
         "seeds": seeds,
         "episodes_per_task": episodes_per_task,
         "success_by_task": {str(t): float(np.mean(v)) for t, v in per_task.items()},

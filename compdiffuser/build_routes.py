@@ -82,6 +82,9 @@ def write_card_section(directory: Path, graph, seconds: float, source: Path) -> 
         + "`\n\n"
     )
     card = (directory / CARD).read_text()
+    title, _, body = card.partition("\n")
+    if title.startswith("# "):  # "# <name> <version>" of the model it was copied from
+        card = f"# {title[2:].rsplit(' ', 1)[0]} {directory.name}\n{body}"
     if CARD_SECTION in card:
         before, rest = card.split(CARD_SECTION, 1)
         after = rest[rest.index("\n## ") + 1 :] if "\n## " in rest else ""

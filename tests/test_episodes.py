@@ -105,9 +105,26 @@ def test_giant_replans_by_default_and_medium_does_not():
 def test_inverse_dynamics_control_with_a_real_planner(model_dir):
     planner = Planner.load(model_dir)
     result = run_episode(
-        planner, "medium", 3, seed=1, control="actions", num_candidates=1, denoise_steps=2, max_steps=50
+        planner,
+        "medium",
+        3,
+        seed=1,
+        control="actions",
+        num_candidates=1,
+        denoise_steps=2,
+        max_steps=50,
+        replan=ReplanPolicy(max_replans=0),  # one open-loop plan
     )
     assert result.steps == 50 and result.path.shape == (51, 2)
     assert len(result.plans) == 1 and result.plans[0][1].shape == (36, 2)
     with pytest.raises(ValueError, match="control: expected"):
         run_episode(planner, "medium", 3, seed=1, control="teleport")
+
+
+def test_the_actions_control_replans_on_drift_on_every_maze():
+    """Actions are open loop between plans; the oracle's are zero, so the point stays put while its plan moves
+    on, and the runner replans (medium's own rule, for the waypoint controller, is a single plan)."""
+    actions = run_episode(OraclePlanner("medium"), "medium", 1, seed=0, control="actions", max_steps=200)
+    assert actions.replans > 0 and actions.settings["max_replans"] == 10
+    waypoints = run_episode(OraclePlanner("medium"), "medium", 1, seed=0, max_steps=200)
+    assert waypoints.replans == 0 and waypoints.settings["max_replans"] == 0
