@@ -104,9 +104,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--every", type=int, default=GraphSpec.every, help="dense: env steps between nodes")
     parser.add_argument("--centres", type=int, default=GraphSpec.centres, help="sparse: k-means centres")
     parser.add_argument("--link-radius", type=float, default=GraphSpec.link_radius)
+    parser.add_argument(
+        "--attach-radius",
+        type=float,
+        default=None,
+        help="how far a start or goal may be from its nearest node (default: 2 dense, 4 sparse: one cell)",
+    )
     parser.add_argument("--default-route", choices=("off", "segments", "direct"), default=None)
     args = parser.parse_args(argv)
-    spec = GraphSpec(kind=args.kind, every=args.every, centres=args.centres, link_radius=args.link_radius)
+    attach = args.attach_radius if args.attach_radius is not None else (2.0 if args.kind == "dense" else 4.0)
+    spec = GraphSpec(
+        kind=args.kind, every=args.every, centres=args.centres, link_radius=args.link_radius, attach_radius=attach
+    )
     target, graph, seconds = build_for_model(args.model, args.version, spec, args.dataset, args.models_dir)
     if args.default_route is not None:
         from compdiffuser.checkpoint import read_manifest
