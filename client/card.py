@@ -51,7 +51,8 @@ def evaluation_section(reports: list[dict]) -> str:
         if route == "direct":
             sampling = ("—",) * 5
         steps = r.get("success_steps_mean")
-        control = r["control"] + (f", ≤ {r['max_replans']} replans" if r.get("max_replans") else "")
+        replans = r.get("max_replans")  # absent in reports from before the field
+        control = r["control"] + ("" if replans is None else f", ≤ {replans} replans" if replans else ", one plan")
         lines.append(
             f"| {sampling[0]} | {route} | {control} | {sampling[1]} | {sampling[2]} | {sampling[3]} | "
             f"{sampling[4]} | {r.get('obstacle_guidance', 0.0):g} | "
