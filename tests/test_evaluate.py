@@ -47,7 +47,7 @@ def test_evaluate_report_figures_and_card(model_dir, tmp_path):
 
     assert card.main([str(model_dir), str(out)]) == 0
     text = (model_dir / "card.md").read_text()
-    assert "## Evaluation" in text and report["command"] in text and "| autoregressive | off | waypoints |" in text
+    assert "## Evaluation" in text and report["command"] in text and "| autoregressive | off | waypoints, one plan |" in text
     Planner.load(model_dir)  # the card's new hash was written into the manifest
 
 
@@ -105,7 +105,7 @@ def test_monolithic_reports_have_no_guidance_weight(monolithic_dir, tmp_path):
     report = json.loads(out.read_text())
     assert report["mode"] == "monolithic" and report["guidance_weight"] is None
     assert card.main([str(monolithic_dir), str(out)]) == 0
-    assert "| monolithic | off | waypoints | " in (monolithic_dir / "card.md").read_text()
+    assert "| monolithic | off | waypoints, one plan | " in (monolithic_dir / "card.md").read_text()
     assert "| none |" in (monolithic_dir / "card.md").read_text()
     with pytest.raises(SystemExit, match="--guidance-weight: this model is monolithic"):
         evaluate.main([*args, "--guidance-weight", "1.0"])
