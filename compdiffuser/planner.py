@@ -42,10 +42,11 @@ from compdiffuser.compose import (
     sample_monolithic,
 )
 from compdiffuser.diffusion import DDIMSampler, NoiseSchedule
+from compdiffuser.errors import PlanArgumentError
 from compdiffuser.mazes import get_maze
 from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser
 from compdiffuser.obstacles import ClearanceField
-from compdiffuser.routes import ROUTES_FILE, Route, RouteError, RouteGraph, interpolate_at, retime, waypoints_along
+from compdiffuser.routes import ROUTES_FILE, Route, RouteGraph, interpolate_at, retime, waypoints_along
 from compdiffuser.windows import Normalizer, WindowGeometry
 
 MAX_SEED = 2**63 - 1
@@ -90,14 +91,6 @@ class _PlanningThreads:
 
 
 PLANNING_THREADS = _PlanningThreads()
-
-
-class PlanArgumentError(ValueError):
-    """A ``plan`` argument is invalid; carries the field, what was expected and what was given."""
-
-    def __init__(self, field: str, expected: str, given: object):
-        self.field, self.expected, self.given = field, expected, given
-        super().__init__(f"{field}: expected {expected}, got {given}")
 
 
 @dataclass(frozen=True)
@@ -525,10 +518,7 @@ class Planner:
         graph has none (a point too far from every node, or in a part not connected to the other)."""
         if self.routes is None:
             raise PlanArgumentError("route", "'off' (this model has no route graph)", "a route")
-        try:
-            return self.routes.route(start, goal)
-        except RouteError as error:
-            raise PlanArgumentError(error.field, error.expected, error.given) from None
+        return self.routes.route(start, goal)  # its RouteError is a PlanArgumentError
 
     def _plan_routes(self, problems, settings: PlanSettings, on_step, timings: dict) -> list[_Chosen]:
         """Plan along the route graph: waypoints every ``route_spacing`` × n env steps of route cost, one

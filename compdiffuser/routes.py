@@ -35,17 +35,15 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
+from compdiffuser.errors import PlanArgumentError
+
 ROUTES_FILE = "routes.safetensors"
 ROUTES_FORMAT = "compdiffuser-routes-1"
 GRAPH_KINDS = ("dense", "sparse")
 
 
-class RouteError(ValueError):
+class RouteError(PlanArgumentError):
     """No route for this start or goal; ``field`` names which one (``start``/``goal``) and why."""
-
-    def __init__(self, field: str, expected: str, given: object):
-        self.field, self.expected, self.given = field, expected, given
-        super().__init__(f"{field}: expected {expected}, got {given}")
 
 
 @dataclass(frozen=True)

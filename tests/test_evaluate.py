@@ -47,7 +47,8 @@ def test_evaluate_report_figures_and_card(model_dir, tmp_path):
 
     assert card.main([str(model_dir), str(out)]) == 0
     text = (model_dir / "card.md").read_text()
-    assert "## Evaluation" in text and report["command"] in text and "| autoregressive | off | waypoints, one plan |" in text
+    assert "## Evaluation" in text and report["command"] in text
+    assert "| autoregressive | off | waypoints, one plan |" in text
     Planner.load(model_dir)  # the card's new hash was written into the manifest
 
 
