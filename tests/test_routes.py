@@ -357,3 +357,13 @@ def test_a_goal_next_to_the_start_is_reached_directly(dense, routed):
     result = routed.plan(START, near, route="segments", num_candidates=2, denoise_steps=2, seed=0)
     assert len(result.waypoints) == 2 and len(result.trajectory) >= 2
     np.testing.assert_array_equal(result.trajectory[-1], np.float32(near))
+
+
+def test_plan_latency_times_every_route_side_by_side(routed_dir, tmp_path):
+    from bench import plan_latency
+
+    out = tmp_path / "latency.json"
+    args = ["--models", str(routed_dir.parent.parent), "--sections", "routes", "--repeats", "1", "--json", str(out)]
+    assert plan_latency.main(args) == 0
+    timings = json.loads(out.read_text())["models"]["tiny"]["routes"]
+    assert set(timings) == {"default", "off", "segments", "direct"} and all(v > 0 for v in timings.values())
