@@ -95,11 +95,13 @@ PLANNING_THREADS = _PlanningThreads()
 
 @dataclass(frozen=True)
 class Problem:
-    """One planning problem of a batch: world-unit start and goal, and the seed of its noise."""
+    """One planning problem of a batch: world-unit start and goal, and the seed of its noise. ``route``, if
+    given, is the route graph's route from start to goal, already found (the service finds it at admission)."""
 
     start: np.ndarray
     goal: np.ndarray
     seed: int
+    route: Route | None = field(default=None, compare=False)
 
 
 @dataclass
@@ -527,7 +529,7 @@ class Planner:
         and the whole re-timed to ``route_speed``. ``direct`` follows the route's own polyline instead."""
         n, c, dim = settings.num_chunks, settings.num_candidates, self.state_dim
         began = time.perf_counter()
-        routes = [self.route(p.start, p.goal) for p in problems]
+        routes = [p.route if p.route is not None else self.route(p.start, p.goal) for p in problems]
         spacing = self.limits.route_spacing * n
         waypoints = [waypoints_along(r, spacing) for r in routes]
         frame_distance = self.limits.route_speed * self.geometry.stride

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 import uuid
@@ -107,8 +108,8 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
         )
         seed = request.seed if request.HasField("seed") else None
         problem = planner.problem(list(request.start), list(request.goal), seed)
-        if settings.route != "off":  # refuse an unroutable start or goal here, not inside a batch
-            planner.route(problem.start, problem.goal)
+        if settings.route != "off":  # refuse an unroutable start or goal here, not inside a batch; found once
+            problem = dataclasses.replace(problem, route=planner.route(problem.start, problem.goal))
         return PendingPlan(model, problem, settings, request.return_chunks, request_id, deadline=deadline)
 
     # ---------------------------------------------------------------- RPCs
