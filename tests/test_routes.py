@@ -249,11 +249,9 @@ def test_off_is_plain_composition(routed):
 # ---------------------------------------------------------------------- over gRPC
 @pytest.fixture(scope="module")
 def routed_server(routed_dir):
-    from server.app import PlanningServer
-    from server.settings import ServerSettings
+    from test_service import start_server  # the service tests' launcher: a real server on loopback
 
-    settings = ServerSettings(models=routed_dir.parent.parent, port=0, metrics_port=0, grace_seconds=5)
-    running = PlanningServer(settings).start()
+    running = start_server(routed_dir.parent.parent)
     yield running
     running.stop(grace=0)
 
