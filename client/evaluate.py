@@ -11,6 +11,11 @@ over its 5 × N episodes). One PNG per task shows the first episode of the first
 first failed episode of a task whose first episode succeeded. ``--tasks`` restricts the run to some tasks,
 ``--guidance-weight`` overrides the model's (in-process only), and ``--replay SEED TASK EPISODE`` runs and
 draws just that episode of a report, with every plan it made.
+
+A long evaluation (plain composition on giant takes an hour or more per mode) can be stopped and resumed:
+with ``--json OUT.json``, every finished episode is appended to ``OUT.json.partial.jsonl``; run the same
+command again with ``--resume`` and the episodes already in it are kept, not run again. The journal is
+removed once the report is written; a journal written with other settings is refused.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +62,41 @@ class ModelFacts:
         return cls(planner.name, planner.version, planner.manifest.data.maze)
 
 
+class Journal:
+    """Finished episodes of one evaluation, one JSON line each, so that a stopped run can resume.
+
+    The first line is a header with everything that decides the episodes (model, version, seeds, tasks,
+    episodes per task, the episode settings); resuming under a different header is refused, since the
+    kept episodes would then belong to another evaluation."""
+
+    def __init__(self, path: Path, header: dict, resume: bool):
+        self.path = path
+        self.entries: list[dict] = []
+        header = json.loads(json.dumps(header))  # as it will read back (tuples become lists)
+        if path.exists() and resume:
+            lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+            if not lines or lines[0].get("header") != header:
+                found = lines[0].get("header") if lines else None
+                raise SystemExit(
+                    f"--resume: {path} was written by an evaluation with other settings "
+                    f"(expected {header}, found {found}); remove it or run without --resume"
+                )
+            self.entries = lines[1:]
+        else:
+            if path.exists():
+                print(f"starting afresh: {path} exists (pass --resume to keep its episodes)", file=sys.stderr)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps({"header": header}) + "\n")
+
+    def append(self, entry: dict) -> None:
+        with self.path.open("a") as stream:
+            stream.write(json.dumps(entry) + "\n")
+            stream.flush()
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
 def evaluate(
     planner: PlannerLike,
     facts: ModelFacts,
@@ -73,6 +113,7 @@ def evaluate(
     progress: bool = True,
     obstacle_guidance: float | None = None,
     route: str | None = None,
+    journal: Journal | None = None,
 ) -> dict:
     maze_name = facts.maze
     maze = get_maze(maze_name)
@@ -85,10 +126,23 @@ def evaluate(
     total = len(seeds) * len(tasks) * episodes_per_task
     settings: dict = {}
     failures_drawn: set[int] = set()  # tasks whose first failed episode has a figure
+    done: dict[tuple[int, int, int], dict] = {}
+    if journal is not None:
+        for entry in journal.entries:
+            done[(entry["record"]["seed"], entry["record"]["task"], entry["record"]["episode"])] = entry
+            settings = settings or entry["settings"]
     with tqdm(total=total, desc=f"{facts.name} {mode or 'default mode'}", unit="ep", disable=not progress) as bar:
         for seed in seeds:
             for task in tasks:
                 for episode in range(episodes_per_task):
+                    if (seed, task, episode) in done:  # resumed from the journal: kept, not run again
+                        entry = done[(seed, task, episode)]
+                        records.append(entry["record"])
+                        latencies.extend(entry["plan_seconds"])
+                        if not entry["record"]["success"]:
+                            failures_drawn.add(task)
+                        bar.update(1)
+                        continue
                     result = run_episode(
                         planner,
                         maze_name,
@@ -106,18 +160,21 @@ def evaluate(
                     )
                     latencies.extend(result.plan_seconds)
                     settings = settings or result.settings
-                    records.append(
-                        {
-                            "seed": seed,
-                            "task": task,
-                            "episode": episode,
-                            "reset_seed": result.seed,
-                            "success": result.success,
-                            "success_step": result.success_step,
-                            "replans": result.replans,
-                            "steps": result.steps,
-                        }
-                    )
+                    record = {
+                        "seed": seed,
+                        "task": task,
+                        "episode": episode,
+                        "reset_seed": result.seed,
+                        "success": result.success,
+                        "success_step": result.success_step,
+                        "replans": result.replans,
+                        "steps": result.steps,
+                    }
+                    records.append(record)
+                    if journal is not None:
+                        journal.append(
+                            {"record": record, "plan_seconds": list(result.plan_seconds), "settings": result.settings}
+                        )
                     first_episode = seed == seeds[0] and episode == 0
                     first_failure = not result.success and task not in failures_drawn
                     if figures is not None and (first_episode or first_failure):
@@ -283,8 +340,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--json", type=Path, default=None, help="write the full report here")
     parser.add_argument("--figures", type=Path, default=None, help="write one PNG per task here")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the finished episodes of a stopped run with the same settings (from --json's .partial.jsonl)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    if args.resume and args.json is None:
+        parser.error("--resume: needs --json OUT.json (the journal is OUT.json.partial.jsonl)")
     torch.set_num_threads(available_cpus())
     if args.obstacle_guidance is not None and not 0 <= args.obstacle_guidance <= 1:
         parser.error(f"--obstacle-guidance: expected a number in [0, 1], got {args.obstacle_guidance}")
@@ -317,6 +381,20 @@ def main(argv: list[str] | None = None) -> int:
         if args.figures is None:
             raise SystemExit("--replay: needs --figures DIR for its pictures")
         return replay(planner, facts, *args.replay, args.figures, **episode_settings)
+    journal = None
+    if args.json is not None:
+        header = {
+            "model": facts.name,
+            "version": facts.version,
+            "seeds": args.seeds,
+            "tasks": args.tasks,
+            "episodes_per_task": args.episodes_per_task,
+            "guidance_weight": args.guidance_weight,
+            "compute_dtype": args.compute_dtype,
+            "target": bool(args.target),
+            **{key: asdict(v) if isinstance(v, ReplanPolicy) else v for key, v in episode_settings.items()},
+        }
+        journal = Journal(args.json.with_name(args.json.name + ".partial.jsonl"), header, args.resume)
     report = evaluate(
         planner,
         facts,
@@ -325,6 +403,7 @@ def main(argv: list[str] | None = None) -> int:
         tasks=args.tasks,
         figures=args.figures,
         progress=not args.no_progress,
+        journal=journal,
         **episode_settings,
     )
     if not args.target:
@@ -337,6 +416,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n")
+    if journal is not None:
+        journal.remove()
     return 0
 
 

@@ -110,3 +110,39 @@ def test_monolithic_reports_have_no_guidance_weight(monolithic_dir, tmp_path):
     assert "| none |" in (monolithic_dir / "card.md").read_text()
     with pytest.raises(SystemExit, match="--guidance-weight: this model is monolithic"):
         evaluate.main([*args, "--guidance-weight", "1.0"])
+
+
+def test_a_stopped_evaluation_resumes_from_its_journal(model_dir, tmp_path, monkeypatch):
+    out = tmp_path / "report.json"
+    journal = tmp_path / "report.json.partial.jsonl"
+    args = ["--model", str(model_dir), "--num-candidates", "1", "--denoise-steps", "1", "--seeds", "0", "1"]
+    args += ["--tasks", "1", "3", "--episodes-per-task", "1", "--no-progress", "--json", str(out)]
+    assert evaluate.main(args) == 0
+    uninterrupted = json.loads(out.read_text())
+    assert not journal.exists()  # removed once the report is written
+
+    real = evaluate.run_episode
+    calls = []
+
+    def stopped_after_three(*a, **k):
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        calls.append(a)
+        return real(*a, **k)
+
+    out.unlink()
+    monkeypatch.setattr(evaluate, "run_episode", stopped_after_three)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate.main(args)
+    assert not out.exists() and len(journal.read_text().splitlines()) == 1 + 3  # header + three episodes
+
+    with pytest.raises(SystemExit, match="other settings"):  # kept episodes must belong to this evaluation
+        evaluate.main([*args, "--denoise-steps", "2", "--resume"])
+    calls.clear()
+    monkeypatch.setattr(evaluate, "run_episode", lambda *a, **k: calls.append(a) or real(*a, **k))
+    assert evaluate.main([*args, "--resume"]) == 0
+    assert len(calls) == 1  # only the fourth episode ran again
+    resumed = json.loads(out.read_text())
+    assert resumed["episodes"] == uninterrupted["episodes"]
+    assert resumed["success_by_task"] == uninterrupted["success_by_task"] and resumed["plans"] == uninterrupted["plans"]
+    assert not journal.exists()
