@@ -4,13 +4,23 @@
     result = client.plan(start=[0, 0], goal=[52, 36], seed=0)   # a compdiffuser.PlanResult
 
 ``plan`` returns the same ``PlanResult`` type as the in-process ``Planner``, so the episode runner drives
-either. UNAVAILABLE is retried with jittered exponential backoff (a restarting server); every other
-failure raises a ``PlannerError`` subclass carrying the status code and the server's message.
+either. Every failure raises a ``PlannerError`` subclass carrying the status code and the server's message.
+
+Several replicas without a proxy: pass a list of addresses (``["10.0.0.5:50051", "10.0.0.6:50051"]``; host
+names in it are resolved once, here) or one gRPC name that resolves to several (``dns:///planner:50051``,
+re-resolved by gRPC). The channel then balances per call with gRPC's own ``round_robin`` policy and
+gRPC's client-side health checking, so a replica that reports NOT_SERVING (warming up, shutting down) gets
+no calls. Retries are gRPC's own (the channel's service config, ``retry_policy``): UNAVAILABLE only, at
+most ``retries`` more attempts (gRPC allows four), jittered exponential backoff, all inside the caller's
+deadline; a call that failed on one replica is retried on the next. ``wait_for_ready=True`` makes a call
+wait, within its deadline, for a replica to come up (a restarting single server) instead of failing fast.
 """
 
 from __future__ import annotations
 
-import random
+import ipaddress
+import json
+import socket
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -74,32 +84,122 @@ def _error(error: grpc.RpcError) -> PlannerError:
     return _ERRORS.get(code, PlannerError)(code, error.details() if hasattr(error, "details") else str(error))
 
 
+SERVICE = pb.DESCRIPTOR.services_by_name["Planner"].full_name
+MAX_RETRIES = 4  # gRPC caps a retry policy at 5 attempts
+
+
+def channel_target(target: str | Sequence[str]) -> str:
+    """One gRPC target for one address, a gRPC name (``dns:///…``, ``ipv4:…``, ``unix:…``), or a list of
+    ``host:port`` addresses (their names resolved here, once) as an ``ipv4:``/``ipv6:`` address list."""
+    if isinstance(target, str):
+        return target
+    addresses = list(target)
+    if not addresses:
+        raise ValueError("target: expected an address or a non-empty list of host:port addresses, got []")
+    if len(addresses) == 1:
+        return addresses[0]
+    resolved: list[tuple[int, str]] = []
+    for address in addresses:
+        host, sep, port = address.rpartition(":")
+        if not sep or not port.isdigit():
+            raise ValueError(f"target: expected host:port addresses, got {address!r}")
+        host = host.strip("[]")
+        try:
+            ip = ipaddress.ip_address(host)
+        except ValueError:
+            ip = _resolve(host, int(port), address)
+        resolved.append((ip.version, f"[{ip}]:{port}" if ip.version == 6 else f"{ip}:{port}"))
+    versions = {version for version, _ in resolved}
+    if len(versions) > 1:
+        raise ValueError(f"target: mixes IPv4 and IPv6 addresses ({addresses}); gRPC lists take one family")
+    return f"ipv{versions.pop()}:" + ",".join(text for _, text in resolved)
+
+
+def _resolve(host: str, port: int, address: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
+    """A host name's first IPv4 address, else its first IPv6 one."""
+    for family in (socket.AF_INET, socket.AF_INET6):
+        try:
+            return ipaddress.ip_address(socket.getaddrinfo(host, port, family, socket.SOCK_STREAM)[0][4][0])
+        except OSError:
+            continue
+    raise ValueError(f"target: cannot resolve {address!r}")
+
+
+def service_config(retries: int, backoff: float, max_backoff: float, health_check: bool) -> str:
+    """The channel's gRPC service config: round_robin, client-side health checking, the retry policy."""
+    if not 0 <= retries <= MAX_RETRIES:
+        raise ValueError(
+            f"retries: expected 0..{MAX_RETRIES} (gRPC allows at most 5 attempts a call), got {retries}; "
+            "for a server that takes longer to come back, pass wait_for_ready=True"
+        )
+    if not 0 < backoff <= max_backoff:
+        raise ValueError(f"backoff, max_backoff: expected 0 < backoff <= max_backoff, got {backoff}, {max_backoff}")
+    config: dict = {"loadBalancingConfig": [{"round_robin": {}}]}
+    if health_check:
+        config["healthCheckConfig"] = {"serviceName": ""}
+    if retries:
+        config["methodConfig"] = [
+            {
+                "name": [{"service": SERVICE}],
+                "retryPolicy": {
+                    "maxAttempts": retries + 1,
+                    "initialBackoff": f"{backoff:.3f}s",
+                    "maxBackoff": f"{max_backoff:.3f}s",
+                    "backoffMultiplier": 2,
+                    "retryableStatusCodes": ["UNAVAILABLE"],
+                },
+            }
+        ]
+    return json.dumps(config)
+
+
 class PlannerClient:
     def __init__(
         self,
-        target: str,
+        target: str | Sequence[str],
         model: str = "",
         version: str = "",
         timeout: float = 60.0,
-        retries: int = 5,
+        retries: int = MAX_RETRIES,
         backoff: float = 0.2,
         max_backoff: float = 5.0,
         token: str | None = None,
         root_certificates: Path | bytes | None = None,
         max_message_bytes: int = 16 * MIB,
+        wait_for_ready: bool = False,
+        health_check: bool | None = None,
+        reconnect_backoff: float | None = None,
     ):
-        self.target, self.model, self.version = target, model, version
-        self.timeout, self.retries, self.backoff, self.max_backoff = timeout, retries, backoff, max_backoff
+        """``target``: an address, a gRPC name, or a list of addresses (module docstring). ``timeout``: the
+        default deadline of a call, retries included. ``health_check``: gRPC client-side health checking of
+        every replica (the server's ``grpc.health.v1`` service); by default on for a list of addresses and
+        a ``dns:`` name, off for one address, so that a lone server's own refusal ("no model is loaded")
+        reaches the caller instead of a channel that never connects. ``reconnect_backoff``: the most seconds the
+        channel waits before it tries a lost replica again (gRPC's default: 120)."""
+        self.target, self.model, self.version = channel_target(target), model, version
+        if health_check is None:
+            several = self.target.startswith(("ipv4:", "ipv6:")) and "," in self.target
+            health_check = several or self.target.startswith("dns:")
+        self.timeout, self.retries, self.wait_for_ready = timeout, retries, wait_for_ready
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         options = [
             ("grpc.max_send_message_length", max_message_bytes),
             ("grpc.max_receive_message_length", max_message_bytes),
+            ("grpc.service_config", service_config(retries, backoff, max_backoff, health_check)),
+            ("grpc.enable_retries", 1),
         ]
+        if reconnect_backoff is not None:
+            milliseconds = max(int(reconnect_backoff * 1000), 100)
+            options += [
+                ("grpc.initial_reconnect_backoff_ms", min(milliseconds, 1000)),
+                ("grpc.min_reconnect_backoff_ms", min(milliseconds, 1000)),
+                ("grpc.max_reconnect_backoff_ms", milliseconds),
+            ]
         if root_certificates is not None:
             pem = root_certificates.read_bytes() if isinstance(root_certificates, Path) else root_certificates
-            self._channel = grpc.secure_channel(target, grpc.ssl_channel_credentials(pem), options=options)
+            self._channel = grpc.secure_channel(self.target, grpc.ssl_channel_credentials(pem), options=options)
         else:
-            self._channel = grpc.insecure_channel(target, options=options)
+            self._channel = grpc.insecure_channel(self.target, options=options)
         self._stub = planner_pb2_grpc.PlannerStub(self._channel)
         self._health = health_pb2_grpc.HealthStub(self._channel)
 
@@ -113,23 +213,12 @@ class PlannerClient:
         self.close()
 
     def _call(self, method, request, timeout: float | None = None):
-        """Call with retries on UNAVAILABLE only; the overall ``timeout`` bounds all attempts."""
+        """One call; gRPC retries UNAVAILABLE by the channel's policy, all inside ``timeout``."""
         timeout = self.timeout if timeout is None else timeout
-        give_up = time.monotonic() + timeout
-        attempt = 0
-        while True:
-            remaining = give_up - time.monotonic()
-            try:
-                return method(request, timeout=max(remaining, 0.001), metadata=self._metadata)
-            except grpc.RpcError as error:
-                failure = _error(error)
-                if not isinstance(failure, Unavailable) or attempt >= self.retries:
-                    raise failure from None
-                delay = min(self.max_backoff, self.backoff * 2**attempt * random.uniform(0.5, 1.5))
-                if time.monotonic() + delay >= give_up:
-                    raise failure from None
-                time.sleep(delay)
-                attempt += 1
+        try:
+            return method(request, timeout=timeout, metadata=self._metadata, wait_for_ready=self.wait_for_ready)
+        except grpc.RpcError as error:
+            raise _error(error) from None
 
     def plan(
         self,

@@ -1,7 +1,11 @@
-# The stack: planner (gRPC + /metrics), Prometheus scraping it, Grafana with the dashboard, and an optional
-# episode runner.   docker compose -f docker/compose.yaml up            (planner, prometheus, grafana)
-#                   docker compose -f docker/compose.yaml --profile episodes up episodes
-# Every port binds to 127.0.0.1 on the host; change the left-hand side to expose one.
+# The stack: planner replicas (gRPC + /metrics + /ready), HAProxy balancing every gRPC request over them,
+# Prometheus scraping each replica (DNS service discovery) and the proxy, Grafana with the dashboard, and an
+# optional episode runner.
+#   docker compose -f docker/compose.yaml up                       (2 planners, lb, prometheus, grafana)
+#   docker compose -f docker/compose.yaml up --scale planner=4     (4 planners; nothing else changes)
+#   docker compose -f docker/compose.yaml --profile episodes up episodes
+# Callers connect to the proxy on 127.0.0.1:50051. Every port binds to 127.0.0.1 on the host; change the
+# left-hand side to expose one. docs/SCALING.md has the measured figures and the Kubernetes equivalent.
 
 services:
   planner:
@@ -14,10 +18,25 @@ services:
       COMPDIFFUSER_GRACE_SECONDS: "20"
     # volumes:
     #   - ../models:/app/models:ro        # serve models from the host instead of the baked-in ones
-    ports:
-      - "127.0.0.1:50051:50051"
-      - "127.0.0.1:9100:9100"
+    # No host ports: replicas are reached through the proxy (gRPC) and Prometheus (metrics) on the
+    # compose network, so any number of them can run.
+    expose:
+      - "50051"
+      - "9100"
+    deploy:
+      replicas: 2
     stop_grace_period: 30s               # longer than the server's grace period
+    restart: unless-stopped
+
+  lb:
+    image: haproxy:2.6-bookworm
+    volumes:
+      - ./haproxy.cfg:/usr/local/etc/haproxy/haproxy.cfg:ro
+    ports:
+      - "127.0.0.1:50051:50051"           # gRPC, balanced per request over the ready replicas
+      - "127.0.0.1:8404:8404"             # HAProxy's /stats page and /metrics
+    depends_on:
+      - planner
     restart: unless-stopped
 
   prometheus:
@@ -29,6 +48,7 @@ services:
       - "127.0.0.1:9090:9090"
     depends_on:
       - planner
+      - lb
 
   grafana:
     image: grafana/grafana:11.1.0
@@ -47,8 +67,10 @@ services:
     image: compdiffuser-planner:latest
     profiles: ["episodes"]
     entrypoint: ["python", "-m", "client.evaluate"]
-    command: ["--target", "planner:50051", "--model", "pointmaze-medium-stitch", "--episodes-per-task", "2",
+    command: ["--target", "lb:50051", "--model", "pointmaze-medium-stitch", "--episodes-per-task", "2",
               "--seeds", "0", "--no-progress"]
     depends_on:
       planner:
         condition: service_healthy
+      lb:
+        condition: service_started

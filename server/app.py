@@ -43,9 +43,20 @@ class PlanningServer:
         self._stopping = threading.Event()
         self._stop_lock = threading.Lock()
         self._stopped = threading.Event()
+        self._serving = False
+        self._loaded_once = False  # the first load has finished (until then /ready says it is warming up)
 
     # ---------------------------------------------------------------- health
+    def readiness(self) -> tuple[bool, str]:
+        """What ``/ready`` answers: the same state as gRPC health, with the reason when not SERVING."""
+        if self._stopping.is_set():
+            return False, "shutting down"
+        if not self._serving:
+            return False, "no model is loaded" if self._loaded_once else "loading and warming up the models"
+        return True, f"serving {len(self.repository.models())} model(s)"
+
     def _set_health(self, serving: bool) -> None:
+        self._serving = serving
         status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
         self.health.set("", status)
         self.health.set(SERVICE_NAME, status)
@@ -53,6 +64,7 @@ class PlanningServer:
             self.health.set(model.name, status)
 
     def _after_reload(self) -> None:
+        self._loaded_once = True
         self.metrics.set_models(self.repository.models())
         if not self._stopping.is_set():  # a reload racing a shutdown must not report SERVING again
             self._set_health(bool(self.repository.models()))
@@ -94,7 +106,7 @@ class PlanningServer:
         self._grpc.start()  # health answers NOT_SERVING while models load
         try:
             if s.metrics:
-                self._metrics_server, _ = self.metrics.serve(s.metrics_host, s.metrics_port)
+                self._metrics_server, _ = self.metrics.serve(s.metrics_host, s.metrics_port, self.readiness)
                 self.metrics_port = self._metrics_server.server_port
             loaded, failed = self.repository.reload()
             self._after_reload()

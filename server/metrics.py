@@ -1,15 +1,25 @@
-"""Prometheus metrics of the service and the interceptor that counts every RPC.
+"""Prometheus metrics of the service, the interceptor that counts every RPC, and the HTTP endpoint.
 
 One registry per server instance (tests run several servers in one process). Labels stay low-cardinality:
 model, mode, gRPC method and code — never anything from a request's payload.
+
+The HTTP endpoint (``--metrics-port``) serves ``/metrics`` for Prometheus, ``/healthz`` (200 while the
+process answers: liveness) and ``/ready`` (200 only while gRPC health says SERVING, 503 with the reason
+otherwise: while models load and warm up, with none loaded, and from the moment a shutdown begins). Load
+balancers that cannot speak the gRPC health protocol (HAProxy's and nginx's HTTP checks) probe ``/ready``.
 """
 
 from __future__ import annotations
 
+import socket
+import threading
 import time
+from collections.abc import Callable
+from socketserver import ThreadingMixIn
+from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
 import grpc
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, make_wsgi_app
 
 LATENCY_BUCKETS = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 20.0, 30.0, 60.0)
 BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64)
@@ -66,9 +76,41 @@ class ServiceMetrics:
             digest = model.planner.manifest.files.get("planner.safetensors", "")
             self.model_info.labels(model=model.name, version=model.version, sha256=digest).set(1)
 
-    def serve(self, host: str, port: int):
-        """Start the /metrics HTTP endpoint; returns (server, thread) from prometheus_client."""
-        return start_http_server(port, addr=host, registry=self.registry)
+    def serve(self, host: str, port: int, ready: Callable[[], tuple[bool, str]] = lambda: (True, "serving")):
+        """Start the HTTP endpoint in a daemon thread; returns (server, thread). ``ready()`` answers
+        ``/ready`` with (ready, reason)."""
+        metrics_app = make_wsgi_app(self.registry)
+
+        def app(environ, start_response):
+            path = environ.get("PATH_INFO", "")
+            if path == "/healthz":
+                start_response("200 OK", [("Content-Type", "text/plain")])
+                return [b"alive\n"]
+            if path == "/ready":
+                ok, reason = ready()
+                start_response("200 OK" if ok else "503 Service Unavailable", [("Content-Type", "text/plain")])
+                return [f"{'ready' if ok else 'not ready'}: {reason}\n".encode()]
+            return metrics_app(environ, start_response)
+
+        server_class = _IPv6Server if ":" in host else _IPv4Server
+        server = make_server(host, port, app, server_class, handler_class=_QuietHandler)
+        thread = threading.Thread(target=server.serve_forever, name="metrics-http", daemon=True)
+        thread.start()
+        return server, thread
+
+
+class _IPv4Server(ThreadingMixIn, WSGIServer):
+    daemon_threads = True
+    allow_reuse_address = True
+
+
+class _IPv6Server(_IPv4Server):
+    address_family = socket.AF_INET6
+
+
+class _QuietHandler(WSGIRequestHandler):
+    def log_message(self, format, *args):  # probes every half second would flood the log
+        pass
 
 
 class MetricsInterceptor(grpc.ServerInterceptor):

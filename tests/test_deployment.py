@@ -58,6 +58,10 @@ def test_compose_file_is_valid():
     config = result.stdout
     assert "127.0.0.1:50051" in config or "host_ip: 127.0.0.1" in config
     assert "service_healthy" in config and "stop_grace_period" in config
+    # Replicas behind the proxy: the planner publishes no host port (any number can run), the proxy does.
+    assert "replicas: 2" in config and "haproxy.cfg:/usr/local/etc/haproxy/haproxy.cfg" in config
+    planner = config.split("\n  planner:\n")[1].split("\n  prometheus:\n")[0]
+    assert "published" not in planner and "127.0.0.1:" not in planner
 
 
 def test_prometheus_config_is_valid():
@@ -103,7 +107,11 @@ def free_port() -> int:
 def test_real_prometheus_scrapes_the_plan_latency(live_server, tmp_path):
     prometheus = need("prometheus")
     config = (DOCKER / "prometheus.yml").read_text()
-    config = config.replace("planner:9100", f"127.0.0.1:{live_server.metrics_port}")
+    # The planner job finds replicas through Docker's DNS; here it points at the loopback server instead.
+    discovery = re.search(r"^    dns_sd_configs:\n(?:^      .*\n)+", config, re.M)
+    assert discovery and 'names: ["planner"]' in discovery.group(0), "the planner job lost its DNS discovery"
+    static = f'    static_configs:\n      - targets: ["127.0.0.1:{live_server.metrics_port}"]\n'
+    config = config[: discovery.start()] + static + config[discovery.end() :]
     config = config.replace("scrape_interval: 5s", "scrape_interval: 1s")
     (tmp_path / "prometheus.yml").write_text(config)
     port = free_port()

@@ -144,7 +144,7 @@ def test_episode_survives_a_server_killed_mid_episode(tmp_path):
         return subprocess.Popen([sys.executable, "-m", "server"], cwd=ROOT, env=env, stderr=subprocess.DEVNULL)
 
     servers = [launch()]
-    client = PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=12, backoff=0.2, max_backoff=2.0, timeout=60)
+    client = PlannerClient(f"127.0.0.1:{port}", model="tiny", timeout=60, wait_for_ready=True, reconnect_backoff=0.5)
 
     class KillingPlanner:
         """Kills the server right before the second plan of the episode, then restarts it."""

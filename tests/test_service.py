@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -371,6 +372,29 @@ def test_metrics_endpoint_exports_the_documented_series(server, client):
 
 
 # -------------------------------------------------------------------------------- reload
+def test_ready_and_healthz_follow_grpc_health(repo):
+    """/ready is what a load balancer's HTTP check probes: 200 while SERVING, 503 with the reason otherwise."""
+    running = start_server(repo)
+    base = f"http://127.0.0.1:{running.metrics_port}"
+
+    def get(path):
+        try:
+            with urllib.request.urlopen(base + path, timeout=5) as response:
+                return response.status, response.read().decode()
+        except urllib.error.HTTPError as error:
+            return error.code, error.read().decode()
+
+    try:
+        assert get("/healthz")[0] == 200
+        assert get("/ready") == (200, "ready: serving 2 model(s)\n")
+        assert running.readiness() == (True, "serving 2 model(s)")
+        running._stopping.set()  # the first thing stop() does; the HTTP endpoint outlives the gRPC port
+        assert get("/ready") == (503, "not ready: shutting down\n")
+    finally:
+        running._stopping.clear()
+        running.stop(grace=0)
+
+
 def test_hot_reload_swaps_versions_and_refuses_a_broken_one(server, client, repo):
     build_model_dir(repo, name="tiny", version="v2", seed=5)
     response = client.reload_models()
@@ -499,7 +523,32 @@ def test_pinned_version_is_served(repo):
 
 
 # -------------------------------------------------------------------------------- client and runner
-def test_client_retries_unavailable_until_the_server_is_up(repo):
+def test_client_retries_come_from_the_grpc_retry_policy(tmp_path):
+    """A server with no model answers UNAVAILABLE: gRPC's retry policy (the channel's service config, not
+    a loop of ours) makes exactly ``retries`` more attempts, then the caller gets the server's message."""
+    empty = start_server(tmp_path)
+    try:
+        for retries in (0, 2):
+            before = handled(empty, "Plan", "UNAVAILABLE")
+            c = PlannerClient(f"127.0.0.1:{empty.port}", model="tiny", retries=retries, backoff=0.05)
+            with c, pytest.raises(Unavailable, match="no model is loaded"):
+                c.plan(START, GOAL)
+            assert handled(empty, "Plan", "UNAVAILABLE") - before == 1 + retries
+        with pytest.raises(ValueError, match="wait_for_ready"):  # gRPC caps a policy at 5 attempts
+            PlannerClient(f"127.0.0.1:{empty.port}", retries=8)
+    finally:
+        empty.stop(grace=0)
+
+
+def handled(server: PlanningServer, method: str, code: str) -> float:
+    labels = {"grpc_method": method, "grpc_code": code}
+    try:
+        return sample_value(metrics_text(server), "grpc_server_handled_total", labels)
+    except KeyError:
+        return 0.0
+
+
+def test_wait_for_ready_rides_out_a_server_that_is_not_up_yet(repo):
     import socket
 
     with socket.socket() as probe:
@@ -513,8 +562,8 @@ def test_client_retries_unavailable_until_the_server_is_up(repo):
 
     threading.Thread(target=start_later, daemon=True).start()
     try:
-        with PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=8, backoff=0.2, timeout=30) as c:
-            assert c.plan(START, GOAL, denoise_steps=1).trajectory.shape == (36, 2)
+        with PlannerClient(f"127.0.0.1:{port}", model="tiny", wait_for_ready=True, reconnect_backoff=0.3) as c:
+            assert c.plan(START, GOAL, denoise_steps=1, timeout=30).trajectory.shape == (36, 2)
     finally:
         deadline = time.monotonic() + 10
         while "server" not in holder and time.monotonic() < deadline:

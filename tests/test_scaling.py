@@ -1,0 +1,313 @@
+"""Replicas on loopback: three real server processes behind the real HAProxy binary (with the compose
+stack's own docker/haproxy.cfg), and the same three behind gRPC client-side balancing.
+
+For both: requests from one client spread over every replica (read from each replica's /metrics; one
+client is one HTTP/2 connection, so a spread shows per-request balancing); a replica killed with SIGKILL
+during traffic loses no request without an error reaching its caller; once the health check has noticed,
+every request succeeds; a replica that cannot load its models never gets traffic; a replica started later
+joins without restarting anything. ``.ci/run`` installs Debian's haproxy; without it the proxy tests skip.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+from conftest import build_model_dir
+from prometheus_client.parser import text_string_to_metric_families
+
+from client.client import PlannerClient, PlannerError
+
+ROOT = Path(__file__).resolve().parent.parent
+HAPROXY_CONFIG = ROOT / "docker" / "haproxy.cfg"
+START, GOAL = [0.0, 0.0], [20.0, 20.0]
+PLAN = {"num_candidates": 1, "denoise_steps": 1, "seed": 0}
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+class Replica:
+    """``python -m server`` on loopback ports chosen up front, so that a slot can be configured before its
+    process exists (the replica that joins later)."""
+
+    def __init__(self, models: Path):
+        self.models, self.port, self.metrics_port = models, free_port(), free_port()
+        self.process: subprocess.Popen | None = None
+
+    @property
+    def address(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    def start(self) -> Replica:
+        env = {
+            **os.environ,
+            "COMPDIFFUSER_MODELS": str(self.models),
+            "COMPDIFFUSER_HOST": "127.0.0.1",
+            "COMPDIFFUSER_PORT": str(self.port),
+            "COMPDIFFUSER_METRICS_HOST": "127.0.0.1",
+            "COMPDIFFUSER_METRICS_PORT": str(self.metrics_port),
+            "COMPDIFFUSER_COMPUTE_THREADS": "1",
+            "COMPDIFFUSER_LOG_LEVEL": "WARNING",
+        }
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "server"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        return self
+
+    def ready(self) -> tuple[int, str]:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{self.metrics_port}/ready", timeout=2) as response:
+                return response.status, response.read().decode()
+        except urllib.error.HTTPError as error:
+            return error.code, error.read().decode()
+        except OSError as error:
+            return 0, str(error)
+
+    def wait_until_answering(self, timeout: float = 90) -> tuple[int, str]:
+        """Block until /ready answers at all (200 or 503); returns the answer."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            assert self.process is not None and self.process.poll() is None, "the replica exited"
+            status, body = self.ready()
+            if status in (200, 503) and "warming up" not in body:
+                return status, body
+            time.sleep(0.2)
+        raise AssertionError(f"replica {self.address} did not finish loading within {timeout} s")
+
+    def plans(self) -> float:
+        """Plan calls this replica has answered, from its own /metrics."""
+        with urllib.request.urlopen(f"http://127.0.0.1:{self.metrics_port}/metrics", timeout=5) as response:
+            text = response.read().decode()
+        return sum(
+            sample.value
+            for family in text_string_to_metric_families(text)
+            for sample in family.samples
+            if sample.name == "grpc_server_handled_total" and sample.labels.get("grpc_method") == "Plan"
+        )
+
+    def kill(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGKILL)
+            self.process.wait()
+
+
+@pytest.fixture
+def models(tmp_path):
+    build_model_dir(tmp_path / "models", name="tiny")
+    (tmp_path / "empty").mkdir()
+    return tmp_path
+
+
+@pytest.fixture
+def replicas(models):
+    """Three healthy replicas, one that cannot load a model (an empty repository), one slot not started."""
+    healthy = [Replica(models / "models").start() for _ in range(3)]
+    broken = Replica(models / "empty").start()
+    later = Replica(models / "models")
+    try:
+        for replica in healthy:
+            assert replica.wait_until_answering()[0] == 200
+        status, body = broken.wait_until_answering()
+        assert status == 503 and "no model is loaded" in body
+        yield healthy, broken, later
+    finally:
+        for replica in [*healthy, broken, later]:
+            replica.kill()
+
+
+def traffic(client: PlannerClient, calls: int, callers: int = 4) -> tuple[list, list[PlannerError]]:
+    """``calls`` plans from ``callers`` threads through one client; every call ends in a result or an error."""
+    results, errors = [], []
+
+    def one(_):
+        try:
+            results.append(client.plan(START, GOAL, timeout=20, **PLAN))
+        except PlannerError as error:
+            errors.append(error)
+
+    with ThreadPoolExecutor(callers) as pool:
+        list(pool.map(one, range(calls)))
+    assert len(results) + len(errors) == calls
+    return results, errors
+
+
+def wait_for(condition, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"{what} within {timeout} s")
+
+
+def kill_during_traffic(client: PlannerClient, victim: Replica, calls: int = 60) -> tuple[list, list]:
+    """Traffic in the background; SIGKILL ``victim`` once it has answered a few plans."""
+    outcome: dict = {}
+
+    def run():
+        outcome["results"], outcome["errors"] = traffic(client, calls)
+
+    worker = threading.Thread(target=run)
+    start = victim.plans()
+    worker.start()
+    wait_for(lambda: victim.plans() >= start + 3, 30, "the victim never answered a plan")
+    victim.kill()
+    worker.join(timeout=120)
+    assert not worker.is_alive(), "a request hung after a replica was killed"
+    return outcome["results"], outcome["errors"]
+
+
+def assert_spread(replicas: list[Replica], before: list[float], calls: int) -> None:
+    counts = [r.plans() - b for r, b in zip(replicas, before, strict=True)]
+    assert sum(counts) >= calls, counts
+    assert min(counts) >= calls / (3 * len(replicas)), f"requests did not spread over every replica: {counts}"
+
+
+# -------------------------------------------------------------------------------- HAProxy
+def render_haproxy_config(servers: list[Replica]) -> str:
+    """docker/haproxy.cfg with only its server block replaced by loopback replicas."""
+    text = HAPROXY_CONFIG.read_text()
+    block = re.search(r"^ *# servers:begin\n.*?^ *# servers:end\n", text, re.M | re.S)
+    assert block, "docker/haproxy.cfg lost its servers:begin/servers:end markers"
+    lines = "".join(f"    server r{i} {r.address} port {r.metrics_port}\n" for i, r in enumerate(servers))
+    return text[: block.start()] + lines + text[block.end() :]
+
+
+class Proxy:
+    def __init__(self, binary: str, config: Path):
+        self.port, self.stats_port = free_port(), free_port()
+        env = {**os.environ, "LB_BIND": f"127.0.0.1:{self.port}", "LB_STATS_BIND": f"127.0.0.1:{self.stats_port}"}
+        check = subprocess.run([binary, "-c", "-f", str(config)], env=env, capture_output=True, text=True)
+        assert check.returncode == 0, f"haproxy refused the config:\n{check.stdout}{check.stderr}"
+        self.process = subprocess.Popen(
+            [binary, "-db", "-f", str(config)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        )
+
+    def states(self) -> dict[str, str]:
+        """Server name -> UP / DOWN / ... from HAProxy's own stats CSV."""
+        if self.process.poll() is not None:
+            raise AssertionError(f"haproxy exited {self.process.returncode}: {self.process.stderr.read()}")
+        url = f"http://127.0.0.1:{self.stats_port}/stats;csv"
+        try:
+            with urllib.request.urlopen(url, timeout=2) as response:
+                rows = [line.split(",") for line in response.read().decode().splitlines()]
+        except OSError:  # still starting
+            return {}
+        header = rows[0]
+        name, status = header.index("svname"), header.index("status")
+        return {row[name]: row[status] for row in rows[1:] if len(row) > status and row[0] == "planners"}
+
+    def stop(self) -> None:
+        self.process.terminate()
+        try:
+            self.process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+
+
+def test_the_compose_proxy_config_is_valid_as_shipped():
+    binary = shutil.which("haproxy") or pytest.skip("haproxy is not installed (`apt-get install haproxy`)")
+    check = subprocess.run([binary, "-c", "-f", str(HAPROXY_CONFIG)], capture_output=True, text=True)
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+def test_replicas_behind_haproxy(replicas, tmp_path):
+    binary = shutil.which("haproxy") or pytest.skip("haproxy is not installed (`apt-get install haproxy`)")
+    healthy, broken, later = replicas
+    config = tmp_path / "haproxy.cfg"
+    config.write_text(render_haproxy_config([*healthy, broken, later]))
+    proxy = Proxy(binary, config)
+    try:
+        # HAProxy starts every server as UP until its checks say otherwise (`fall 2` at 500 ms): wait until
+        # the broken replica and the empty slot have been checked DOWN, the healthy ones UP.
+        def settled():
+            states = proxy.states()
+            ups = [states.get(f"r{i}") for i in range(3)]
+            return ups == ["UP"] * 3 and states.get("r3") == "DOWN" and states.get("r4") == "DOWN"
+
+        wait_for(settled, 30, "haproxy never saw three replicas UP and the broken one and the empty slot DOWN")
+
+        with PlannerClient(f"127.0.0.1:{proxy.port}", model="tiny", timeout=20, backoff=0.05) as client:
+            before = [r.plans() for r in healthy]
+            results, errors = traffic(client, 30)
+            assert not errors and all(r.trajectory.shape == (36, 2) for r in results)
+            assert_spread(healthy, before, 30)
+            assert broken.plans() == 0  # never ready, never sent a request
+
+            results, errors = kill_during_traffic(client, healthy[1])
+            assert results, "no request succeeded while one replica of three was killed"
+            assert all(e.code.name in ("UNAVAILABLE", "DEADLINE_EXCEEDED") for e in errors), errors
+
+            wait_for(lambda: proxy.states()["r1"].startswith("DOWN"), 10, "haproxy never marked the killed replica")
+            results, errors = traffic(client, 20)
+            assert not errors and len(results) == 20
+
+            pid = proxy.process.pid
+            later.start()
+            wait_for(lambda: proxy.states()["r4"] == "UP", 60, "the replica started later never came UP")
+            before = later.plans()
+            results, errors = traffic(client, 30)
+            assert not errors and later.plans() - before >= 5  # it joined; nothing was restarted
+            assert proxy.process.pid == pid and proxy.process.poll() is None
+        assert broken.plans() == 0
+    finally:
+        proxy.stop()
+
+
+# -------------------------------------------------------------------------------- client-side balancing
+def test_replicas_behind_client_side_balancing(replicas):
+    healthy, broken, later = replicas
+    addresses = [r.address for r in [*healthy, broken, later]]
+    with PlannerClient(addresses, model="tiny", timeout=20, backoff=0.05, reconnect_backoff=0.5) as client:
+        assert client.target.startswith("ipv4:127.0.0.1:")
+        before = [r.plans() for r in healthy]
+        results, errors = traffic(client, 30)
+        assert not errors and all(r.trajectory.shape == (36, 2) for r in results)
+        assert_spread(healthy, before, 30)
+        assert broken.plans() == 0  # NOT_SERVING to gRPC health: the balancer never picks it
+
+        results, errors = kill_during_traffic(client, healthy[1])
+        assert results
+        assert all(e.code.name in ("UNAVAILABLE", "DEADLINE_EXCEEDED") for e in errors), errors
+        results, errors = traffic(client, 20)  # the dead connection is out of the pick list at once
+        assert not errors and len(results) == 20
+
+        later.start()
+        assert later.wait_until_answering()[0] == 200
+
+        def joined():
+            before = later.plans()
+            traffic(client, 6, callers=2)
+            return later.plans() > before
+
+        wait_for(joined, 30, "the replica started later never got a request")
+    assert broken.plans() == 0
+
+
+def test_client_target_forms():
+    from client.client import channel_target
+
+    assert channel_target("127.0.0.1:5") == "127.0.0.1:5"
+    assert channel_target("dns:///planner:50051") == "dns:///planner:50051"
+    assert channel_target(["127.0.0.1:5", "localhost:6"]) == "ipv4:127.0.0.1:5,127.0.0.1:6"
+    assert channel_target(["[::1]:5", "::1:6"]) == "ipv6:[::1]:5,[::1]:6"
+    with pytest.raises(ValueError, match="host:port"):
+        channel_target(["127.0.0.1:5", "nowhere"])
+    with pytest.raises(ValueError, match="one family"):
+        channel_target(["127.0.0.1:5", "[::1]:6"])
