@@ -19,7 +19,7 @@ FROM python:3.11-slim-bookworm AS runtime
 # libgl1/libglib: MuJoCo's rendering libraries, for the episode runner that shares this image.
 RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 \
     && rm -rf /var/lib/apt/lists/* \
-    && groupadd --system planner && useradd --system --gid planner --home-dir /app --shell /usr/sbin/nologin planner
+    && groupadd --system --gid 999 planner && useradd --system --uid 999 --gid planner --home-dir /app --shell /usr/sbin/nologin planner
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
 COPY --chown=planner:planner models ./models
