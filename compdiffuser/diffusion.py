@@ -98,32 +98,42 @@ def chunk_denoiser_loss(
     schedule: NoiseSchedule,
     generator: torch.Generator,
     probabilities: ConditionProbabilities = ConditionProbabilities(),
+    rows: slice = slice(None),
+    overlap: int | None = None,
 ) -> torch.Tensor:
     """Masked x0-prediction MSE of one batch of clean windows (batch, horizon, dim) (method.md §3.2).
 
-    The mean divides by every element, masked ones included, as the reference's loss does.
+    The mean divides by every element, masked ones included, as the reference's loss does. ``rows``: the
+    rows this process computes (data-parallel training): every draw is made for the whole batch, so each
+    rank's share is exactly the single-process batch's rows, and the mean of equal shares' gradients is
+    the whole batch's gradient. ``overlap``: the denoiser's, when ``model`` is a wrapper without it.
     """
     batch = x0.shape[0]
     t = torch.randint(0, schedule.steps, (batch,), generator=generator)
     x_t = schedule.q_sample(x0, t, torch.randn(x0.shape, generator=generator))
     x_in, conditions, weights = sample_training_conditions(
-        x0, x_t, t, model.overlap, schedule, generator, probabilities
+        x0, x_t, t, model.overlap if overlap is None else overlap, schedule, generator, probabilities
     )
-    prediction = model(x_in, t, conditions)
-    return (weights[:, :, None] * (prediction - x0) ** 2).mean()
+    prediction = model(x_in[rows], t[rows], conditions.rows(rows))
+    return (weights[rows, :, None] * (prediction - x0[rows]) ** 2).mean()
 
 
 def monolithic_loss(
-    model: MonolithicDenoiser, x0: torch.Tensor, schedule: NoiseSchedule, generator: torch.Generator
+    model: MonolithicDenoiser,
+    x0: torch.Tensor,
+    schedule: NoiseSchedule,
+    generator: torch.Generator,
+    rows: slice = slice(None),
 ) -> torch.Tensor:
-    """Decision-Diffuser baseline loss: always inpaint both endpoints and mask them (method.md §6.1)."""
+    """Decision-Diffuser baseline loss: always inpaint both endpoints and mask them (method.md §6.1).
+    ``rows`` as in ``chunk_denoiser_loss``."""
     batch = x0.shape[0]
     t = torch.randint(0, schedule.steps, (batch,), generator=generator)
     x_t = schedule.q_sample(x0, t, torch.randn(x0.shape, generator=generator))
     x_t[:, 0], x_t[:, -1] = x0[:, 0], x0[:, -1]
     weights = torch.ones(x0.shape[:2])
     weights[:, 0] = weights[:, -1] = 0.0
-    return (weights[:, :, None] * (model(x_t, t) - x0) ** 2).mean()
+    return (weights[rows, :, None] * (model(x_t[rows], t[rows]) - x0[rows]) ** 2).mean()
 
 
 def guided_x0(model: ChunkDenoiser, x: torch.Tensor, t: torch.Tensor, cond: ChunkConditions, weight: float):

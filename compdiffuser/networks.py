@@ -343,6 +343,10 @@ class ChunkConditions:
     def cat(cls, parts: list[ChunkConditions]) -> ChunkConditions:
         return cls(*(torch.cat([getattr(p, f) for p in parts]) for f in cls.__dataclass_fields__))
 
+    def rows(self, index: slice) -> ChunkConditions:
+        """The conditions of some rows (a data-parallel rank's share of a batch)."""
+        return ChunkConditions(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+
     def without_overlaps(self) -> ChunkConditions:
         """The classifier-free-guidance "unconditional" branch: overlap features off, inpainting kept."""
         off = torch.zeros_like(self.use_start)

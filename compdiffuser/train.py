@@ -7,6 +7,10 @@ checkpoint (``state.safetensors``: weights, EMA, optimizer moments, RNG states, 
 running the same command again continues from it. ``--time-budget-minutes`` stops cleanly after that much
 training so a long run can be split over several sessions. When both phases are done the EMA planner and
 the inverse dynamics are exported to ``<models-dir>/<name>/<version>/``.
+
+Data-parallel over several processes: ``torchrun --nproc-per-node N -m compdiffuser.train --config ...``
+(``compdiffuser.distributed``): the global batch stays the config's, rank 0 alone writes the checkpoint,
+the log and the export, and the run resumes exactly as a single-process one does.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from compdiffuser import data as datasets
 from compdiffuser.checkpoint import code_commit, write_model_dir
 from compdiffuser.config import TrainConfig, load_config
 from compdiffuser.diffusion import NoiseSchedule, chunk_denoiser_loss, monolithic_loss
+from compdiffuser.distributed import DataParallel
 from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser, count_parameters
 from compdiffuser.windows import InverseDynamicsPairs, Normalizer, TrajectoryWindows, WindowGeometry
 
@@ -81,10 +86,19 @@ def _unprefixed(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torc
 class Trainer:
     """Both training phases, the resumable checkpoint and the export."""
 
-    def __init__(self, config: TrainConfig, run_dir: Path, progress: bool = True, config_text: str | None = None):
-        self.config, self.run_dir, self.progress = config, run_dir, progress
+    def __init__(
+        self,
+        config: TrainConfig,
+        run_dir: Path,
+        progress: bool = True,
+        config_text: str | None = None,
+        parallel: DataParallel | None = None,
+    ):
+        self.parallel = DataParallel.from_environment() if parallel is None else parallel
+        self.config, self.run_dir, self.progress = config, run_dir, progress and self.parallel.is_main
         self.config_text = config_text  # the TOML as written, exported beside the model
-        torch.set_num_threads(config.threads or available_cpus())
+        # Processes on one machine share its CPUs: each takes its part unless the config says otherwise.
+        torch.set_num_threads(config.threads or max(1, available_cpus() // self.parallel.local_world_size))
         self.dataset_path = config.data.path or datasets.default_dataset_path(
             config.data.maze, config.data.kind, config.data.seed
         )
@@ -110,6 +124,11 @@ class Trainer:
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.planner.learning_rate)
         self.invdyn = InverseDynamics(self.state_dim, self.action_dim, config.invdyn.network)
         self.invdyn_optimizer = torch.optim.Adam(self.invdyn.parameters(), lr=config.invdyn.learning_rate)
+        # What the training steps call: DistributedDataParallel wrappers under torchrun, else the modules.
+        self._planner_net = self.parallel.wrap(self.model)
+        self._invdyn_net = self.parallel.wrap(self.invdyn)
+        self._planner_rows = self.parallel.share(config.planner.batch_size, "planner.batch_size")
+        self._invdyn_rows = self.parallel.share(config.invdyn.batch_size, "invdyn.batch_size")
         # One generator per phase, so a resumed phase draws exactly what an uninterrupted one would.
         self.generator = torch.Generator().manual_seed(config.seed + 1)
         self.invdyn_generator = torch.Generator().manual_seed(config.seed + 2)
@@ -135,6 +154,8 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoint
     def save_state(self) -> None:
+        if not self.parallel.is_main:  # every process holds the same state; one writes it
+            return
         opt_tensors, opt_groups = _optimizer_tensors(self.optimizer, "optim")
         inv_tensors, inv_groups = _optimizer_tensors(self.invdyn_optimizer, "invdyn_optim")
         tensors = {
@@ -187,6 +208,8 @@ class Trainer:
         return True
 
     def _log(self, phase: str, step: int, loss: float, samples_per_s: float) -> None:
+        if not self.parallel.is_main:
+            return
         path = self.run_dir / LOG_FILE
         new = not path.exists()
         with open(path, "a") as handle:
@@ -205,9 +228,16 @@ class Trainer:
                 ema_param.lerp_(param, 1.0 - cfg.ema_decay)
 
     def _planner_loss(self, x0: torch.Tensor) -> torch.Tensor:
+        net, rows = self._planner_net, self._planner_rows
         if self.config.architecture == "chunk":
-            return chunk_denoiser_loss(self.model, x0, self.schedule, self.generator)
-        return monolithic_loss(self.model, x0, self.schedule, self.generator)
+            return chunk_denoiser_loss(net, x0, self.schedule, self.generator, rows=rows, overlap=self.model.overlap)
+        return monolithic_loss(net, x0, self.schedule, self.generator, rows=rows)
+
+    def _invdyn_loss(self) -> torch.Tensor:
+        inputs, actions = self.pairs.sample(self.config.invdyn.batch_size, self.invdyn_generator)
+        inputs, actions = inputs[self._invdyn_rows], actions[self._invdyn_rows]
+        prediction = self._invdyn_net(inputs[:, : self.state_dim], inputs[:, self.state_dim :])
+        return torch.nn.functional.mse_loss(prediction, actions)
 
     def _run_phase(self, phase: str, deadline: float) -> bool:
         """Train one phase until its step count or the deadline; returns whether it finished."""
@@ -238,15 +268,13 @@ class Trainer:
         window_start, window_samples, losses = time.perf_counter(), 0, []
         try:
             while getattr(self, step_attr) < total:
-                if self._stop_requested or time.time() >= deadline:
+                if self.parallel.any(self._stop_requested or time.time() >= deadline):
                     return False
                 began = time.perf_counter()
                 if phase == "planner":
                     loss = self._planner_loss(self.windows.sample(cfg.batch_size, self.generator))
                 else:
-                    inputs, actions = self.pairs.sample(cfg.batch_size, self.invdyn_generator)
-                    prediction = self.invdyn(inputs[:, : self.state_dim], inputs[:, self.state_dim :])
-                    loss = torch.nn.functional.mse_loss(prediction, actions)
+                    loss = self._invdyn_loss()
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
@@ -260,7 +288,7 @@ class Trainer:
                 bar.update(1)
                 if step % cfg.log_every == 0 or step == total:
                     rate = window_samples / max(time.perf_counter() - window_start, 1e-9)
-                    mean_loss = float(np.mean(losses))
+                    mean_loss = self.parallel.mean(float(np.mean(losses)))  # over every process's rows
                     bar.set_postfix(loss=f"{mean_loss:.4f}", samples_per_s=f"{rate:.0f}")
                     self._log(phase, step, mean_loss, rate)
                     window_start, window_samples, losses = time.perf_counter(), 0, []
@@ -380,17 +408,33 @@ def main(argv: list[str] | None = None) -> int:
     config = load_config(args.config)
     run_dir = args.run_dir or Path("runs") / f"{config.name}-{config.version}"
     trainer = Trainer(config, run_dir, progress=not args.no_progress, config_text=args.config.read_text())
+    try:
+        return _train(trainer, args, config, run_dir)
+    finally:
+        trainer.parallel.close()
+
+
+def _train(trainer: Trainer, args: argparse.Namespace, config: TrainConfig, run_dir: Path) -> int:
+    main_process = trainer.parallel.is_main
+
+    def say(message: str) -> None:
+        if main_process:
+            print(message, file=sys.stderr)
+
     if not args.fresh and trainer.load_state():
-        print(
+        say(
             f"resumed {run_dir / STATE_FILE} at planner step {trainer.planner_step}, "
-            f"inverse-dynamics step {trainer.invdyn_step}",
-            file=sys.stderr,
+            f"inverse-dynamics step {trainer.invdyn_step}"
         )
+    if trainer.parallel.enabled:
+        threads = torch.get_num_threads()
+        say(f"data-parallel over {trainer.parallel.world_size} processes (gloo), {threads} threads each")
     if args.snapshot is not None:
         if trainer.planner_step == 0:
             raise SystemExit(f"--snapshot: no checkpoint in {run_dir} to export")
-        directory = trainer.export(args.models_dir, version=args.snapshot)
-        print(f"exported {directory} (planner step {trainer.planner_step})", file=sys.stderr)
+        if main_process:
+            directory = trainer.export(args.models_dir, version=args.snapshot)
+            say(f"exported {directory} (planner step {trainer.planner_step})")
         return 0
     budget = args.time_budget_minutes * 60 if args.time_budget_minutes else None
     done = trainer.run(budget)
@@ -399,18 +443,14 @@ def main(argv: list[str] | None = None) -> int:
         batch = config.planner.batch_size if phase == "planner" else config.invdyn.batch_size
         seconds = trainer.seconds[phase]
         if seconds > 0:
-            print(
-                f"{phase}: {steps} steps, {steps * batch / seconds:.0f} samples/s over {seconds / 60:.1f} min",
-                file=sys.stderr,
-            )
+            say(f"{phase}: {steps} steps, {steps * batch / seconds:.0f} samples/s over {seconds / 60:.1f} min")
     if not done:
-        print(
-            f"stopped before the end; checkpoint in {run_dir / STATE_FILE}: run the same command to resume",
-            file=sys.stderr,
-        )
+        say(f"stopped before the end; checkpoint in {run_dir / STATE_FILE}: run the same command to resume")
         return 0
-    directory = trainer.export(args.models_dir)
-    print(f"exported {directory}", file=sys.stderr)
+    if main_process:
+        directory = trainer.export(args.models_dir)
+        say(f"exported {directory}")
+    trainer.parallel.barrier()  # the others wait for the export, so that the run ends when it is written
     return 0
 
 

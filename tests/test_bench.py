@@ -1,11 +1,20 @@
 """The benchmarks run end to end on tiny inputs (their numbers are not checked here: tests pin behaviour)."""
 
 import json
+import shutil
 
 import pytest
 from conftest import build_model_dir
 
-from bench import denoiser_parts, forward_backends, plan_latency, service_overhead, throughput, train_throughput
+from bench import (
+    denoiser_parts,
+    forward_backends,
+    plan_latency,
+    scaling,
+    service_overhead,
+    throughput,
+    train_throughput,
+)
 
 
 def test_train_throughput_runs(tmp_path):
@@ -137,3 +146,17 @@ def test_denoiser_parts_runs(tmp_path):
     report = json.loads(out.read_text())
     assert 0 < report["models"]["tiny"]["4"]["encoders_share"] < 1
     assert set(report["mish_us"]["4096"]) == {"mish", "ours", "silu"}
+
+
+def test_scaling_runs_replicas_behind_the_real_proxy(tmp_path, capsys):
+    if shutil.which("haproxy") is None:
+        pytest.skip("haproxy is not installed (`apt-get install haproxy`; .ci/run installs it)")
+    build_model_dir(tmp_path / "models")
+    out = tmp_path / "scaling.json"
+    args = ["--models", str(tmp_path / "models"), "--model", "tiny", "--replicas", "1", "2", "--callers", "2"]
+    assert scaling.main([*args, "--seconds", "1", "--plans", "gsc", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["replicas"], r["plan"]) for r in rows] == [(1, "gsc"), (2, "gsc")]
+    assert all(r["requests"] > 0 and r["errors"] == 0 for r in rows)
+    assert min(rows[1]["per_replica"]) > 0  # both replicas served through the proxy
+    assert "headline: 2 replicas over 1" in capsys.readouterr().out

@@ -10,101 +10,20 @@ joins without restarting anything. ``.ci/run`` installs Debian's haproxy; withou
 
 from __future__ import annotations
 
-import os
-import re
 import shutil
-import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
-import urllib.error
-import urllib.request
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import pytest
 from conftest import build_model_dir
-from prometheus_client.parser import text_string_to_metric_families
 
+from bench.replicas import HAPROXY_CONFIG, HAProxy, Replica, render_haproxy_config
 from client.client import PlannerClient, PlannerError
 
-ROOT = Path(__file__).resolve().parent.parent
-HAPROXY_CONFIG = ROOT / "docker" / "haproxy.cfg"
 START, GOAL = [0.0, 0.0], [20.0, 20.0]
 PLAN = {"num_candidates": 1, "denoise_steps": 1, "seed": 0}
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
-class Replica:
-    """``python -m server`` on loopback ports chosen up front, so that a slot can be configured before its
-    process exists (the replica that joins later)."""
-
-    def __init__(self, models: Path):
-        self.models, self.port, self.metrics_port = models, free_port(), free_port()
-        self.process: subprocess.Popen | None = None
-
-    @property
-    def address(self) -> str:
-        return f"127.0.0.1:{self.port}"
-
-    def start(self) -> Replica:
-        env = {
-            **os.environ,
-            "COMPDIFFUSER_MODELS": str(self.models),
-            "COMPDIFFUSER_HOST": "127.0.0.1",
-            "COMPDIFFUSER_PORT": str(self.port),
-            "COMPDIFFUSER_METRICS_HOST": "127.0.0.1",
-            "COMPDIFFUSER_METRICS_PORT": str(self.metrics_port),
-            "COMPDIFFUSER_COMPUTE_THREADS": "1",
-            "COMPDIFFUSER_LOG_LEVEL": "WARNING",
-        }
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "server"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-        )
-        return self
-
-    def ready(self) -> tuple[int, str]:
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{self.metrics_port}/ready", timeout=2) as response:
-                return response.status, response.read().decode()
-        except urllib.error.HTTPError as error:
-            return error.code, error.read().decode()
-        except OSError as error:
-            return 0, str(error)
-
-    def wait_until_answering(self, timeout: float = 90) -> tuple[int, str]:
-        """Block until /ready answers at all (200 or 503); returns the answer."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            assert self.process is not None and self.process.poll() is None, "the replica exited"
-            status, body = self.ready()
-            if status in (200, 503) and "warming up" not in body:
-                return status, body
-            time.sleep(0.2)
-        raise AssertionError(f"replica {self.address} did not finish loading within {timeout} s")
-
-    def plans(self) -> float:
-        """Plan calls this replica has answered, from its own /metrics."""
-        with urllib.request.urlopen(f"http://127.0.0.1:{self.metrics_port}/metrics", timeout=5) as response:
-            text = response.read().decode()
-        return sum(
-            sample.value
-            for family in text_string_to_metric_families(text)
-            for sample in family.samples
-            if sample.name == "grpc_server_handled_total" and sample.labels.get("grpc_method") == "Plan"
-        )
-
-    def kill(self) -> None:
-        if self.process is not None and self.process.poll() is None:
-            self.process.send_signal(signal.SIGKILL)
-            self.process.wait()
 
 
 @pytest.fixture
@@ -180,47 +99,6 @@ def assert_spread(replicas: list[Replica], before: list[float], calls: int) -> N
 
 
 # -------------------------------------------------------------------------------- HAProxy
-def render_haproxy_config(servers: list[Replica]) -> str:
-    """docker/haproxy.cfg with only its server block replaced by loopback replicas."""
-    text = HAPROXY_CONFIG.read_text()
-    block = re.search(r"^ *# servers:begin\n.*?^ *# servers:end\n", text, re.M | re.S)
-    assert block, "docker/haproxy.cfg lost its servers:begin/servers:end markers"
-    lines = "".join(f"    server r{i} {r.address} port {r.metrics_port}\n" for i, r in enumerate(servers))
-    return text[: block.start()] + lines + text[block.end() :]
-
-
-class Proxy:
-    def __init__(self, binary: str, config: Path):
-        self.port, self.stats_port = free_port(), free_port()
-        env = {**os.environ, "LB_BIND": f"127.0.0.1:{self.port}", "LB_STATS_BIND": f"127.0.0.1:{self.stats_port}"}
-        check = subprocess.run([binary, "-c", "-f", str(config)], env=env, capture_output=True, text=True)
-        assert check.returncode == 0, f"haproxy refused the config:\n{check.stdout}{check.stderr}"
-        self.process = subprocess.Popen(
-            [binary, "-db", "-f", str(config)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-        )
-
-    def states(self) -> dict[str, str]:
-        """Server name -> UP / DOWN / ... from HAProxy's own stats CSV."""
-        if self.process.poll() is not None:
-            raise AssertionError(f"haproxy exited {self.process.returncode}: {self.process.stderr.read()}")
-        url = f"http://127.0.0.1:{self.stats_port}/stats;csv"
-        try:
-            with urllib.request.urlopen(url, timeout=2) as response:
-                rows = [line.split(",") for line in response.read().decode().splitlines()]
-        except OSError:  # still starting
-            return {}
-        header = rows[0]
-        name, status = header.index("svname"), header.index("status")
-        return {row[name]: row[status] for row in rows[1:] if len(row) > status and row[0] == "planners"}
-
-    def stop(self) -> None:
-        self.process.terminate()
-        try:
-            self.process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-
-
 def test_the_compose_proxy_config_is_valid_as_shipped():
     binary = shutil.which("haproxy") or pytest.skip("haproxy is not installed (`apt-get install haproxy`)")
     check = subprocess.run([binary, "-c", "-f", str(HAPROXY_CONFIG)], capture_output=True, text=True)
@@ -232,7 +110,7 @@ def test_replicas_behind_haproxy(replicas, tmp_path):
     healthy, broken, later = replicas
     config = tmp_path / "haproxy.cfg"
     config.write_text(render_haproxy_config([*healthy, broken, later]))
-    proxy = Proxy(binary, config)
+    proxy = HAProxy(binary, config)
     try:
         # HAProxy starts every server as UP until its checks say otherwise (`fall 2` at 500 ms): wait until
         # the broken replica and the empty slot have been checked DOWN, the healthy ones UP.

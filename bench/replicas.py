@@ -1,0 +1,166 @@
+"""Planner replicas and the HAProxy in front of them, as real processes on loopback: what
+``bench.scaling`` measures and ``tests/test_scaling.py`` tests.
+
+``Replica`` is ``python -m server`` on ports chosen up front (so that a proxy can list a slot before its
+process exists), ready when its ``/ready`` says so. ``HAProxy`` runs the real binary with the compose
+stack's own ``docker/haproxy.cfg``, only its ``servers:begin``..``servers:end`` block replaced by the
+loopback replicas (``render_haproxy_config``), and reads HAProxy's view of each server from its stats CSV.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+from prometheus_client.parser import text_string_to_metric_families
+
+ROOT = Path(__file__).resolve().parent.parent
+HAPROXY_CONFIG = ROOT / "docker" / "haproxy.cfg"
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+class Replica:
+    def __init__(self, models: Path, compute_threads: int = 1, extra_env: dict[str, str] | None = None):
+        self.models, self.port, self.metrics_port = models, free_port(), free_port()
+        self.compute_threads, self.extra_env = compute_threads, extra_env or {}
+        self.process: subprocess.Popen | None = None
+
+    @property
+    def address(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    def start(self) -> Replica:
+        env = {
+            **os.environ,
+            "COMPDIFFUSER_MODELS": str(self.models),
+            "COMPDIFFUSER_HOST": "127.0.0.1",
+            "COMPDIFFUSER_PORT": str(self.port),
+            "COMPDIFFUSER_METRICS_HOST": "127.0.0.1",
+            "COMPDIFFUSER_METRICS_PORT": str(self.metrics_port),
+            "COMPDIFFUSER_COMPUTE_THREADS": str(self.compute_threads),
+            "COMPDIFFUSER_LOG_LEVEL": "WARNING",
+            **self.extra_env,
+        }
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "server"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        return self
+
+    def ready(self) -> tuple[int, str]:
+        """``/ready``'s status and body; (0, why) while nothing answers."""
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{self.metrics_port}/ready", timeout=2) as response:
+                return response.status, response.read().decode()
+        except urllib.error.HTTPError as error:
+            return error.code, error.read().decode()
+        except OSError as error:
+            return 0, str(error)
+
+    def wait_until_answering(self, timeout: float = 300) -> tuple[int, str]:
+        """Block until the first load has finished and /ready answers 200 or 503; returns the answer."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.process is None or self.process.poll() is not None:
+                raise RuntimeError(f"replica {self.address} exited")
+            status, body = self.ready()
+            if status in (200, 503) and "warming up" not in body:
+                return status, body
+            time.sleep(0.2)
+        raise TimeoutError(f"replica {self.address} did not finish loading within {timeout} s")
+
+    def plans(self) -> float:
+        """Plan calls this replica has answered, from its own /metrics."""
+        with urllib.request.urlopen(f"http://127.0.0.1:{self.metrics_port}/metrics", timeout=5) as response:
+            text = response.read().decode()
+        return sum(
+            sample.value
+            for family in text_string_to_metric_families(text)
+            for sample in family.samples
+            if sample.name == "grpc_server_handled_total" and sample.labels.get("grpc_method") == "Plan"
+        )
+
+    def kill(self) -> None:
+        """SIGKILL: no grace, no goodbye (what a crashed replica looks like to the others)."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGKILL)
+            self.process.wait()
+
+    def stop(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+def render_haproxy_config(servers: list[Replica], source: Path = HAPROXY_CONFIG) -> str:
+    """``docker/haproxy.cfg`` with only its server block replaced by loopback replicas."""
+    text = source.read_text()
+    block = re.search(r"^ *# servers:begin\n.*?^ *# servers:end\n", text, re.M | re.S)
+    if block is None:
+        raise ValueError(f"{source} lost its servers:begin / servers:end markers")
+    lines = "".join(f"    server r{i} {r.address} port {r.metrics_port}\n" for i, r in enumerate(servers))
+    return text[: block.start()] + lines + text[block.end() :]
+
+
+class HAProxy:
+    """The real haproxy binary in the foreground; ``port`` takes gRPC, ``stats_port`` serves its stats."""
+
+    def __init__(self, binary: str, config: Path):
+        self.port, self.stats_port = free_port(), free_port()
+        env = {**os.environ, "LB_BIND": f"127.0.0.1:{self.port}", "LB_STATS_BIND": f"127.0.0.1:{self.stats_port}"}
+        check = subprocess.run([binary, "-c", "-f", str(config)], env=env, capture_output=True, text=True)
+        if check.returncode != 0:
+            raise RuntimeError(f"haproxy refused the config:\n{check.stdout}{check.stderr}")
+        self.process = subprocess.Popen(
+            [binary, "-db", "-f", str(config)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        )
+
+    @property
+    def target(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    def states(self) -> dict[str, str]:
+        """Server name -> UP / DOWN / ... from HAProxy's stats CSV ({} while it starts)."""
+        if self.process.poll() is not None:
+            raise RuntimeError(f"haproxy exited {self.process.returncode}: {self.process.stderr.read()}")
+        url = f"http://127.0.0.1:{self.stats_port}/stats;csv"
+        try:
+            with urllib.request.urlopen(url, timeout=2) as response:
+                rows = [line.split(",") for line in response.read().decode().splitlines()]
+        except OSError:
+            return {}
+        header = rows[0]
+        name, status = header.index("svname"), header.index("status")
+        return {row[name]: row[status] for row in rows[1:] if len(row) > status and row[0] == "planners"}
+
+    def wait_for_states(self, expected: dict[str, str], timeout: float = 60) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            states = self.states()
+            if all(states.get(name) == state for name, state in expected.items()):
+                return
+            time.sleep(0.2)
+        raise TimeoutError(f"haproxy never reached {expected} within {timeout} s (last: {self.states()})")
+
+    def stop(self) -> None:
+        self.process.terminate()
+        try:
+            self.process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait()

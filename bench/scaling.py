@@ -1,0 +1,162 @@
+"""Replicas behind the real HAProxy: throughput and p50/p99 at a fixed number of callers, 1, 2 and 3 replicas.
+
+    python -m bench.scaling [--model pointmaze-large-stitch] [--replicas 1 2 3] [--callers 8] \\
+        [--seconds 20] [--plans default gsc] [--json results/bench/scaling.json]
+
+For every replica count, that many ``python -m server`` processes serve the one model (``--model``, its
+latest version) behind ``haproxy`` running the compose stack's own ``docker/haproxy.cfg``
+(``bench.replicas``); ``--callers`` closed-loop callers (each its own ``PlannerClient``, so its own
+connection) plan through the proxy for ``--seconds``. Each replica gets ``--threads-per-replica`` torch
+threads (default: the machine's CPUs divided by the replica count, at least one), so that every row uses
+the same CPUs. ``--plans`` picks the workloads: ``default`` is the model's default request (the route),
+``gsc`` plain composition in GSC (the compute-heavy plan). The last line is the headline: throughput with
+the most replicas over one replica, per workload.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench import write_report
+from bench.replicas import HAProxy, Replica, render_haproxy_config
+from client.client import PlannerClient
+from compdiffuser.mazes import get_maze
+from compdiffuser.train import available_cpus
+
+WORKLOADS = {"default": {}, "gsc": {"route": "off", "mode": "gsc"}}
+
+
+def closed_loop(target: str, model: str, maze: str, callers: int, seconds: float, plan: dict) -> dict:
+    start, goal = get_maze(maze).task_xy(1)
+    latencies: list[float] = []
+    errors: list[str] = []
+    lock = threading.Lock()
+    stop_at = time.monotonic() + seconds
+
+    def caller(index: int) -> None:
+        with PlannerClient(target, model=model, timeout=300) as client:
+            seed = index * 100_000
+            while time.monotonic() < stop_at:
+                began = time.perf_counter()
+                try:
+                    client.plan(start, goal, seed=seed, return_chunks=False, **plan)
+                except Exception as error:  # counted and reported
+                    with lock:
+                        errors.append(type(error).__name__)
+                    continue
+                with lock:
+                    latencies.append(time.perf_counter() - began)
+                seed += 1
+
+    began = time.monotonic()
+    threads = [threading.Thread(target=caller, args=(i,)) for i in range(callers)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    elapsed = time.monotonic() - began
+    return {
+        "requests": len(latencies),
+        "errors": len(errors),
+        "requests_per_s": len(latencies) / elapsed,
+        "p50_s": statistics.median(latencies) if latencies else float("nan"),
+        "p99_s": float(np.percentile(latencies, 99)) if latencies else float("nan"),
+    }
+
+
+def one_model_repository(models: Path, name: str, into: Path) -> Path:
+    """A repository holding only ``name`` (a link to its directory), so each replica loads one model."""
+    source = (models / name).resolve()
+    if not source.is_dir():
+        raise SystemExit(f"--model: no {source}")
+    (into / name).symlink_to(source, target_is_directory=True)
+    return into
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.scaling", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--models", type=Path, default=Path("models"))
+    parser.add_argument("--model", default="pointmaze-large-stitch")
+    parser.add_argument("--replicas", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--callers", type=int, default=8)
+    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--plans", nargs="+", choices=sorted(WORKLOADS), default=["default", "gsc"])
+    parser.add_argument("--threads-per-replica", type=int, default=None)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    haproxy = shutil.which("haproxy")
+    if haproxy is None:
+        raise SystemExit("haproxy is not installed (`apt-get install haproxy`)")
+    maze = None
+    rows: list[dict] = []
+    with tempfile.TemporaryDirectory(prefix="bench-scaling-") as scratch:
+        repository = one_model_repository(args.models, args.model, Path(scratch))
+        for count in args.replicas:
+            threads = args.threads_per_replica or max(1, available_cpus() // count)
+            replicas = [Replica(repository, compute_threads=threads).start() for _ in range(count)]
+            config = Path(scratch) / f"haproxy-{count}.cfg"
+            config.write_text(render_haproxy_config(replicas))
+            proxy = None
+            try:
+                for replica in replicas:
+                    status, body = replica.wait_until_answering()
+                    if status != 200:
+                        raise SystemExit(f"replica {replica.address} is not ready: {body}")
+                proxy = HAProxy(haproxy, config)
+                proxy.wait_for_states({f"r{i}": "UP" for i in range(count)})
+                if maze is None:
+                    with PlannerClient(proxy.target, model=args.model) as probe:
+                        maze = probe.get_model().maze
+                for workload in args.plans:
+                    time.sleep(1.0)  # let the last row's threads settle
+                    before = [r.plans() for r in replicas]
+                    plan = WORKLOADS[workload]
+                    result = closed_loop(proxy.target, args.model, maze, args.callers, args.seconds, plan)
+                    share = [r.plans() - b for r, b in zip(replicas, before, strict=True)]
+                    row = {"replicas": count, "threads": threads, "plan": workload, **result, "per_replica": share}
+                    rows.append(row)
+                    print(
+                        f"{count} replica(s) × {threads} thread(s), {workload}: {result['requests_per_s']:.2f} req/s, "
+                        f"p50 {result['p50_s']:.3f} s, p99 {result['p99_s']:.3f} s, per replica {share}",
+                        flush=True,
+                    )
+            finally:
+                if proxy is not None:
+                    proxy.stop()
+                for replica in replicas:
+                    replica.stop()
+
+    cpus = available_cpus()
+    print(
+        f"\n{args.model}, {args.callers} closed-loop callers through haproxy, {args.seconds:.0f} s per row, {cpus} CPUs"
+    )
+    print(f"{'plan':>8} {'replicas':>8} {'threads':>7} | {'req/s':>7} {'p50 s':>7} {'p99 s':>7} | {'vs 1':>5} | errors")
+    for row in rows:
+        one = next(r for r in rows if r["plan"] == row["plan"] and r["replicas"] == rows[0]["replicas"])
+        ratio = row["requests_per_s"] / one["requests_per_s"] if one["requests_per_s"] else float("nan")
+        print(
+            f"{row['plan']:>8} {row['replicas']:>8} {row['threads']:>7} | {row['requests_per_s']:>7.2f} "
+            f"{row['p50_s']:>7.3f} {row['p99_s']:>7.3f} | {ratio:>5.2f} | {row['errors']}"
+        )
+    most = max(args.replicas)
+    parts = []
+    for workload in args.plans:
+        base = next(r for r in rows if r["plan"] == workload and r["replicas"] == args.replicas[0])
+        top = next(r for r in rows if r["plan"] == workload and r["replicas"] == most)
+        parts.append(f"{workload} {top['requests_per_s'] / base['requests_per_s']:.2f}x")
+    print(f"headline: {most} replicas over {args.replicas[0]} on {cpus} CPUs: " + ", ".join(parts))
+    report = {"model": args.model, "callers": args.callers, "seconds": args.seconds, "cpus": cpus, "rows": rows}
+    write_report(args.json, report)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
