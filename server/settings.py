@@ -26,7 +26,7 @@ class ServerSettings(BaseSettings):
     )
     host: str = Field("127.0.0.1", description="bind address of the gRPC port (0.0.0.0 in a container)")
     port: int = Field(50051, ge=0, le=65535, description="gRPC port (0 picks a free one)")
-    metrics: bool = Field(True, description="serve Prometheus /metrics on metrics_port")
+    metrics: bool = Field(True, description="serve /metrics (Prometheus), /ready and /healthz on metrics_port")
     metrics_port: int = Field(9100, ge=0, le=65535, description="Prometheus /metrics port (0 picks a free one)")
     metrics_host: str = Field("127.0.0.1", description="bind address of the metrics port")
     handler_threads: int | None = Field(

@@ -144,11 +144,12 @@ def test_an_uneven_share_is_refused():
         DataParallel(0, 3, 3).share(16, "planner.batch_size")
 
 
-def torchrun(config: Path, run_dir: Path, models: Path) -> subprocess.CompletedProcess:
+def torchrun(config: Path, run_dir: Path, models: Path, *extra: str) -> subprocess.CompletedProcess:
     runner = shutil.which("torchrun", path=str(Path(sys.executable).parent)) or shutil.which("torchrun")
     assert runner, "torchrun (part of torch) is not on PATH"
     command = [runner, "--standalone", "--nproc-per-node", "2", "-m", "compdiffuser.train"]
     command += ["--config", str(config), "--run-dir", str(run_dir), "--models-dir", str(models), "--no-progress"]
+    command += list(extra)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     result = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
@@ -176,3 +177,13 @@ def test_torchrun_trains_writes_once_and_resumes_exactly(dataset, tmp_path):
     for mine, theirs in ((again.model, finished.model), (again.ema, finished.ema), (again.invdyn, finished.invdyn)):
         for key, value in theirs.state_dict().items():
             torch.testing.assert_close(mine.state_dict()[key], value, rtol=0, atol=0, msg=key)
+
+
+def test_a_time_budget_stops_every_process_at_the_same_step(dataset, tmp_path):
+    """The deadline passes at slightly different moments in the two processes; they agree on one step to
+    stop at (else one would wait forever in the other's gradient exchange), and the checkpoint resumes."""
+    config = write_config(tmp_path, dataset, steps=100_000)
+    stopped = torchrun(config, tmp_path / "run", tmp_path / "models", "--time-budget-minutes", "0.05")
+    assert "stopped before the end" in stopped.stderr
+    trainer = train.Trainer(load_config(config), tmp_path / "run", progress=False)
+    assert trainer.load_state() and 0 < trainer.planner_step < 100_000
