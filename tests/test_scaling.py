@@ -189,3 +189,11 @@ def test_client_target_forms():
         channel_target(["127.0.0.1:5", "nowhere"])
     with pytest.raises(ValueError, match="one family"):
         channel_target(["127.0.0.1:5", "[::1]:6"])
+
+
+def test_a_proxy_config_error_is_reported_with_haproxys_own_message(tmp_path):
+    binary = shutil.which("haproxy") or pytest.skip("haproxy is not installed (`apt-get install haproxy`)")
+    broken = tmp_path / "haproxy.cfg"
+    broken.write_text(HAPROXY_CONFIG.read_text().replace("balance roundrobin", "balance round-robin"))
+    with pytest.raises(RuntimeError, match=r"(?s)haproxy refused the config.*ALERT.*balance only supports"):
+        HAProxy(binary, broken)
