@@ -29,8 +29,9 @@ import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from compdiffuser.planner import PlanResult
-from compdiffuser_api.convert import MODE_TO_NAME, NAME_TO_MODE, NAME_TO_ROUTE, ROUTE_TO_NAME, from_tensor
+from compdiffuser.errors import PlanArgumentError
+from compdiffuser.types import PlanOptions, PlanResult
+from compdiffuser_api.convert import plan_request, plan_result
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 
@@ -224,70 +225,33 @@ class PlannerClient:
         self,
         start: Sequence[float] | np.ndarray,
         goal: Sequence[float] | np.ndarray,
-        num_chunks: int | None = None,
-        mode: str | None = None,
-        num_candidates: int | None = None,
-        denoise_steps: int | None = None,
+        options: PlanOptions | None = None,
+        *,
         seed: int | None = None,
         return_chunks: bool = True,
         model: str | None = None,
         version: str | None = None,
         timeout: float | None = None,
-        obstacle_guidance: float | None = None,
-        route: str | None = None,
+        **overrides,
     ) -> PlanResult:
-        """Same arguments and result as ``Planner.plan``; ``None`` means the model's default."""
-        if mode is not None and mode not in NAME_TO_MODE:
-            raise InvalidArgument(
-                grpc.StatusCode.INVALID_ARGUMENT, f"mode: expected one of {sorted(NAME_TO_MODE)}, got {mode!r}"
-            )
-        if route is not None and route not in NAME_TO_ROUTE:
-            raise InvalidArgument(
-                grpc.StatusCode.INVALID_ARGUMENT, f"route: expected one of {sorted(NAME_TO_ROUTE)}, got {route!r}"
-            )
-        request = pb.PlanRequest(
+        """Same arguments and result as ``Planner.plan``: ``options`` (``PlanOptions``) with keyword
+        overrides of its fields, ``None`` meaning the model's default."""
+        try:
+            options = PlanOptions.of(options, **overrides)
+        except PlanArgumentError as error:  # an unknown mode or route name, refused before the call
+            raise InvalidArgument(grpc.StatusCode.INVALID_ARGUMENT, str(error)) from None
+        request = plan_request(
+            start,
+            goal,
+            options,
+            seed=seed,
             model=self.model if model is None else model,
             version=self.version if version is None else version,
-            start=[float(v) for v in np.asarray(start, dtype=np.float64).ravel()],
-            goal=[float(v) for v in np.asarray(goal, dtype=np.float64).ravel()],
-            num_chunks=num_chunks or 0,
-            mode=NAME_TO_MODE[mode] if mode else pb.MODE_UNSPECIFIED,
-            num_candidates=num_candidates or 0,
-            denoise_steps=denoise_steps or 0,
             return_chunks=return_chunks,
-            route=NAME_TO_ROUTE[route] if route else pb.ROUTE_UNSPECIFIED,
         )
-        if seed is not None:
-            request.seed = seed
-        if obstacle_guidance is not None:
-            request.obstacle_guidance = obstacle_guidance
         began = time.perf_counter()
         response = self._call(self._stub.Plan, request, timeout)
-        return PlanResult(
-            trajectory=from_tensor(response.trajectory),
-            actions=from_tensor(response.actions),
-            chunks=from_tensor(response.chunks) if response.HasField("chunks") else None,
-            score=response.score,
-            candidate_scores=np.asarray(response.candidate_scores, dtype=np.float32),
-            num_chunks=response.num_chunks,
-            mode=MODE_TO_NAME[response.mode],
-            num_candidates=response.num_candidates,
-            denoise_steps=response.denoise_steps,
-            seed=response.seed,
-            stride=response.stride,
-            model=response.model,
-            version=response.version,
-            timings={
-                "queue_s": response.queue_seconds,
-                "compute_s": response.compute_seconds,
-                "total_s": time.perf_counter() - began,
-                "batch_size": float(response.batch_size),
-            },
-            request_id=response.request_id,
-            obstacle_guidance=response.obstacle_guidance,
-            route=ROUTE_TO_NAME.get(response.route, "off"),
-            waypoints=from_tensor(response.waypoints) if response.HasField("waypoints") else None,
-        )
+        return plan_result(response, total_s=time.perf_counter() - began)
 
     def list_models(self) -> list[pb.ModelInfo]:
         return list(self._call(self._stub.ListModels, pb.ListModelsRequest()).models)

@@ -15,6 +15,7 @@ replanning rule on the giant maze. Two ways to act:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ from typing import Protocol
 import numpy as np
 
 from compdiffuser.mazes import get_maze, make_env, seeded_global_numpy
+from compdiffuser.types import PlanOptions, Route
 
 CONTROLS = ("waypoints", "actions")
 P_GAIN = 5.0
@@ -40,9 +42,9 @@ class PlanLike(Protocol):
 
 
 class PlannerLike(Protocol):
-    def plan(
-        self, start, goal, num_chunks=None, mode=None, num_candidates=None, denoise_steps=None, seed=None, **kwargs
-    ) -> PlanLike: ...
+    """``Planner`` in process or ``PlannerClient`` over gRPC: the same ``plan`` signature."""
+
+    def plan(self, start, goal, options: PlanOptions | None = None, *, seed: int | None = None) -> PlanLike: ...
 
 
 @dataclass(frozen=True)
@@ -103,72 +105,86 @@ def run_episode(
     maze: str,
     task_id: int,
     seed: int,
+    options: PlanOptions | None = None,
+    *,
     control: str = "waypoints",
-    num_chunks: int | None = None,
-    mode: str | None = None,
-    num_candidates: int | None = None,
-    denoise_steps: int | None = None,
     replan: ReplanPolicy | None = None,
     max_steps: int = 1000,
     env=None,
-    obstacle_guidance: float | None = None,
-    route: str | None = None,
+    **overrides,
 ) -> EpisodeResult:
-    """Reset OGBench task ``task_id`` under ``seed`` (start and goal get OGBench's reset noise), plan,
-    and drive the point for up to ``max_steps`` steps. ``None`` settings take the planner's defaults.
-    A replan of a route plan (``route``, or the model's default route) recomputes the route from where the
-    agent is, with the first plan's chunks per segment; a plain plan replans with fewer chunks as it
-    progresses (the reference's rule)."""
+    """Reset OGBench task ``task_id`` under ``seed`` (start and goal get OGBench's reset noise), plan with
+    ``options`` (``PlanOptions``; keyword arguments override its fields), and drive the point for up to
+    ``max_steps`` steps. Unset options take the planner's defaults. A replan of a route plan (``route``,
+    or the model's default route) recomputes the route from where the agent is, with the first plan's
+    chunks per segment; a plain plan replans with fewer chunks as it progresses (the reference's rule)."""
     if control not in CONTROLS:
         raise ValueError(f"control: expected one of {list(CONTROLS)}, got {control!r}")
+    options = PlanOptions.of(options, **overrides)
     if replan is None:
         replan = ACTIONS_REPLAN if control == "actions" else REPLAN_POLICIES[maze]
     own_env = env is None
     env = make_env(maze) if own_env else env
+    try:
+        start, goal = _reset(env, maze, task_id, seed)
+        record = _PlanRecord(planner, goal, options, seed, replan)
+        return _drive(env.unwrapped, maze, task_id, seed, start, goal, record, control, replan, max_steps, options)
+    finally:
+        if own_env:
+            env.close()
+
+
+def _reset(env, maze: str, task_id: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     spec = get_maze(maze)
     if not 1 <= task_id <= len(spec.tasks):
         raise ValueError(f"task_id: expected 1..{len(spec.tasks)}, got {task_id}")
-    unwrapped = env.unwrapped
     env.action_space.seed(seed)
     with seeded_global_numpy(seed):
         observation, info = env.reset(seed=seed, options={"task_id": task_id})
-    start = np.asarray(observation, dtype=np.float64).copy()
-    goal = np.asarray(info["goal"], dtype=np.float64).copy()
+    return np.asarray(observation, dtype=np.float64).copy(), np.asarray(info["goal"], dtype=np.float64).copy()
 
-    plans: list[tuple[int, np.ndarray]] = []
-    plan_seconds: list[float] = []
-    plan_waypoints: list[np.ndarray | None] = []
-    settings: dict = {}
 
-    def make_plan(step: int, position: np.ndarray, chunks: int | None) -> tuple[np.ndarray, np.ndarray, int, int]:
+class _PlanRecord:
+    """Makes an episode's plans (each seeded from the episode's seed) and keeps what the result reports."""
+
+    def __init__(self, planner: PlannerLike, goal: np.ndarray, options: PlanOptions, seed: int, replan):
+        self.planner, self.goal, self.options, self.seed, self.replan = planner, goal, options, seed, replan
+        self.plans: list[tuple[int, np.ndarray]] = []
+        self.seconds: list[float] = []
+        self.waypoints: list[np.ndarray | None] = []
+        self.settings: dict = {}
+
+    @property
+    def routed(self) -> bool:
+        return self.settings.get("route", Route.OFF) != Route.OFF
+
+    def make(self, step: int, position: np.ndarray, chunks: int | None) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """Plan from ``position``; returns the plan densified to one target per env step, its actions, its
+        stride and the chunks it used."""
         began = time.perf_counter()
-        result = planner.plan(
-            position,
-            goal,
-            num_chunks=chunks,
-            mode=mode,
-            num_candidates=num_candidates,
-            denoise_steps=denoise_steps,
-            seed=seed + len(plans),
-            **({} if obstacle_guidance is None else {"obstacle_guidance": obstacle_guidance}),
-            **({} if route is None else {"route": route}),
-        )
-        plan_seconds.append(time.perf_counter() - began)
-        if not plans:
-            settings.update(
+        options = dataclasses.replace(self.options, num_chunks=chunks)
+        result = self.planner.plan(position, self.goal, options, seed=self.seed + len(self.plans))
+        self.seconds.append(time.perf_counter() - began)
+        if not self.plans:
+            self.settings.update(
                 mode=result.mode,
                 num_chunks=result.num_chunks,
                 num_candidates=result.num_candidates,
                 denoise_steps=result.denoise_steps,
                 obstacle_guidance=getattr(result, "obstacle_guidance", 0.0),
-                route=getattr(result, "route", "off"),
-                max_replans=replan.max_replans,
+                route=getattr(result, "route", Route.OFF),
+                max_replans=self.replan.max_replans,
             )
-        plans.append((step, result.trajectory))
-        plan_waypoints.append(getattr(result, "waypoints", None))
+        self.plans.append((step, result.trajectory))
+        self.waypoints.append(getattr(result, "waypoints", None))
         return densify(result.trajectory, result.stride), result.actions, result.stride, result.num_chunks
 
-    waypoints, actions, stride, chunks_used = make_plan(0, start, num_chunks)
+
+def _drive(
+    unwrapped, maze, task_id, seed, start, goal, record: _PlanRecord, control, replan, max_steps, options
+) -> EpisodeResult:
+    """The control loop: follow the plan (waypoints or actions), replan on drift or overtime."""
+    waypoints, actions, stride, chunks_used = record.make(0, start, options.num_chunks)
     plan_step, plan_length = 0, len(waypoints)
     fused = waypoints
     path = [start]
@@ -177,15 +193,15 @@ def run_episode(
     previous_target = fused[0]
     steps = 0
     for step in range(max_steps):
-        if step > 0 and len(plans) - 1 < replan.max_replans:
+        if step > 0 and len(record.plans) - 1 < replan.max_replans:
             drifted = np.linalg.norm(xy - previous_target) > replan.distance_threshold
             overdue = (step - plan_step - replan.overtime) > plan_length
             if drifted or overdue:
                 progress = max(0, step - plan_step - replan.waypoint_discount) / plan_length
                 chunks = max(1, math.ceil((1 - progress) * chunks_used))
-                if settings.get("route", "off") != "off":
-                    chunks = num_chunks  # the route is recomputed from here; segments keep their chunk count
-                new_waypoints, actions, stride, chunks_used = make_plan(step, xy, chunks)
+                if record.routed:
+                    chunks = options.num_chunks  # the route is recomputed from here; segments keep their count
+                new_waypoints, actions, stride, chunks_used = record.make(step, xy, chunks)
                 fused = np.concatenate([fused[:step], new_waypoints])
                 plan_step, plan_length = step, len(new_waypoints)
         target = fused[min(step, len(fused) - 1)]
@@ -203,8 +219,6 @@ def run_episode(
             success_step = steps
         if success_step is not None and steps >= success_step + STEPS_AFTER_SUCCESS:
             break
-    if own_env:
-        env.close()
     return EpisodeResult(
         maze=maze,
         task_id=task_id,
@@ -215,8 +229,8 @@ def run_episode(
         start=start,
         goal=goal,
         path=np.stack(path),
-        plans=plans,
-        plan_seconds=plan_seconds,
-        plan_waypoints=plan_waypoints,
-        settings=settings,
+        plans=record.plans,
+        plan_seconds=record.seconds,
+        plan_waypoints=record.waypoints,
+        settings=record.settings,
     )

@@ -34,9 +34,11 @@ from client.client import PlannerClient
 from client.episodes import CONTROLS, REPLAN_POLICIES, PlannerLike, ReplanPolicy, episode_seed, run_episode
 from client.plots import plot_plan
 from compdiffuser.checkpoint import find_model_dirs
+from compdiffuser.errors import PlanArgumentError
 from compdiffuser.mazes import get_maze, make_env
 from compdiffuser.planner import COMPUTE_DTYPES, Planner
 from compdiffuser.train import available_cpus
+from compdiffuser.types import PlanOptions
 
 
 def resolve_model_dir(path: Path) -> Path:
@@ -102,129 +104,140 @@ def evaluate(
     facts: ModelFacts,
     seeds: list[int],
     episodes_per_task: int,
+    options: PlanOptions | None = None,
+    *,
     tasks: list[int] | None = None,
     control: str = "waypoints",
-    mode: str | None = None,
-    num_chunks: int | None = None,
-    num_candidates: int | None = None,
-    denoise_steps: int | None = None,
     replan: ReplanPolicy | None = None,
     figures: Path | None = None,
     progress: bool = True,
-    obstacle_guidance: float | None = None,
-    route: str | None = None,
     journal: Journal | None = None,
 ) -> dict:
-    maze_name = facts.maze
-    maze = get_maze(maze_name)
+    """Run ``episodes_per_task`` episodes of every task under every seed, planning with ``options``;
+    returns the report (``print_report`` shows it). Episodes already in ``journal`` are kept, not run."""
+    maze = get_maze(facts.maze)
     tasks = list(tasks or range(1, len(maze.tasks) + 1))
     if not set(tasks) <= set(range(1, len(maze.tasks) + 1)):
         raise SystemExit(f"--tasks: expected task ids 1..{len(maze.tasks)}, got {tasks}")
-    env = make_env(maze_name)
-    records = []
-    latencies: list[float] = []
+    options = options or PlanOptions()
+    done = (
+        {(e["record"]["seed"], e["record"]["task"], e["record"]["episode"]): e for e in journal.entries}
+        if (journal is not None)
+        else {}
+    )
+    runs = _Runs(facts, maze, figures, control, seeds[0])
+    env = make_env(facts.maze)
     total = len(seeds) * len(tasks) * episodes_per_task
-    settings: dict = {}
-    failures_drawn: set[int] = set()  # tasks whose first failed episode has a figure
-    done: dict[tuple[int, int, int], dict] = {}
-    if journal is not None:
-        for entry in journal.entries:
-            done[(entry["record"]["seed"], entry["record"]["task"], entry["record"]["episode"])] = entry
-            settings = settings or entry["settings"]
-    with tqdm(total=total, desc=f"{facts.name} {mode or 'default mode'}", unit="ep", disable=not progress) as bar:
-        for seed in seeds:
-            for task in tasks:
-                for episode in range(episodes_per_task):
-                    if (seed, task, episode) in done:  # resumed from the journal: kept, not run again
-                        entry = done[(seed, task, episode)]
-                        records.append(entry["record"])
-                        latencies.extend(entry["plan_seconds"])
-                        if not entry["record"]["success"]:
-                            failures_drawn.add(task)
+    desc = f"{facts.name} {options.mode or 'default mode'}"
+    try:
+        with tqdm(total=total, desc=desc, unit="ep", disable=not progress) as bar:
+            for seed in seeds:
+                for task in tasks:
+                    for episode in range(episodes_per_task):
+                        if (seed, task, episode) in done:  # resumed from the journal: kept, not run again
+                            runs.keep(done[(seed, task, episode)])
+                        else:
+                            result = run_episode(
+                                planner,
+                                facts.maze,
+                                task,
+                                episode_seed(seed, task, episode),
+                                options,
+                                control=control,
+                                replan=replan,
+                                env=env,
+                            )
+                            entry = runs.add(seed, task, episode, result)
+                            if journal is not None:
+                                journal.append(entry)
                         bar.update(1)
-                        continue
-                    result = run_episode(
-                        planner,
-                        maze_name,
-                        task,
-                        episode_seed(seed, task, episode),
-                        control=control,
-                        num_chunks=num_chunks,
-                        mode=mode,
-                        num_candidates=num_candidates,
-                        denoise_steps=denoise_steps,
-                        replan=replan,
-                        env=env,
-                        obstacle_guidance=obstacle_guidance,
-                        route=route,
-                    )
-                    latencies.extend(result.plan_seconds)
-                    settings = settings or result.settings
-                    record = {
-                        "seed": seed,
-                        "task": task,
-                        "episode": episode,
-                        "reset_seed": result.seed,
-                        "success": result.success,
-                        "success_step": result.success_step,
-                        "replans": result.replans,
-                        "steps": result.steps,
-                    }
-                    records.append(record)
-                    if journal is not None:
-                        journal.append(
-                            {"record": record, "plan_seconds": list(result.plan_seconds), "settings": result.settings}
-                        )
-                    first_episode = seed == seeds[0] and episode == 0
-                    first_failure = not result.success and task not in failures_drawn
-                    if figures is not None and (first_episode or first_failure):
-                        suffix = "" if first_episode else "-first-failure"
-                        plot_plan(
-                            maze,
-                            result.plans[0][1],
-                            result.start,
-                            result.goal,
-                            figures / f"{facts.name}-task{task}{suffix}.png",
-                            executed=result.path,
-                            waypoints=result.plan_waypoints[0],
-                            title=f"{facts.name} {facts.version} task {task}: "
-                            f"{'success' if result.success else 'failure'} ({control}, seed {result.seed}, "
-                            f"{result.replans} replans; first plan shown)",
-                        )
-                    if not result.success:
-                        failures_drawn.add(task)
-                    bar.update(1)
-                    bar.set_postfix(success=f"{np.mean([r['success'] for r in records]):.0%}")
-    env.close()
+                        bar.set_postfix(success=f"{np.mean([r['success'] for r in runs.records]):.0%}")
+    finally:
+        env.close()
+    return _report(facts, runs, seeds, tasks, episodes_per_task, control)
 
-    per_seed = {s: 100 * np.mean([r["success"] for r in records if r["seed"] == s]) for s in seeds}
-    per_task = {
+
+class _Runs:
+    """The episodes of one evaluation as they finish: their records, plan latencies and figures."""
+
+    def __init__(self, facts: ModelFacts, maze, figures: Path | None, control: str, first_seed: int):
+        self.facts, self.maze, self.figures, self.control, self.first_seed = facts, maze, figures, control, first_seed
+        self.records: list[dict] = []
+        self.latencies: list[float] = []
+        self.settings: dict = {}  # of the first episode's first plan
+        self.failures_drawn: set[int] = set()  # tasks whose first failed episode has a figure
+
+    def keep(self, entry: dict) -> None:
+        self.records.append(entry["record"])
+        self.latencies.extend(entry["plan_seconds"])
+        self.settings = self.settings or entry["settings"]
+        if not entry["record"]["success"]:
+            self.failures_drawn.add(entry["record"]["task"])
+
+    def add(self, seed: int, task: int, episode: int, result) -> dict:
+        record = {
+            "seed": seed,
+            "task": task,
+            "episode": episode,
+            "reset_seed": result.seed,
+            "success": result.success,
+            "success_step": result.success_step,
+            "replans": result.replans,
+            "steps": result.steps,
+        }
+        entry = {"record": record, "plan_seconds": list(result.plan_seconds), "settings": result.settings}
+        first_episode = seed == self.first_seed and episode == 0
+        first_failure = not result.success and task not in self.failures_drawn
+        if self.figures is not None and (first_episode or first_failure):
+            self._draw(task, result, "" if first_episode else "-first-failure")
+        self.keep(json.loads(json.dumps(entry)))  # as a resumed run will read it back
+        return entry
+
+    def _draw(self, task: int, result, suffix: str) -> None:
+        outcome = "success" if result.success else "failure"
+        plot_plan(
+            self.maze,
+            result.plans[0][1],
+            result.start,
+            result.goal,
+            self.figures / f"{self.facts.name}-task{task}{suffix}.png",
+            executed=result.path,
+            waypoints=result.plan_waypoints[0],
+            title=f"{self.facts.name} {self.facts.version} task {task}: {outcome} ({self.control}, seed "
+            f"{result.seed}, {result.replans} replans; first plan shown)",
+        )
+
+
+def _report(facts: ModelFacts, runs: _Runs, seeds: list[int], tasks: list[int], per_task: int, control: str) -> dict:
+    records, settings = runs.records, runs.settings
+    by_seed = {s: 100 * np.mean([r["success"] for r in records if r["seed"] == s]) for s in seeds}
+    by_task = {
         t: [100 * np.mean([r["success"] for r in records if r["seed"] == s and r["task"] == t]) for s in seeds]
         for t in tasks
     }
     return {
         "model": facts.name,
         "version": facts.version,
-        "maze": maze_name,
-        "mode": settings["mode"],
+        "maze": facts.maze,
+        "mode": str(settings["mode"]),
         "control": control,
         "num_chunks": settings["num_chunks"],  # of each episode's first plan; replans may use fewer
         "num_candidates": settings["num_candidates"],
         "denoise_steps": settings["denoise_steps"],
         "obstacle_guidance": settings.get("obstacle_guidance", 0.0),
-        "route": settings.get("route", "off"),
+        "route": str(settings.get("route", "off")),
         "max_replans": settings.get("max_replans"),
         "seeds": seeds,
-        "episodes_per_task": episodes_per_task,
-        "success_by_task": {str(t): float(np.mean(v)) for t, v in per_task.items()},
-        "success_by_seed": {str(s): float(v) for s, v in per_seed.items()},
-        "success_mean": float(np.mean(list(per_seed.values()))),
-        "success_std": float(np.std(list(per_seed.values()))),
+        "episodes_per_task": per_task,
+        "success_by_task": {str(t): float(np.mean(v)) for t, v in by_task.items()},
+        "success_by_seed": {str(s): float(v) for s, v in by_seed.items()},
+        "success_mean": float(np.mean(list(by_seed.values()))),
+        "success_std": float(np.std(list(by_seed.values()))),
         "success_steps_mean": _mean_or_none([r["success_step"] for r in records if r["success"]]),
         "replans_mean": float(np.mean([r["replans"] for r in records])),
-        "plan_latency_p50_s": float(np.percentile(latencies, 50)),
-        "plan_latency_p95_s": float(np.percentile(latencies, 95)),
-        "plans": len(latencies),
+        "plan_latency_p50_s": float(np.percentile(runs.latencies, 50)),
+        "plan_latency_p95_s": float(np.percentile(runs.latencies, 95)),
+        "plans": len(runs.latencies),
         "episodes": records,
     }
 
@@ -257,11 +270,18 @@ def print_report(report: dict) -> None:
 
 
 def replay(
-    planner: PlannerLike, facts: ModelFacts, seed: int, task: int, episode: int, figures: Path, **settings
+    planner: PlannerLike,
+    facts: ModelFacts,
+    seed: int,
+    task: int,
+    episode: int,
+    figures: Path,
+    options: PlanOptions,
+    **run_settings,
 ) -> int:
-    """Run one episode of a report again (``settings``: ``run_episode``'s, as the report used them) and draw
-    each plan it made over the executed path."""
-    result = run_episode(planner, facts.maze, task, episode_seed(seed, task, episode), **settings)
+    """Run one episode of a report again (``options`` and ``run_settings``: ``run_episode``'s, as the
+    report used them) and draw each plan it made over the executed path."""
+    result = run_episode(planner, facts.maze, task, episode_seed(seed, task, episode), options, **run_settings)
     outcome = f"success at step {result.success_step}" if result.success else "failure"
     print(f"seed {seed} task {task} episode {episode} (reset seed {result.seed}): {outcome}, {result.replans} replans")
     maze = get_maze(facts.maze)
@@ -279,19 +299,6 @@ def replay(
         )
         print(f"wrote {path}")
     return 0
-
-
-def override_limits(planner: Planner, guidance_weight: float | None) -> None:
-    """``--guidance-weight``: overrides a loaded model's CFG weight, checked like the manifest's own."""
-    if guidance_weight is None:
-        return
-    if planner.manifest.architecture != "chunk":
-        raise SystemExit(
-            "--guidance-weight: this model is monolithic (the Decision-Diffuser baseline) and has no guidance"
-        )
-    if not guidance_weight >= 0:
-        raise SystemExit(f"--guidance-weight: expected a number >= 0, got {guidance_weight}")
-    planner.limits = planner.limits.model_copy(update={"guidance_weight": guidance_weight})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -353,37 +360,40 @@ def main(argv: list[str] | None = None) -> int:
     if args.obstacle_guidance is not None and not 0 <= args.obstacle_guidance <= 1:
         parser.error(f"--obstacle-guidance: expected a number in [0, 1], got {args.obstacle_guidance}")
 
+    options = PlanOptions(
+        num_chunks=args.num_chunks,
+        mode=args.mode,
+        num_candidates=args.num_candidates,
+        denoise_steps=args.denoise_steps,
+        obstacle_guidance=args.obstacle_guidance,
+        guidance_weight=args.guidance_weight,
+        route=args.route,
+    )
     if args.target:
         planner = PlannerClient(args.target, model=args.model, timeout=300)
         info = planner.get_model()
         facts = ModelFacts(info.name, info.version, info.maze)
-        if args.guidance_weight is not None or args.compute_dtype != "float32":
-            raise SystemExit("--guidance-weight, --compute-dtype: only for an in-process model (without --target)")
+        if args.compute_dtype != "float32":
+            raise SystemExit("--compute-dtype: only for an in-process model (without --target)")
     else:
         planner = Planner.load(resolve_model_dir(Path(args.model)), compute_dtype=args.compute_dtype)
-        override_limits(planner, args.guidance_weight)
         facts = ModelFacts.of(planner)
+        try:  # every option through the planner's own resolution, before any episode
+            resolved = planner.settings(options)
+        except PlanArgumentError as error:
+            raise SystemExit(f"--{error.field.replace('_', '-')}: {error}") from None
     replan = None
     if args.max_replans is not None:
         base = REPLAN_POLICIES[facts.maze]
         replan = ReplanPolicy(args.max_replans, base.distance_threshold, base.waypoint_discount, base.overtime)
-    episode_settings = {
-        "control": args.control,
-        "mode": args.mode,
-        "num_chunks": args.num_chunks,
-        "num_candidates": args.num_candidates,
-        "denoise_steps": args.denoise_steps,
-        "replan": replan,
-        "obstacle_guidance": args.obstacle_guidance,
-        "route": args.route,
-    }
+    episode = {"control": args.control, "replan": replan}
     if args.replay is not None:
         if args.figures is None:
             raise SystemExit("--replay: needs --figures DIR for its pictures")
-        return replay(planner, facts, *args.replay, args.figures, **episode_settings)
+        return replay(planner, facts, *args.replay, args.figures, options, **episode)
     journal = None
     if args.json is not None:
-        header = {
+        header = {  # everything that decides the episodes
             "model": facts.name,
             "version": facts.version,
             "seeds": args.seeds,
@@ -392,7 +402,14 @@ def main(argv: list[str] | None = None) -> int:
             "guidance_weight": args.guidance_weight,
             "compute_dtype": args.compute_dtype,
             "target": bool(args.target),
-            **{key: asdict(v) if isinstance(v, ReplanPolicy) else v for key, v in episode_settings.items()},
+            "control": args.control,
+            "mode": args.mode,
+            "num_chunks": args.num_chunks,
+            "num_candidates": args.num_candidates,
+            "denoise_steps": args.denoise_steps,
+            "replan": None if replan is None else asdict(replan),
+            "obstacle_guidance": args.obstacle_guidance,
+            "route": args.route,
         }
         journal = Journal(args.json.with_name(args.json.name + ".partial.jsonl"), header, args.resume)
     report = evaluate(
@@ -400,16 +417,17 @@ def main(argv: list[str] | None = None) -> int:
         facts,
         args.seeds,
         args.episodes_per_task,
+        options,
         tasks=args.tasks,
         figures=args.figures,
         progress=not args.no_progress,
         journal=journal,
-        **episode_settings,
+        **episode,
     )
     if not args.target:
         # A monolithic model has no condition to guide (method.md §6.1): no weight, rather than the manifest's.
-        monolithic = planner.manifest.architecture != "chunk"
-        report["guidance_weight"] = None if monolithic else planner.limits.guidance_weight
+        guided = planner.limits_under().default_guidance_weight is not None
+        report["guidance_weight"] = resolved.guidance_weight if guided else None
         report["compute_dtype"] = args.compute_dtype
     report["command"] = "python -m client.evaluate " + " ".join(argv if argv is not None else sys.argv[1:])
     print_report(report)

@@ -21,6 +21,7 @@ import torch
 from client.evaluate import ModelFacts, evaluate, resolve_model_dir
 from compdiffuser.planner import Planner
 from compdiffuser.train import available_cpus
+from compdiffuser.types import PlanOptions
 
 
 def table(cells: dict[tuple[int, int], dict], candidates: list[int], steps: list[int]) -> str:
@@ -61,17 +62,16 @@ def main(argv: list[str] | None = None) -> int:
             if path.exists():
                 cells[c, k] = json.loads(path.read_text())
                 continue
+            options = PlanOptions(
+                num_chunks=args.num_chunks, mode=args.mode, num_candidates=c, denoise_steps=k, route=args.route
+            )
             report = evaluate(
                 planner,
                 facts,
                 args.seeds,
                 args.episodes_per_task,
+                options,
                 tasks=args.tasks,
-                mode=args.mode,
-                num_chunks=args.num_chunks,
-                num_candidates=c,
-                denoise_steps=k,
-                route=args.route,
                 progress=not args.no_progress,
             )
             path.write_text(json.dumps(report, indent=2) + "\n")

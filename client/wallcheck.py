@@ -123,8 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     try:  # every setting through the planner's own validation, before any sampling
         for mode in modes:
             for _, chunks in args.cell_distances:
-                planner.settings(chunks, mode, **settings)
-            planner.settings(args.num_chunks, mode, **settings)
+                planner.settings(num_chunks=chunks, mode=mode, **settings)
+            planner.settings(num_chunks=args.num_chunks, mode=mode, **settings)
     except PlanArgumentError as error:
         parser.error(str(error))
 

@@ -24,9 +24,10 @@ import torch
 
 from compdiffuser.diffusion import DDIMSampler, guided_x0
 from compdiffuser.networks import ChunkConditions, ChunkDenoiser, MonolithicDenoiser
+from compdiffuser.types import CHUNK_MODES, Mode
 
-MODES = ("parallel", "autoregressive", "backward_autoregressive", "gsc")
-MONOLITHIC_MODE = "monolithic"
+MODES = CHUNK_MODES  # the composition modes of a chunk model, in the order ModelInfo lists them
+MONOLITHIC_MODE = Mode.MONOLITHIC
 
 StepHook = Callable[[int, int], None]
 """Called as ``hook(step_index, total_steps)`` before every denoising step; raise to abort sampling."""
@@ -65,7 +66,7 @@ def compose(
     starts: torch.Tensor,
     goals: torch.Tensor,
     num_chunks: int,
-    mode: str,
+    mode: Mode | str,
     denoise_steps: int,
     noise: torch.Tensor,
     guidance_weight: float = 2.0,
@@ -79,8 +80,8 @@ def compose(
     Returns (num_chunks, rows, horizon, dim) normalized, with the start and goal written exactly at the
     first frame of chunk 0 and the last frame of chunk n-1.
     """
-    if mode not in MODES:
-        raise ValueError(f"mode: expected one of {list(MODES)}, got {mode!r}")
+    if mode not in _MODE_STEPS:
+        raise ValueError(f"mode: expected one of {[m.value for m in MODES]}, got {mode!r}")
     n = num_chunks
     if noise.shape[:2] != (n, starts.shape[0]):
         raise ValueError(f"noise: expected shape ({n}, {starts.shape[0]}, H, D), got {tuple(noise.shape)}")
@@ -109,32 +110,54 @@ def compose(
         for k, x in zip(indices, updated, strict=True):
             chunks[k] = x
 
+    step_all = _MODE_STEPS[Mode(mode)]
     for index, (t, t_prev) in enumerate(schedule_pairs):
         if on_step is not None:
             on_step(index, len(schedule_pairs))
-        fresh_label = max(t - 1, 0)  # an already-updated neighbour is labelled t - 1 (method.md §8.4)
-        if mode == "parallel":
-            conds = [_chunk_conditions(chunks, k, overlap, t, t, True) for k in range(n)]
-            update(list(range(n)), conds, t, t_prev, guided=True)
-        elif mode == "autoregressive":
-            for k in range(n):
-                update([k], [_chunk_conditions(chunks, k, overlap, fresh_label, t, True)], t, t_prev, guided=True)
-        elif mode == "backward_autoregressive":
-            for k in reversed(range(n)):
-                update([k], [_chunk_conditions(chunks, k, overlap, t, fresh_label, True)], t, t_prev, guided=True)
-        else:  # gsc
-            if n > 2:
-                for k in range(n - 1):
-                    mean = 0.5 * (chunks[k][:, -overlap:] + chunks[k + 1][:, :overlap])
-                    chunks[k][:, -overlap:] = mean
-                    chunks[k + 1][:, :overlap] = mean
-            conds = [_chunk_conditions(chunks, k, overlap, t, t, False) for k in range(n)]
-            update(list(range(n)), conds, t, t_prev, guided=False)
+        step_all(chunks, overlap, update, t, t_prev)
 
     out = torch.stack(chunks)
     out[0, :, 0] = starts
     out[-1, :, -1] = goals
     return out
+
+
+# One denoising step of every chunk, per mode: (chunks, overlap, update, t, t_prev). ``update(indices,
+# conditions, t, t_prev, guided)`` denoises the listed chunks in one call. A neighbour updated earlier in the
+# same step is labelled t - 1 (method.md §8.4).
+def _step_parallel(chunks, overlap, update, t, t_prev) -> None:
+    n = len(chunks)
+    update(list(range(n)), [_chunk_conditions(chunks, k, overlap, t, t, True) for k in range(n)], t, t_prev, True)
+
+
+def _step_autoregressive(chunks, overlap, update, t, t_prev) -> None:
+    fresh = max(t - 1, 0)
+    for k in range(len(chunks)):
+        update([k], [_chunk_conditions(chunks, k, overlap, fresh, t, True)], t, t_prev, True)
+
+
+def _step_backward_autoregressive(chunks, overlap, update, t, t_prev) -> None:
+    fresh = max(t - 1, 0)
+    for k in reversed(range(len(chunks))):
+        update([k], [_chunk_conditions(chunks, k, overlap, t, fresh, True)], t, t_prev, True)
+
+
+def _step_gsc(chunks, overlap, update, t, t_prev) -> None:
+    n = len(chunks)
+    if n > 2:  # average the overlapping frames' estimates (GSC), then denoise unconditioned
+        for k in range(n - 1):
+            mean = 0.5 * (chunks[k][:, -overlap:] + chunks[k + 1][:, :overlap])
+            chunks[k][:, -overlap:] = mean
+            chunks[k + 1][:, :overlap] = mean
+    update(list(range(n)), [_chunk_conditions(chunks, k, overlap, t, t, False) for k in range(n)], t, t_prev, False)
+
+
+_MODE_STEPS = {
+    Mode.PARALLEL: _step_parallel,
+    Mode.AUTOREGRESSIVE: _step_autoregressive,
+    Mode.BACKWARD_AUTOREGRESSIVE: _step_backward_autoregressive,
+    Mode.GSC: _step_gsc,
+}
 
 
 def sample_monolithic(

@@ -5,6 +5,10 @@ This is the library's public entry point and the only object the gRPC service wr
     planner = Planner.load("models/pointmaze-medium-stitch/v1")
     result = planner.plan(start=[0.0, 0.0], goal=[20.0, 20.0], num_chunks=3, seed=0)
     result.trajectory  # (frames, state_dim) world units
+
+Options (``compdiffuser.types.PlanOptions``) are resolved against the model's defaults and any caps in one
+place, ``Planner.settings``; ``Planner.limits_under(caps)`` says what that resolution allows (the service's
+``ModelInfo`` is built from it).
 """
 
 from __future__ import annotations
@@ -46,11 +50,13 @@ from compdiffuser.errors import PlanArgumentError
 from compdiffuser.mazes import get_maze
 from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser
 from compdiffuser.obstacles import ClearanceField
-from compdiffuser.routes import ROUTES_FILE, Route, RouteGraph, interpolate_at, retime, waypoints_along
+from compdiffuser.routes import ROUTES_FILE, GraphRoute, RouteGraph, interpolate_at, retime, waypoints_along
+from compdiffuser.types import TIMING_KEYS, Mode, PlanOptions, PlanResult, Route
 from compdiffuser.windows import Normalizer, WindowGeometry
 
 MAX_SEED = 2**63 - 1
-ROUTE_MODES = ("off", "segments", "direct")
+ROUTE_MODES = tuple(Route)
+MAX_GUIDANCE_WEIGHT = 20.0
 
 log = logging.getLogger(__name__)
 
@@ -101,34 +107,10 @@ class Problem:
     start: np.ndarray
     goal: np.ndarray
     seed: int
-    route: Route | None = field(default=None, compare=False)
+    route: GraphRoute | None = field(default=None, compare=False)
 
 
-@dataclass
-class PlanResult:
-    """A merged plan. ``trajectory`` (frames, state_dim) and ``actions`` (frames - 1, action_dim) are in
-    world units; consecutive frames are ``stride`` environment steps apart. ``chunks`` (n, H, state_dim)
-    are the chosen candidate's chunks before blending. ``score`` is its junction inconsistency (lower is
-    better), ``candidate_scores`` those of all candidates in sampling order."""
-
-    trajectory: np.ndarray
-    actions: np.ndarray
-    chunks: np.ndarray | None
-    score: float
-    candidate_scores: np.ndarray
-    num_chunks: int
-    mode: str
-    num_candidates: int
-    denoise_steps: int
-    seed: int
-    stride: int
-    model: str
-    version: str
-    timings: dict[str, float] = field(default_factory=dict)
-    request_id: str = ""  # set by the service's client: the server-side id of the call that produced it
-    obstacle_guidance: float = 0.0  # the map-aware planning weight the plan used (0 = off)
-    route: str = "off"  # planning over the route graph: "off", "segments" or "direct" (ROUTE_MODES)
-    waypoints: np.ndarray | None = None  # (segments + 1, state_dim) with a route: start, waypoints, goal
+__all__ = ["Caps", "Limits", "PlanArgumentError", "PlanOptions", "PlanResult", "Planner"]
 
 
 COMPUTE_DTYPES = ("float32", "bfloat16")
@@ -154,11 +136,42 @@ class PlanSettings:
     """Validated settings shared by every problem of one (possibly batched) sampling pass."""
 
     num_chunks: int
-    mode: str
+    mode: Mode
     num_candidates: int
     denoise_steps: int
     obstacle_guidance: float = 0.0
-    route: str = "off"
+    route: Route = Route.OFF
+    guidance_weight: float = 0.0
+
+
+@dataclass(frozen=True)
+class Caps:
+    """Upper bounds a server puts on what callers may ask for (``None``: the model's own bound)."""
+
+    max_num_chunks: int | None = None
+    max_num_candidates: int | None = None
+    max_denoise_steps: int | None = None
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What one model accepts under some caps: every default and bound a plan's options are checked
+    against (``Planner.limits_under``)."""
+
+    modes: tuple[Mode, ...]
+    default_mode: Mode
+    routes: tuple[Route, ...]
+    default_route: Route
+    default_num_chunks: int  # plain composition
+    default_segment_chunks: int  # chunks per segment with a route
+    max_num_chunks: int
+    default_num_candidates: int
+    max_num_candidates: int
+    default_denoise_steps: int
+    max_denoise_steps: int
+    default_obstacle_guidance: float
+    default_guidance_weight: float | None  # None: the model has no guidance (monolithic)
+    capped: frozenset[str] = frozenset()  # the fields whose bound is the server's, not the model's
 
 
 @dataclass
@@ -265,13 +278,13 @@ class Planner:
         return self.manifest.action_dim
 
     @property
-    def modes(self) -> tuple[str, ...]:
+    def modes(self) -> tuple[Mode, ...]:
         return MODES if self.manifest.architecture == "chunk" else (MONOLITHIC_MODE,)
 
     @property
-    def route_modes(self) -> tuple[str, ...]:
+    def route_modes(self) -> tuple[Route, ...]:
         """Route options this model accepts: all of ``ROUTE_MODES`` with a route graph, else ``off``."""
-        return ROUTE_MODES if self.routes is not None and self.manifest.architecture == "chunk" else ("off",)
+        return ROUTE_MODES if self.routes is not None and self.manifest.architecture == "chunk" else (Route.OFF,)
 
     @property
     def candidate_limits(self) -> tuple[int, int]:
@@ -306,61 +319,101 @@ class Planner:
         return array
 
     @staticmethod
-    def _integer(name: str, value: object, low: int, high: int) -> int:
+    def _integer(name: str, value: object, low: int, high: int, suffix: str = "") -> int:
         if isinstance(value, bool) or not isinstance(value, int | np.integer):
-            raise PlanArgumentError(name, f"an integer in [{low}, {high}]", repr(value))
+            raise PlanArgumentError(name, f"an integer in [{low}, {high}]{suffix}", repr(value))
         if not low <= value <= high:
-            raise PlanArgumentError(name, f"an integer in [{low}, {high}]", int(value))
+            raise PlanArgumentError(name, f"an integer in [{low}, {high}]{suffix}", int(value))
         return int(value)
 
-    def settings(
-        self,
-        num_chunks: int | None = None,
-        mode: str | None = None,
-        num_candidates: int | None = None,
-        denoise_steps: int | None = None,
-        obstacle_guidance: float | None = None,
-        route: str | None = None,
-    ) -> PlanSettings:
-        """Apply defaults and caps; raises ``PlanArgumentError`` for anything out of range. With a route,
-        ``num_chunks`` counts the chunks of each segment between two waypoints."""
-        route = self.limits.route if route is None else route
-        if route not in self.route_modes:
-            why = "" if self.routes is not None else " (this model has no route graph)"
-            raise PlanArgumentError("route", f"one of {list(self.route_modes)}{why}", repr(route))
-        if obstacle_guidance is None:
-            obstacle_guidance = self.limits.obstacle_guidance
-        if isinstance(obstacle_guidance, bool) or not isinstance(obstacle_guidance, int | float | np.number):
-            raise PlanArgumentError("obstacle_guidance", "a number in [0, 1]", repr(obstacle_guidance))
-        if not 0.0 <= obstacle_guidance <= 1.0:  # also refuses NaN
-            raise PlanArgumentError("obstacle_guidance", "a number in [0, 1]", obstacle_guidance)
-        limits = self.limits
-        default_mode = limits.default_mode if self.manifest.architecture == "chunk" else MONOLITHIC_MODE
-        mode = default_mode if mode is None else mode
+    def limits_under(self, caps: Caps | None = None) -> Limits:
+        """Every default and bound of this model's plans, with the server's ``caps`` applied."""
+        caps = caps or Caps()
+        limits, chunk = self.limits, self.manifest.architecture == "chunk"
         default_candidates, max_candidates = self.candidate_limits
-        if mode not in self.modes:
-            raise PlanArgumentError("mode", f"one of {list(self.modes)}", repr(mode))
-        default_chunks = limits.default_num_chunks if route == "off" else limits.route_segment_chunks
-        return PlanSettings(
-            num_chunks=self._integer(
-                "num_chunks",
-                default_chunks if num_chunks is None else num_chunks,
-                1,
-                limits.max_num_chunks,
-            ),
-            mode=mode,
-            num_candidates=self._integer(
-                "num_candidates", default_candidates if num_candidates is None else num_candidates, 1, max_candidates
-            ),
-            denoise_steps=self._integer(
-                "denoise_steps",
-                limits.denoise_steps if denoise_steps is None else denoise_steps,
-                1,
-                self.sampler.schedule.steps,
-            ),
-            obstacle_guidance=float(obstacle_guidance),
-            route=route,
+        capped = set()
+
+        def bound(name: str, model_bound: int, server_bound: int | None) -> int:
+            if server_bound is not None and server_bound < model_bound:
+                capped.add(name)
+                return server_bound
+            return model_bound
+
+        return Limits(
+            modes=self.modes,
+            default_mode=Mode(limits.default_mode) if chunk else MONOLITHIC_MODE,
+            routes=self.route_modes,
+            default_route=Route(limits.route),
+            default_num_chunks=limits.default_num_chunks,
+            default_segment_chunks=limits.route_segment_chunks,
+            max_num_chunks=bound("num_chunks", limits.max_num_chunks, caps.max_num_chunks),
+            default_num_candidates=default_candidates,
+            max_num_candidates=bound("num_candidates", max_candidates, caps.max_num_candidates),
+            default_denoise_steps=limits.denoise_steps,
+            max_denoise_steps=bound("denoise_steps", self.sampler.schedule.steps, caps.max_denoise_steps),
+            default_obstacle_guidance=limits.obstacle_guidance,
+            default_guidance_weight=limits.guidance_weight if chunk else None,
+            capped=frozenset(capped),
         )
+
+    def settings(self, options: PlanOptions | None = None, caps: Caps | None = None, **overrides) -> PlanSettings:
+        """Resolve ``options`` (and keyword overrides of its fields) against the model's defaults and the
+        server's ``caps``: the one place where that happens. Raises ``PlanArgumentError`` naming the field
+        for anything out of range. With a route, ``num_chunks`` counts the chunks of each segment."""
+        options = PlanOptions.of(options, **overrides)
+        limits = self.limits_under(caps)
+        route = limits.default_route if options.route is None else options.route
+        if route not in limits.routes:
+            why = "" if self.routes is not None else " (this model has no route graph)"
+            raise PlanArgumentError("route", f"one of {[r.value for r in limits.routes]}{why}", repr(route.value))
+        mode = limits.default_mode if options.mode is None else options.mode
+        if mode not in limits.modes:
+            raise PlanArgumentError("mode", f"one of {[m.value for m in limits.modes]}", repr(mode.value))
+        obstacle_guidance = self._fraction(
+            "obstacle_guidance",
+            limits.default_obstacle_guidance if options.obstacle_guidance is None else options.obstacle_guidance,
+        )
+        if limits.default_guidance_weight is None:
+            if options.guidance_weight is not None:
+                raise PlanArgumentError(
+                    "guidance_weight", "unset (a monolithic model has no guidance)", options.guidance_weight
+                )
+            guidance_weight = 0.0
+        elif options.guidance_weight is None:
+            guidance_weight = limits.default_guidance_weight
+        else:
+            guidance_weight = self._number("guidance_weight", options.guidance_weight, 0.0, MAX_GUIDANCE_WEIGHT)
+
+        def integer(name: str, value: int | None, default: int, high: int) -> int:
+            suffix = " (server limit)" if name in limits.capped else ""
+            return self._integer(name, default if value is None else value, 1, high, suffix)
+
+        default_chunks = limits.default_num_chunks if route == Route.OFF else limits.default_segment_chunks
+        return PlanSettings(
+            num_chunks=integer("num_chunks", options.num_chunks, default_chunks, limits.max_num_chunks),
+            mode=mode,
+            num_candidates=integer(
+                "num_candidates", options.num_candidates, limits.default_num_candidates, limits.max_num_candidates
+            ),
+            denoise_steps=integer(
+                "denoise_steps", options.denoise_steps, limits.default_denoise_steps, limits.max_denoise_steps
+            ),
+            obstacle_guidance=obstacle_guidance,
+            route=route,
+            guidance_weight=guidance_weight,
+        )
+
+    @staticmethod
+    def _number(name: str, value: object, low: float, high: float) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+            raise PlanArgumentError(name, f"a number in [{low:g}, {high:g}]", repr(value))
+        if not low <= value <= high:  # also refuses NaN
+            raise PlanArgumentError(name, f"a number in [{low:g}, {high:g}]", value)
+        return float(value)
+
+    @classmethod
+    def _fraction(cls, name: str, value: object) -> float:
+        return cls._number(name, value, 0.0, 1.0)
 
     def problem(self, start: object, goal: object, seed: int | None = None) -> Problem:
         if seed is None:
@@ -373,22 +426,21 @@ class Planner:
         self,
         start: Sequence[float] | np.ndarray,
         goal: Sequence[float] | np.ndarray,
-        num_chunks: int | None = None,
-        mode: str | None = None,
-        num_candidates: int | None = None,
-        denoise_steps: int | None = None,
+        options: PlanOptions | None = None,
+        *,
         seed: int | None = None,
         return_chunks: bool = True,
         on_step: StepHook | None = None,
-        obstacle_guidance: float | None = None,
-        route: str | None = None,
+        **overrides,
     ) -> PlanResult:
-        """Plan from ``start`` to ``goal`` (world units). ``None`` arguments take the model's defaults;
-        ``seed=None`` draws one, reported in the result. ``on_step`` is called before each denoising step
-        and may raise to abandon the plan. ``obstacle_guidance`` > 0 plans with the maze's wall map
-        (``compdiffuser.obstacles``). ``route`` ("segments" / "direct") plans along the model's route graph
-        (``compdiffuser.routes``); a start or goal the graph cannot route raises ``PlanArgumentError``."""
-        settings = self.settings(num_chunks, mode, num_candidates, denoise_steps, obstacle_guidance, route)
+        """Plan from ``start`` to ``goal`` (world units) with ``options`` (``PlanOptions``; keyword
+        arguments named like its fields override it: ``plan(s, g, num_chunks=3, mode="gsc")``). Unset
+        options take the model's defaults; ``seed=None`` draws one, reported in the result. ``on_step`` is
+        called before each denoising step and may raise to abandon the plan. ``obstacle_guidance`` > 0
+        plans with the maze's wall map (``compdiffuser.obstacles``). ``route`` ("segments" / "direct")
+        plans along the model's route graph (``compdiffuser.routes``); a start or goal the graph cannot
+        route raises ``PlanArgumentError``."""
+        settings = self.settings(options, **overrides)
         problem = self.problem(start, goal, seed)
         return self.plan_batch([problem], settings, return_chunks=return_chunks, on_step=on_step)[0]
 
@@ -410,9 +462,9 @@ class Planner:
         admission, one request at a time, so a batch never meets one).
         """
         PLANNING_THREADS.note()
-        timings: dict[str, float] = {}
+        timings: dict[str, float] = dict.fromkeys(TIMING_KEYS, 0.0)
         began = time.perf_counter()
-        if settings.route == "off":
+        if settings.route == Route.OFF:
             chosen = self._plan_plain(problems, settings, on_step, timings)
         else:
             chosen = self._plan_routes(problems, settings, on_step, timings)
@@ -424,8 +476,8 @@ class Planner:
         pairs_to = torch.cat([t[1:] for t in normalized])
         actions = self.invdyn(pairs_from, pairs_to).clamp(-1.0, 1.0).split([len(t) - 1 for t in normalized])
         finished = time.perf_counter()
-        timings["rank_blend_s"] = ranked - began - timings.get("sample_s", 0.0) - timings.get("route_s", 0.0)
-        timings.update(invdyn_s=finished - ranked, total_s=finished - began)
+        timings["rank_blend_s"] = ranked - began - timings["sample_s"] - timings["route_s"]
+        timings.update(invdyn_s=finished - ranked, compute_s=finished - began, total_s=finished - began)
         return [
             PlanResult(
                 trajectory=c.trajectory.numpy().astype(np.float32),
@@ -445,6 +497,8 @@ class Planner:
                 obstacle_guidance=settings.obstacle_guidance,
                 route=settings.route,
                 waypoints=None if c.waypoints is None else c.waypoints.astype(np.float32),
+                guidance_weight=settings.guidance_weight,
+                batch_size=len(problems),
             )
             for i, (problem, c) in enumerate(zip(problems, chosen, strict=True))
         ]
@@ -475,7 +529,7 @@ class Planner:
                 settings.mode,
                 settings.denoise_steps,
                 noise,
-                self.limits.guidance_weight,
+                settings.guidance_weight,
                 on_step,
                 refine,
             )
@@ -515,7 +569,7 @@ class Planner:
             chosen.append(_Chosen(chunks[:, best], trajectory, scores, float(scores[best])))
         return chosen
 
-    def route(self, start: np.ndarray, goal: np.ndarray) -> Route:
+    def route(self, start: np.ndarray, goal: np.ndarray) -> GraphRoute:
         """The route graph's route from ``start`` to ``goal``; ``PlanArgumentError`` naming the field when the
         graph has none (a point too far from every node, or in a part not connected to the other)."""
         if self.routes is None:
@@ -534,7 +588,7 @@ class Planner:
         waypoints = [waypoints_along(r, spacing) for r in routes]
         frame_distance = self.limits.route_speed * self.geometry.stride
         timings["route_s"] = time.perf_counter() - began
-        if settings.route == "direct":
+        if settings.route == Route.DIRECT:
             chosen = []
             for route, points in zip(routes, waypoints, strict=True):
                 trajectory = torch.as_tensor(retime(route.points, frame_distance), dtype=torch.float32)

@@ -72,7 +72,7 @@ class GraphSpec:
 
 
 @dataclass
-class Route:
+class GraphRoute:
     """A route from start to goal: ``points`` (P, D) world units, ``cost`` (P,) cumulative env steps
     (cost[0] = 0), and the graph ``nodes`` it passes (indices, start and goal excluded)."""
 
@@ -120,7 +120,7 @@ class RouteGraph:
             )
         return indices[keep], distances[keep]
 
-    def route(self, start: np.ndarray, goal: np.ndarray) -> Route:
+    def route(self, start: np.ndarray, goal: np.ndarray) -> GraphRoute:
         """Shortest route start -> goal. Raises ``RouteError`` naming ``start`` or ``goal`` when one is too
         far from every node, or ``goal`` when the two lie in parts of the graph that are not connected."""
         start, goal = np.asarray(start, dtype=np.float64), np.asarray(goal, dtype=np.float64)
@@ -129,7 +129,7 @@ class RouteGraph:
         speed = self.spec.link_speed
         direct = float(np.linalg.norm(goal - start))
         if direct <= self.spec.link_radius:  # as close as a link between two episodes: no detour through the graph
-            return Route(np.stack([start, goal]), np.array([0.0, direct / speed]), np.zeros(0, dtype=np.int64))
+            return GraphRoute(np.stack([start, goal]), np.array([0.0, direct / speed]), np.zeros(0, dtype=np.int64))
         if not set(self.components[s_idx]) & set(self.components[g_idx]):
             raise RouteError(
                 "goal",
@@ -159,7 +159,7 @@ class RouteGraph:
         path = np.asarray(path[::-1], dtype=np.int64)
         points = np.concatenate([start[None], self.nodes[path].astype(np.float64), goal[None]])
         cost = np.concatenate([[0.0], distances[path], [distances[sink]]])
-        return Route(points, cost, path)
+        return GraphRoute(points, cost, path)
 
     # ------------------------------------------------------------------ storage
     def tensors(self) -> dict[str, np.ndarray]:
@@ -313,7 +313,7 @@ def interpolate_at(points: np.ndarray, cost: np.ndarray, at: np.ndarray) -> np.n
     return np.stack([np.interp(at, cost, points[:, d]) for d in range(points.shape[1])], axis=1)
 
 
-def waypoints_along(route: Route, spacing: float) -> np.ndarray:
+def waypoints_along(route: GraphRoute, spacing: float) -> np.ndarray:
     """Start, evenly spaced points at most ``spacing`` env steps of route cost apart, and goal: (K + 1, D)
     for K segments."""
     segments = max(1, int(np.ceil(route.total_cost / spacing - 1e-9)))

@@ -9,12 +9,13 @@ import uuid
 
 import grpc
 
-from compdiffuser.planner import PlanArgumentError
-from compdiffuser_api.convert import MODE_TO_NAME, NAME_TO_MODE, NAME_TO_ROUTE, ROUTE_TO_NAME, to_tensor
+from compdiffuser.planner import Caps
+from compdiffuser.types import Route
+from compdiffuser_api.convert import NAME_TO_MODE, NAME_TO_ROUTE, plan_options, plan_response
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 from server.batching import Batcher, PendingPlan
-from server.errors import InvalidArgument, status_for
+from server.errors import status_for
 from server.repository import ModelRepository, ServedModel
 from server.settings import ServerSettings
 
@@ -24,9 +25,14 @@ NO_DEADLINE_S = 1e9  # time_remaining() above this means the caller set no deadl
 DEADLINE_SLACK_S = 0.05  # gRPC's clock and ours differ by a little; an RPC ending this close is a timeout
 
 
+def caps(settings: ServerSettings) -> Caps:
+    """The server's bounds on what callers may ask for (the model's own apply below them)."""
+    return Caps(settings.max_num_chunks, settings.max_num_candidates, settings.max_denoise_steps)
+
+
 def model_info(model: ServedModel, settings: ServerSettings) -> pb.ModelInfo:
     planner, manifest = model.planner, model.planner.manifest
-    limits = planner.limits
+    limits = planner.limits_under(caps(settings))  # the same resolution every Plan request goes through
     return pb.ModelInfo(
         name=model.name,
         version=model.version,
@@ -37,26 +43,22 @@ def model_info(model: ServedModel, settings: ServerSettings) -> pb.ModelInfo:
         overlap_frames=planner.geometry.overlap,
         stride=planner.geometry.stride,
         default_num_chunks=limits.default_num_chunks,
-        max_num_chunks=_cap(limits.max_num_chunks, settings.max_num_chunks),
-        default_num_candidates=planner.candidate_limits[0],
-        max_num_candidates=_cap(planner.candidate_limits[1], settings.max_num_candidates),
-        default_denoise_steps=limits.denoise_steps,
-        max_denoise_steps=_cap(planner.sampler.schedule.steps, settings.max_denoise_steps),
-        modes=[NAME_TO_MODE[m] for m in planner.modes],
-        default_mode=NAME_TO_MODE[planner.modes[0] if manifest.architecture != "chunk" else limits.default_mode],
+        max_num_chunks=limits.max_num_chunks,
+        default_num_candidates=limits.default_num_candidates,
+        max_num_candidates=limits.max_num_candidates,
+        default_denoise_steps=limits.default_denoise_steps,
+        max_denoise_steps=limits.max_denoise_steps,
+        modes=[NAME_TO_MODE[m] for m in limits.modes],
+        default_mode=NAME_TO_MODE[limits.default_mode],
         state_low=list(planner.accepted_low),
         state_high=list(planner.accepted_high),
         sha256=dict(manifest.files),
         maze=manifest.data.maze,
         has_route_graph=planner.routes is not None,
         route_graph_nodes=0 if planner.routes is None else planner.routes.num_nodes,
-        routes=[NAME_TO_ROUTE[r] for r in planner.route_modes],
-        default_route=NAME_TO_ROUTE[limits.route],
+        routes=[NAME_TO_ROUTE[r] for r in limits.routes],
+        default_route=NAME_TO_ROUTE[limits.default_route],
     )
-
-
-def _cap(model_cap: int, server_cap: int | None) -> int:
-    return model_cap if server_cap is None else min(model_cap, server_cap)
 
 
 class PlannerServicer(planner_pb2_grpc.PlannerServicer):
@@ -86,29 +88,10 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
     def _pending(self, request: pb.PlanRequest, request_id: str, deadline: float | None) -> PendingPlan:
         model = self.repository.get(request.model, request.version)
         planner = model.planner
-        if request.mode not in MODE_TO_NAME and request.mode != pb.MODE_UNSPECIFIED:
-            raise InvalidArgument(f"mode: expected one of {sorted(NAME_TO_MODE)}, got enum value {request.mode}")
-        mode = MODE_TO_NAME.get(request.mode)
-        if request.route not in ROUTE_TO_NAME and request.route != pb.ROUTE_UNSPECIFIED:
-            raise InvalidArgument(f"route: expected one of {sorted(NAME_TO_ROUTE)}, got enum value {request.route}")
-        for field, value, server_cap in (
-            ("num_chunks", request.num_chunks, self.settings.max_num_chunks),
-            ("num_candidates", request.num_candidates, self.settings.max_num_candidates),
-            ("denoise_steps", request.denoise_steps, self.settings.max_denoise_steps),
-        ):
-            if server_cap is not None and value > server_cap:
-                raise PlanArgumentError(field, f"an integer in [1, {server_cap}] (server limit)", value)
-        settings = planner.settings(
-            num_chunks=request.num_chunks or None,
-            mode=mode,
-            num_candidates=request.num_candidates or None,
-            denoise_steps=request.denoise_steps or None,
-            obstacle_guidance=request.obstacle_guidance if request.HasField("obstacle_guidance") else None,
-            route=ROUTE_TO_NAME.get(request.route),
-        )
-        seed = request.seed if request.HasField("seed") else None
+        options, seed = plan_options(request)
+        settings = planner.settings(options, caps(self.settings))
         problem = planner.problem(list(request.start), list(request.goal), seed)
-        if settings.route != "off":  # refuse an unroutable start or goal here, not inside a batch; found once
+        if settings.route != Route.OFF:  # refuse an unroutable start or goal here, not inside a batch; found once
             problem = dataclasses.replace(problem, route=planner.route(problem.start, problem.goal))
         return PendingPlan(model, problem, settings, request.return_chunks, request_id, deadline=deadline)
 
@@ -150,31 +133,13 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
                 "compute_s": round(pending.finished - pending.started, 4),
             },
         )
-        response = pb.PlanResponse(
-            trajectory=to_tensor(result.trajectory),
-            actions=to_tensor(result.actions),
-            score=result.score,
-            model=result.model,
-            version=result.version,
-            seed=result.seed,
-            num_chunks=result.num_chunks,
-            mode=NAME_TO_MODE[result.mode],
-            num_candidates=result.num_candidates,
-            denoise_steps=result.denoise_steps,
-            stride=result.stride,
-            queue_seconds=pending.started - pending.enqueued,
-            compute_seconds=pending.finished - pending.started,
+        return plan_response(
+            result,
+            request_id,
+            queue_s=pending.started - pending.enqueued,
+            compute_s=pending.finished - pending.started,
             batch_size=pending.batch_size,
-            candidate_scores=result.candidate_scores.tolist(),
-            request_id=request_id,
-            obstacle_guidance=result.obstacle_guidance,
-            route=NAME_TO_ROUTE[result.route],
         )
-        if result.waypoints is not None:
-            response.waypoints.CopyFrom(to_tensor(result.waypoints))
-        if result.chunks is not None:
-            response.chunks.CopyFrom(to_tensor(result.chunks))
-        return response
 
     def ListModels(self, request: pb.ListModelsRequest, context: grpc.ServicerContext) -> pb.ListModelsResponse:
         try:

@@ -19,8 +19,8 @@ class OraclePlanner:
         self.through_walls = through_walls
         self.calls = []
 
-    def plan(self, start, goal, num_chunks=None, mode=None, num_candidates=None, denoise_steps=None, seed=None):
-        self.calls.append((np.array(start), num_chunks, seed))
+    def plan(self, start, goal, options=None, *, seed=None):
+        self.calls.append((np.array(start), None if options is None else options.num_chunks, seed))
         if self.through_walls:
             corners = [np.asarray(start), np.asarray(goal)]
         else:
@@ -50,9 +50,9 @@ class OraclePlanner:
         return SimpleNamespace(
             trajectory=trajectory,
             actions=np.zeros((len(points) - 1, 2), np.float32),
-            num_chunks=num_chunks or 3,
+            num_chunks=(options.num_chunks if options else None) or 3,
             stride=4,
-            mode=mode or "oracle",
+            mode=(options.mode if options else None) or "oracle",
             num_candidates=1,
             denoise_steps=0,
         )

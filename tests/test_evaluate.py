@@ -87,12 +87,14 @@ def test_grid_writes_every_cell_and_resumes(model_dir, tmp_path, capsys):
     assert "candidates, " not in capsys.readouterr().out and "| 1 | 42 % · " in (out / "table.md").read_text()
 
 
-def test_command_line_overrides_are_checked(model_dir):
-    planner = Planner.load(model_dir)
-    evaluate.override_limits(planner, guidance_weight=1.0)
-    assert planner.limits.guidance_weight == 1.0
-    with pytest.raises(SystemExit, match="--guidance-weight: expected a number >= 0"):
-        evaluate.override_limits(planner, -1.0)
+def test_command_line_overrides_are_checked(model_dir, monolithic_dir):
+    planner = Planner.load(model_dir)  # the guidance weight is a plan option now, not a change to the model
+    assert planner.settings(guidance_weight=1.0).guidance_weight == 1.0
+    assert planner.settings().guidance_weight == planner.limits.guidance_weight == 2.0
+    with pytest.raises(SystemExit, match=r"--guidance-weight: guidance_weight: expected a number in \[0, 20\]"):
+        evaluate.main(["--model", str(model_dir), "--guidance-weight", "-1"])
+    with pytest.raises(SystemExit, match=r"--guidance-weight: .*a monolithic model has no guidance"):
+        evaluate.main(["--model", str(monolithic_dir), "--guidance-weight", "1"])
     for bad in ("1.5", "nan", "-0.1"):
         with pytest.raises(SystemExit):
             evaluate.main(["--model", str(model_dir), "--obstacle-guidance", bad])
@@ -108,7 +110,7 @@ def test_monolithic_reports_have_no_guidance_weight(monolithic_dir, tmp_path):
     assert card.main([str(monolithic_dir), str(out)]) == 0
     assert "| monolithic | off | waypoints, one plan | " in (monolithic_dir / "card.md").read_text()
     assert "| none |" in (monolithic_dir / "card.md").read_text()
-    with pytest.raises(SystemExit, match="--guidance-weight: this model is monolithic"):
+    with pytest.raises(SystemExit, match=r"--guidance-weight: .*a monolithic model has no guidance"):
         evaluate.main([*args, "--guidance-weight", "1.0"])
 
 

@@ -8,6 +8,7 @@ import torch
 import compdiffuser.planner as planner_module
 from compdiffuser.compose import MODES
 from compdiffuser.planner import PlanArgumentError, Planner
+from compdiffuser.types import PlanOptions
 
 START, GOAL = [0.0, 0.0], [20.0, 20.0]
 
@@ -60,7 +61,8 @@ def test_batched_problems_match_single_plans(planner):
     problems = [planner.problem(START, GOAL, 5), planner.problem([4.0, 8.0], [12.0, 0.0], 6)]
     batched = planner.plan_batch(problems, settings)
     for problem, result in zip(problems, batched, strict=True):
-        single = planner.plan(problem.start, problem.goal, 2, "parallel", 3, 3, seed=problem.seed)
+        options = PlanOptions(num_chunks=2, mode="parallel", num_candidates=3, denoise_steps=3)
+        single = planner.plan(problem.start, problem.goal, options, seed=problem.seed)
         np.testing.assert_allclose(result.trajectory, single.trajectory, atol=1e-3)  # float32 rounding only
         assert result.seed == problem.seed
 

@@ -32,6 +32,7 @@ from client.client import (
 )
 from client.demo import serving_ports
 from client.episodes import run_episode
+from compdiffuser.types import TIMING_KEYS, PlanOptions
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 from server.app import PlanningServer
@@ -98,16 +99,31 @@ def test_plan_in_every_mode(client, mode):
 
 def test_served_plan_equals_the_in_process_plan(server, client):
     remote = client.plan(START, GOAL, num_chunks=2, mode="parallel", num_candidates=3, denoise_steps=4, seed=9)
-    local = server.repository.get("tiny").planner.plan(START, GOAL, 2, "parallel", 3, 4, seed=9)
+    local = server.repository.get("tiny").planner.plan(
+        START, GOAL, PlanOptions(num_chunks=2, mode="parallel", num_candidates=3, denoise_steps=4), seed=9
+    )
     np.testing.assert_allclose(remote.trajectory, local.trajectory, atol=1e-5)
     np.testing.assert_allclose(remote.actions, local.actions, atol=1e-5)
+
+
+def test_served_and_in_process_results_have_the_same_fields_and_timing_keys(server, client):
+    remote = client.plan(START, GOAL, num_chunks=2, num_candidates=2, denoise_steps=2, seed=3)
+    local = server.repository.get("tiny").planner.plan(START, GOAL, num_chunks=2, num_candidates=2, denoise_steps=2)
+    assert type(remote) is type(local)
+    assert set(remote.timings) == set(local.timings) == set(TIMING_KEYS)
+    assert local.timings["queue_s"] == 0.0 and local.timings["total_s"] == local.timings["compute_s"] > 0
+    assert remote.timings["total_s"] >= remote.timings["queue_s"] + remote.timings["compute_s"] > 0
+    assert remote.timings["sample_s"] > 0 and remote.batch_size == local.batch_size == 1
+    assert (remote.mode, remote.route, remote.guidance_weight) == (local.mode, local.route, local.guidance_weight)
 
 
 def test_map_aware_plan_over_the_wire(server, client):
     default = client.plan(START, GOAL, num_chunks=2, num_candidates=2, denoise_steps=3, seed=1)
     guided = client.plan(START, GOAL, num_chunks=2, num_candidates=2, denoise_steps=3, seed=1, obstacle_guidance=1.0)
     assert (default.obstacle_guidance, guided.obstacle_guidance) == (0.0, 1.0)
-    local = server.repository.get("tiny").planner.plan(START, GOAL, 2, None, 2, 3, seed=1, obstacle_guidance=1.0)
+    local = server.repository.get("tiny").planner.plan(
+        START, GOAL, PlanOptions(num_chunks=2, num_candidates=2, denoise_steps=3, obstacle_guidance=1.0), seed=1
+    )
     np.testing.assert_allclose(guided.trajectory, local.trajectory, atol=1e-5)
     assert not np.allclose(guided.trajectory, default.trajectory)
 
@@ -327,7 +343,7 @@ def test_concurrent_requests_are_batched(server):
         thread.join()
     assert not errors and len(results) == 16
     assert sorted(r.seed for r in results) == list(range(16))
-    assert max(r.timings["batch_size"] for r in results) > 1
+    assert max(r.batch_size for r in results) > 1
     text = metrics_text(server)
     count = sample_value(text, "compdiffuser_batch_size_count")
     total = sample_value(text, "compdiffuser_batch_size_sum")

@@ -25,39 +25,43 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1d\x63ompdiffuser/v1/planner.proto\x12\x0f\x63ompdiffuser.v1\"\'\n\x06Tensor\x12\r\n\x05shape\x18\x01 \x03(\r\x12\x0e\n\x06values\x18\x02 \x03(\x02\"\xc2\x02\n\x0bPlanRequest\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\r\n\x05start\x18\x03 \x03(\x01\x12\x0c\n\x04goal\x18\x04 \x03(\x01\x12\x12\n\nnum_chunks\x18\x05 \x01(\r\x12#\n\x04mode\x18\x06 \x01(\x0e\x32\x15.compdiffuser.v1.Mode\x12\x16\n\x0enum_candidates\x18\x07 \x01(\r\x12\x15\n\rdenoise_steps\x18\x08 \x01(\r\x12\x11\n\x04seed\x18\t \x01(\x04H\x00\x88\x01\x01\x12\x15\n\rreturn_chunks\x18\n \x01(\x08\x12\x1e\n\x11obstacle_guidance\x18\x0b \x01(\x01H\x01\x88\x01\x01\x12%\n\x05route\x18\x0c \x01(\x0e\x32\x16.compdiffuser.v1.RouteB\x07\n\x05_seedB\x14\n\x12_obstacle_guidance\"\xa3\x04\n\x0cPlanResponse\x12+\n\ntrajectory\x18\x01 \x01(\x0b\x32\x17.compdiffuser.v1.Tensor\x12(\n\x07\x61\x63tions\x18\x02 \x01(\x0b\x32\x17.compdiffuser.v1.Tensor\x12\'\n\x06\x63hunks\x18\x03 \x01(\x0b\x32\x17.compdiffuser.v1.Tensor\x12\r\n\x05score\x18\x04 \x01(\x01\x12\r\n\x05model\x18\x05 \x01(\t\x12\x0f\n\x07version\x18\x06 \x01(\t\x12\x0c\n\x04seed\x18\x07 \x01(\x04\x12\x12\n\nnum_chunks\x18\x08 \x01(\r\x12#\n\x04mode\x18\t \x01(\x0e\x32\x15.compdiffuser.v1.Mode\x12\x16\n\x0enum_candidates\x18\n \x01(\r\x12\x15\n\rdenoise_steps\x18\x0b \x01(\r\x12\x0e\n\x06stride\x18\x0c \x01(\r\x12\x15\n\rqueue_seconds\x18\r \x01(\x01\x12\x17\n\x0f\x63ompute_seconds\x18\x0e \x01(\x01\x12\x12\n\nbatch_size\x18\x0f \x01(\r\x12\x18\n\x10\x63\x61ndidate_scores\x18\x10 \x03(\x02\x12\x12\n\nrequest_id\x18\x11 \x01(\t\x12\x19\n\x11obstacle_guidance\x18\x12 \x01(\x01\x12%\n\x05route\x18\x13 \x01(\x0e\x32\x16.compdiffuser.v1.Route\x12*\n\twaypoints\x18\x14 \x01(\x0b\x32\x17.compdiffuser.v1.Tensor\"\x13\n\x11ListModelsRequest\"@\n\x12ListModelsResponse\x12*\n\x06models\x18\x01 \x03(\x0b\x32\x1a.compdiffuser.v1.ModelInfo\"1\n\x0fGetModelRequest\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\"\xcf\x05\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x14\n\x0c\x61rchitecture\x18\x04 \x01(\t\x12\x11\n\tstate_dim\x18\x05 \x01(\r\x12\x12\n\naction_dim\x18\x06 \x01(\r\x12\x14\n\x0c\x63hunk_frames\x18\x07 \x01(\r\x12\x16\n\x0eoverlap_frames\x18\x08 \x01(\r\x12\x0e\n\x06stride\x18\t \x01(\r\x12\x1a\n\x12\x64\x65\x66\x61ult_num_chunks\x18\n \x01(\r\x12\x16\n\x0emax_num_chunks\x18\x0b \x01(\r\x12\x1e\n\x16\x64\x65\x66\x61ult_num_candidates\x18\x0c \x01(\r\x12\x1a\n\x12max_num_candidates\x18\r \x01(\r\x12\x1d\n\x15\x64\x65\x66\x61ult_denoise_steps\x18\x0e \x01(\r\x12\x19\n\x11max_denoise_steps\x18\x0f \x01(\r\x12$\n\x05modes\x18\x10 \x03(\x0e\x32\x15.compdiffuser.v1.Mode\x12+\n\x0c\x64\x65\x66\x61ult_mode\x18\x11 \x01(\x0e\x32\x15.compdiffuser.v1.Mode\x12\x11\n\tstate_low\x18\x12 \x03(\x01\x12\x12\n\nstate_high\x18\x13 \x03(\x01\x12\x36\n\x06sha256\x18\x14 \x03(\x0b\x32&.compdiffuser.v1.ModelInfo.Sha256Entry\x12\x0c\n\x04maze\x18\x15 \x01(\t\x12\x17\n\x0fhas_route_graph\x18\x16 \x01(\x08\x12\x19\n\x11route_graph_nodes\x18\x17 \x01(\r\x12&\n\x06routes\x18\x18 \x03(\x0e\x32\x16.compdiffuser.v1.Route\x12-\n\rdefault_route\x18\x19 \x01(\x0e\x32\x16.compdiffuser.v1.Route\x1a-\n\x0bSha256Entry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01J\x04\x08\x03\x10\x04\"\x15\n\x13ReloadModelsRequest\"6\n\x14ReloadModelsResponse\x12\x0e\n\x06loaded\x18\x01 \x03(\t\x12\x0e\n\x06\x66\x61iled\x18\x02 \x03(\t*t\n\x04Mode\x12\x14\n\x10MODE_UNSPECIFIED\x10\x00\x12\x0c\n\x08PARALLEL\x10\x01\x12\x12\n\x0e\x41UTOREGRESSIVE\x10\x02\x12\x1b\n\x17\x42\x41\x43KWARD_AUTOREGRESSIVE\x10\x03\x12\x07\n\x03GSC\x10\x04\x12\x0e\n\nMONOLITHIC\x10\x05*S\n\x05Route\x12\x15\n\x11ROUTE_UNSPECIFIED\x10\x00\x12\r\n\tROUTE_OFF\x10\x01\x12\x12\n\x0eROUTE_SEGMENTS\x10\x02\x12\x10\n\x0cROUTE_DIRECT\x10\x03\x32\xcc\x02\n\x07Planner\x12\x43\n\x04Plan\x12\x1c.compdiffuser.v1.PlanRequest\x1a\x1d.compdiffuser.v1.PlanResponse\x12U\n\nListModels\x12\".compdiffuser.v1.ListModelsRequest\x1a#.compdiffuser.v1.ListModelsResponse\x12H\n\x08GetModel\x12 .compdiffuser.v1.GetModelRequest\x1a\x1a.compdiffuser.v1.ModelInfo\x12[\n\x0cReloadModels\x12$.compdiffuser.v1.ReloadModelsRequest\x1a%.compdiffuser.v1.ReloadModelsResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1d\x63ompdiffuser/v1/planner.proto\x12\x0f\x63ompdiffuser.v1\"\'\n\x06Tensor\x12\r\n\x05shape\x18\x01 \x03(\r\x12\x0e\n\x06values\x18\x02 \x03(\x02\"\xf4\x02\n\x0bPlanRequest\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\r\n\x05start\x18\x03 \x03(\x01\x12\x0c\n\x04goal\x18\x04 \x03(\x01\x12\x12\n\nnum_chunks\x18\x05 \x01(\r\x12#\n\x04mode\x18\x06 \x01(\x0e\x32\x15.compdiffuser.v1.Mode\x12\x16\n\x0enum_candidates\x18\x07 \x01(\r\x12\x15\n\rdenoise_steps\x18\x08 \x01(\r\x12\x11\n\x04seed\x18\t \x01(\x04H\x00\x88\x01\x01\x12\x15\n\rreturn_chunks\x18\n \x01(\x08\x12\x1e\n\x11obstacle_guidance\x18\x0b \x01(\x01H\x01\x88\x01\x01\x12%\n\x05route\x18\x0c \x01(\x0e\x32\x16.compdiffuser.v1.Route\x12\x1c\n\x0fguidance_weight\x18\r \x01(\x01H\x02\x88\x01\x01\x42\x07\n\x05_seedB\x14\n\x12_obstacle_guidanceB\x12\n\x10_guidance_weight\"\xa9\x05\n\x0cPlanResponse\x12+\n\ntrajectory\x18\x01 \x01(\x0b\x32\x17.compdiffuser.v1.Tensor\x12(\n\x07\x61\x63tions\x18\x02 \x01(\x0b\x32\x17.compdiffuser.v1.Tensor\x12\'\n\x06\x63hunks\x18\x03 \x01(\x0b\x32\x17.compdiffuser.v1.Tensor\x12\r\n\x05score\x18\x04 \x01(\x01\x12\r\n\x05model\x18\x05 \x01(\t\x12\x0f\n\x07version\x18\x06 \x01(\t\x12\x0c\n\x04seed\x18\x07 \x01(\x04\x12\x12\n\nnum_chunks\x18\x08 \x01(\r\x12#\n\x04mode\x18\t \x01(\x0e\x32\x15.compdiffuser.v1.Mode\x12\x16\n\x0enum_candidates\x18\n \x01(\r\x12\x15\n\rdenoise_steps\x18\x0b \x01(\r\x12\x0e\n\x06stride\x18\x0c \x01(\r\x12\x15\n\rqueue_seconds\x18\r \x01(\x01\x12\x17\n\x0f\x63ompute_seconds\x18\x0e \x01(\x01\x12\x12\n\nbatch_size\x18\x0f \x01(\r\x12\x18\n\x10\x63\x61ndidate_scores\x18\x10 \x03(\x02\x12\x12\n\nrequest_id\x18\x11 \x01(\t\x12\x19\n\x11obstacle_guidance\x18\x12 \x01(\x01\x12%\n\x05route\x18\x13 \x01(\x0e\x32\x16.compdiffuser.v1.Route\x12*\n\twaypoints\x18\x14 \x01(\x0b\x32\x17.compdiffuser.v1.Tensor\x12;\n\x07timings\x18\x15 \x03(\x0b\x32*.compdiffuser.v1.PlanResponse.TimingsEntry\x12\x17\n\x0fguidance_weight\x18\x16 \x01(\x01\x1a.\n\x0cTimingsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\x13\n\x11ListModelsRequest\"@\n\x12ListModelsResponse\x12*\n\x06models\x18\x01 \x03(\x0b\x32\x1a.compdiffuser.v1.ModelInfo\"1\n\x0fGetModelRequest\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\"\xcf\x05\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x14\n\x0c\x61rchitecture\x18\x04 \x01(\t\x12\x11\n\tstate_dim\x18\x05 \x01(\r\x12\x12\n\naction_dim\x18\x06 \x01(\r\x12\x14\n\x0c\x63hunk_frames\x18\x07 \x01(\r\x12\x16\n\x0eoverlap_frames\x18\x08 \x01(\r\x12\x0e\n\x06stride\x18\t \x01(\r\x12\x1a\n\x12\x64\x65\x66\x61ult_num_chunks\x18\n \x01(\r\x12\x16\n\x0emax_num_chunks\x18\x0b \x01(\r\x12\x1e\n\x16\x64\x65\x66\x61ult_num_candidates\x18\x0c \x01(\r\x12\x1a\n\x12max_num_candidates\x18\r \x01(\r\x12\x1d\n\x15\x64\x65\x66\x61ult_denoise_steps\x18\x0e \x01(\r\x12\x19\n\x11max_denoise_steps\x18\x0f \x01(\r\x12$\n\x05modes\x18\x10 \x03(\x0e\x32\x15.compdiffuser.v1.Mode\x12+\n\x0c\x64\x65\x66\x61ult_mode\x18\x11 \x01(\x0e\x32\x15.compdiffuser.v1.Mode\x12\x11\n\tstate_low\x18\x12 \x03(\x01\x12\x12\n\nstate_high\x18\x13 \x03(\x01\x12\x36\n\x06sha256\x18\x14 \x03(\x0b\x32&.compdiffuser.v1.ModelInfo.Sha256Entry\x12\x0c\n\x04maze\x18\x15 \x01(\t\x12\x17\n\x0fhas_route_graph\x18\x16 \x01(\x08\x12\x19\n\x11route_graph_nodes\x18\x17 \x01(\r\x12&\n\x06routes\x18\x18 \x03(\x0e\x32\x16.compdiffuser.v1.Route\x12-\n\rdefault_route\x18\x19 \x01(\x0e\x32\x16.compdiffuser.v1.Route\x1a-\n\x0bSha256Entry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01J\x04\x08\x03\x10\x04\"\x15\n\x13ReloadModelsRequest\"6\n\x14ReloadModelsResponse\x12\x0e\n\x06loaded\x18\x01 \x03(\t\x12\x0e\n\x06\x66\x61iled\x18\x02 \x03(\t*t\n\x04Mode\x12\x14\n\x10MODE_UNSPECIFIED\x10\x00\x12\x0c\n\x08PARALLEL\x10\x01\x12\x12\n\x0e\x41UTOREGRESSIVE\x10\x02\x12\x1b\n\x17\x42\x41\x43KWARD_AUTOREGRESSIVE\x10\x03\x12\x07\n\x03GSC\x10\x04\x12\x0e\n\nMONOLITHIC\x10\x05*S\n\x05Route\x12\x15\n\x11ROUTE_UNSPECIFIED\x10\x00\x12\r\n\tROUTE_OFF\x10\x01\x12\x12\n\x0eROUTE_SEGMENTS\x10\x02\x12\x10\n\x0cROUTE_DIRECT\x10\x03\x32\xcc\x02\n\x07Planner\x12\x43\n\x04Plan\x12\x1c.compdiffuser.v1.PlanRequest\x1a\x1d.compdiffuser.v1.PlanResponse\x12U\n\nListModels\x12\".compdiffuser.v1.ListModelsRequest\x1a#.compdiffuser.v1.ListModelsResponse\x12H\n\x08GetModel\x12 .compdiffuser.v1.GetModelRequest\x1a\x1a.compdiffuser.v1.ModelInfo\x12[\n\x0cReloadModels\x12$.compdiffuser.v1.ReloadModelsRequest\x1a%.compdiffuser.v1.ReloadModelsResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'compdiffuser.v1.planner_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
+  _globals['_PLANRESPONSE_TIMINGSENTRY']._loaded_options = None
+  _globals['_PLANRESPONSE_TIMINGSENTRY']._serialized_options = b'8\001'
   _globals['_MODELINFO_SHA256ENTRY']._loaded_options = None
   _globals['_MODELINFO_SHA256ENTRY']._serialized_options = b'8\001'
-  _globals['_MODE']._serialized_start=1905
-  _globals['_MODE']._serialized_end=2021
-  _globals['_ROUTE']._serialized_start=2023
-  _globals['_ROUTE']._serialized_end=2106
+  _globals['_MODE']._serialized_start=2089
+  _globals['_MODE']._serialized_end=2205
+  _globals['_ROUTE']._serialized_start=2207
+  _globals['_ROUTE']._serialized_end=2290
   _globals['_TENSOR']._serialized_start=50
   _globals['_TENSOR']._serialized_end=89
   _globals['_PLANREQUEST']._serialized_start=92
-  _globals['_PLANREQUEST']._serialized_end=414
-  _globals['_PLANRESPONSE']._serialized_start=417
-  _globals['_PLANRESPONSE']._serialized_end=964
-  _globals['_LISTMODELSREQUEST']._serialized_start=966
-  _globals['_LISTMODELSREQUEST']._serialized_end=985
-  _globals['_LISTMODELSRESPONSE']._serialized_start=987
-  _globals['_LISTMODELSRESPONSE']._serialized_end=1051
-  _globals['_GETMODELREQUEST']._serialized_start=1053
-  _globals['_GETMODELREQUEST']._serialized_end=1102
-  _globals['_MODELINFO']._serialized_start=1105
-  _globals['_MODELINFO']._serialized_end=1824
-  _globals['_MODELINFO_SHA256ENTRY']._serialized_start=1773
-  _globals['_MODELINFO_SHA256ENTRY']._serialized_end=1818
-  _globals['_RELOADMODELSREQUEST']._serialized_start=1826
-  _globals['_RELOADMODELSREQUEST']._serialized_end=1847
-  _globals['_RELOADMODELSRESPONSE']._serialized_start=1849
-  _globals['_RELOADMODELSRESPONSE']._serialized_end=1903
-  _globals['_PLANNER']._serialized_start=2109
-  _globals['_PLANNER']._serialized_end=2441
+  _globals['_PLANREQUEST']._serialized_end=464
+  _globals['_PLANRESPONSE']._serialized_start=467
+  _globals['_PLANRESPONSE']._serialized_end=1148
+  _globals['_PLANRESPONSE_TIMINGSENTRY']._serialized_start=1102
+  _globals['_PLANRESPONSE_TIMINGSENTRY']._serialized_end=1148
+  _globals['_LISTMODELSREQUEST']._serialized_start=1150
+  _globals['_LISTMODELSREQUEST']._serialized_end=1169
+  _globals['_LISTMODELSRESPONSE']._serialized_start=1171
+  _globals['_LISTMODELSRESPONSE']._serialized_end=1235
+  _globals['_GETMODELREQUEST']._serialized_start=1237
+  _globals['_GETMODELREQUEST']._serialized_end=1286
+  _globals['_MODELINFO']._serialized_start=1289
+  _globals['_MODELINFO']._serialized_end=2008
+  _globals['_MODELINFO_SHA256ENTRY']._serialized_start=1957
+  _globals['_MODELINFO_SHA256ENTRY']._serialized_end=2002
+  _globals['_RELOADMODELSREQUEST']._serialized_start=2010
+  _globals['_RELOADMODELSREQUEST']._serialized_end=2031
+  _globals['_RELOADMODELSRESPONSE']._serialized_start=2033
+  _globals['_RELOADMODELSRESPONSE']._serialized_end=2087
+  _globals['_PLANNER']._serialized_start=2293
+  _globals['_PLANNER']._serialized_end=2625
 # @@protoc_insertion_point(module_scope)

@@ -43,7 +43,7 @@ class Tensor(_message.Message):
     def __init__(self, shape: _Optional[_Iterable[int]] = ..., values: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class PlanRequest(_message.Message):
-    __slots__ = ("model", "version", "start", "goal", "num_chunks", "mode", "num_candidates", "denoise_steps", "seed", "return_chunks", "obstacle_guidance", "route")
+    __slots__ = ("model", "version", "start", "goal", "num_chunks", "mode", "num_candidates", "denoise_steps", "seed", "return_chunks", "obstacle_guidance", "route", "guidance_weight")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     START_FIELD_NUMBER: _ClassVar[int]
@@ -56,6 +56,7 @@ class PlanRequest(_message.Message):
     RETURN_CHUNKS_FIELD_NUMBER: _ClassVar[int]
     OBSTACLE_GUIDANCE_FIELD_NUMBER: _ClassVar[int]
     ROUTE_FIELD_NUMBER: _ClassVar[int]
+    GUIDANCE_WEIGHT_FIELD_NUMBER: _ClassVar[int]
     model: str
     version: str
     start: _containers.RepeatedScalarFieldContainer[float]
@@ -68,10 +69,18 @@ class PlanRequest(_message.Message):
     return_chunks: bool
     obstacle_guidance: float
     route: Route
-    def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ..., start: _Optional[_Iterable[float]] = ..., goal: _Optional[_Iterable[float]] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., seed: _Optional[int] = ..., return_chunks: _Optional[bool] = ..., obstacle_guidance: _Optional[float] = ..., route: _Optional[_Union[Route, str]] = ...) -> None: ...
+    guidance_weight: float
+    def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ..., start: _Optional[_Iterable[float]] = ..., goal: _Optional[_Iterable[float]] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., seed: _Optional[int] = ..., return_chunks: _Optional[bool] = ..., obstacle_guidance: _Optional[float] = ..., route: _Optional[_Union[Route, str]] = ..., guidance_weight: _Optional[float] = ...) -> None: ...
 
 class PlanResponse(_message.Message):
-    __slots__ = ("trajectory", "actions", "chunks", "score", "model", "version", "seed", "num_chunks", "mode", "num_candidates", "denoise_steps", "stride", "queue_seconds", "compute_seconds", "batch_size", "candidate_scores", "request_id", "obstacle_guidance", "route", "waypoints")
+    __slots__ = ("trajectory", "actions", "chunks", "score", "model", "version", "seed", "num_chunks", "mode", "num_candidates", "denoise_steps", "stride", "queue_seconds", "compute_seconds", "batch_size", "candidate_scores", "request_id", "obstacle_guidance", "route", "waypoints", "timings", "guidance_weight")
+    class TimingsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
     TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     CHUNKS_FIELD_NUMBER: _ClassVar[int]
@@ -92,6 +101,8 @@ class PlanResponse(_message.Message):
     OBSTACLE_GUIDANCE_FIELD_NUMBER: _ClassVar[int]
     ROUTE_FIELD_NUMBER: _ClassVar[int]
     WAYPOINTS_FIELD_NUMBER: _ClassVar[int]
+    TIMINGS_FIELD_NUMBER: _ClassVar[int]
+    GUIDANCE_WEIGHT_FIELD_NUMBER: _ClassVar[int]
     trajectory: Tensor
     actions: Tensor
     chunks: Tensor
@@ -112,7 +123,9 @@ class PlanResponse(_message.Message):
     obstacle_guidance: float
     route: Route
     waypoints: Tensor
-    def __init__(self, trajectory: _Optional[_Union[Tensor, _Mapping]] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., chunks: _Optional[_Union[Tensor, _Mapping]] = ..., score: _Optional[float] = ..., model: _Optional[str] = ..., version: _Optional[str] = ..., seed: _Optional[int] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., stride: _Optional[int] = ..., queue_seconds: _Optional[float] = ..., compute_seconds: _Optional[float] = ..., batch_size: _Optional[int] = ..., candidate_scores: _Optional[_Iterable[float]] = ..., request_id: _Optional[str] = ..., obstacle_guidance: _Optional[float] = ..., route: _Optional[_Union[Route, str]] = ..., waypoints: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+    timings: _containers.ScalarMap[str, float]
+    guidance_weight: float
+    def __init__(self, trajectory: _Optional[_Union[Tensor, _Mapping]] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., chunks: _Optional[_Union[Tensor, _Mapping]] = ..., score: _Optional[float] = ..., model: _Optional[str] = ..., version: _Optional[str] = ..., seed: _Optional[int] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., stride: _Optional[int] = ..., queue_seconds: _Optional[float] = ..., compute_seconds: _Optional[float] = ..., batch_size: _Optional[int] = ..., candidate_scores: _Optional[_Iterable[float]] = ..., request_id: _Optional[str] = ..., obstacle_guidance: _Optional[float] = ..., route: _Optional[_Union[Route, str]] = ..., waypoints: _Optional[_Union[Tensor, _Mapping]] = ..., timings: _Optional[_Mapping[str, float]] = ..., guidance_weight: _Optional[float] = ...) -> None: ...
 
 class ListModelsRequest(_message.Message):
     __slots__ = ()

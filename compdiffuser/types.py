@@ -1,0 +1,127 @@
+"""The planning vocabulary shared by the library, the service and the client, with numpy as the only
+dependency (a controller that calls the service imports this, never PyTorch):
+
+- ``Mode`` and ``Route``: the composition modes and route options, as string enums (``Mode("gsc")``;
+  a member compares equal to its string, so ``result.mode == "gsc"`` holds);
+- ``PlanOptions``: every optional setting of one plan, ``None`` meaning the model's default;
+- ``PlanResult``: a merged plan, the same type in process (``Planner.plan``) and over gRPC
+  (``PlannerClient.plan``), with the same fields and the same timing keys (``TIMING_KEYS``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from compdiffuser.errors import PlanArgumentError
+
+
+class Mode(StrEnum):
+    PARALLEL = "parallel"  # every chunk denoised together, conditioned on its neighbours' previous step
+    AUTOREGRESSIVE = "autoregressive"  # first to last within each step (the reference's default)
+    BACKWARD_AUTOREGRESSIVE = "backward_autoregressive"  # last to first
+    GSC = "gsc"  # baseline: score averaging over the overlaps, no neighbour conditioning
+    MONOLITHIC = "monolithic"  # Decision-Diffuser baseline models: one sample over the whole horizon
+
+    @classmethod
+    def parse(cls, value: object, field_name: str = "mode") -> Mode:
+        try:
+            return cls(value)
+        except ValueError:
+            raise PlanArgumentError(field_name, f"one of {[m.value for m in cls]}", repr(value)) from None
+
+
+CHUNK_MODES = (Mode.PARALLEL, Mode.AUTOREGRESSIVE, Mode.BACKWARD_AUTOREGRESSIVE, Mode.GSC)
+
+
+class Route(StrEnum):
+    OFF = "off"  # plain composition from start to goal (the method as published)
+    SEGMENTS = "segments"  # composed chunks between waypoints along the route graph
+    DIRECT = "direct"  # the route graph's path itself, re-timed; no diffusion
+
+    @classmethod
+    def parse(cls, value: object, field_name: str = "route") -> Route:
+        try:
+            return cls(value)
+        except ValueError:
+            raise PlanArgumentError(field_name, f"one of {[r.value for r in cls]}", repr(value)) from None
+
+
+@dataclass(frozen=True)
+class PlanOptions:
+    """The optional settings of one plan; ``None`` takes the model's default (its manifest), and the
+    server's caps bound what a caller may ask for. Resolved in one place: ``Planner.settings``.
+
+    With a route, ``num_chunks`` counts the chunks of each segment between two waypoints.
+    ``guidance_weight`` overrides the model's classifier-free guidance weight (chunk models only).
+    """
+
+    num_chunks: int | None = None
+    mode: Mode | None = None
+    num_candidates: int | None = None
+    denoise_steps: int | None = None
+    obstacle_guidance: float | None = None
+    guidance_weight: float | None = None
+    route: Route | None = None
+
+    def __post_init__(self) -> None:  # strings are accepted and kept as enum members
+        if self.mode is not None and not isinstance(self.mode, Mode):
+            object.__setattr__(self, "mode", Mode.parse(self.mode))
+        if self.route is not None and not isinstance(self.route, Route):
+            object.__setattr__(self, "route", Route.parse(self.route))
+
+    @classmethod
+    def of(cls, options: PlanOptions | None = None, **overrides) -> PlanOptions:
+        """``options`` (or the defaults) with the keyword arguments that are not ``None`` replacing its
+        fields; an unknown keyword is a ``TypeError`` naming it."""
+        unknown = set(overrides) - set(OPTION_FIELDS)
+        if unknown:
+            raise TypeError(f"unknown plan options {sorted(unknown)}; the options are {list(OPTION_FIELDS)}")
+        base = options if options is not None else cls()
+        given = {name: value for name, value in overrides.items() if value is not None}
+        return dataclasses.replace(base, **given) if given else base
+
+    def given(self) -> dict[str, object]:
+        """The fields that are set, by name (what a caller asked for)."""
+        return {name: getattr(self, name) for name in OPTION_FIELDS if getattr(self, name) is not None}
+
+
+OPTION_FIELDS = tuple(f.name for f in dataclasses.fields(PlanOptions))
+
+# Every PlanResult's ``timings``, in process and served alike (seconds). In process ``queue_s`` is 0 and
+# ``total_s`` equals ``compute_s``; served, the breakdown is the server's for the batch that computed the
+# plan, ``queue_s`` its wait for that batch, and ``total_s`` the caller's whole round trip.
+TIMING_KEYS = ("queue_s", "route_s", "sample_s", "rank_blend_s", "invdyn_s", "compute_s", "total_s")
+
+
+@dataclass
+class PlanResult:
+    """A merged plan. ``trajectory`` (frames, state_dim) and ``actions`` (frames - 1, action_dim) are in
+    world units; consecutive frames are ``stride`` environment steps apart. ``chunks`` (n, H, state_dim)
+    are the chosen candidate's chunks before blending. ``score`` is its junction inconsistency (lower is
+    better), ``candidate_scores`` those of all candidates in sampling order. ``batch_size``: the plans
+    computed in the same sampling pass (merged requests on a server)."""
+
+    trajectory: np.ndarray
+    actions: np.ndarray
+    chunks: np.ndarray | None
+    score: float
+    candidate_scores: np.ndarray
+    num_chunks: int
+    mode: Mode
+    num_candidates: int
+    denoise_steps: int
+    seed: int
+    stride: int
+    model: str
+    version: str
+    timings: dict[str, float] = field(default_factory=dict)  # TIMING_KEYS
+    request_id: str = ""  # set by the service's client: the server-side id of the call that produced it
+    obstacle_guidance: float = 0.0  # the map-aware planning weight the plan used (0 = off)
+    route: Route = Route.OFF  # planning over the route graph
+    waypoints: np.ndarray | None = None  # (segments + 1, state_dim) with a route: start, waypoints, goal
+    guidance_weight: float = 0.0  # the classifier-free guidance weight the plan used (0: none, monolithic)
+    batch_size: int = 1
