@@ -27,7 +27,7 @@ from bench.forward_backends import inputs
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.networks import ChunkConditions, ChunkDenoiser, inference_shortcuts, mish_sigmoid_form
 from compdiffuser.planner import Planner
-from compdiffuser.train import available_cpus
+from compdiffuser.runtime import available_cpus
 
 SIZES = (1024, 2048, 4096, 8192, 32768, 131072, 307200)
 

@@ -24,7 +24,7 @@ from bench import write_report
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.networks import ChunkConditions, ChunkDenoiser
 from compdiffuser.planner import Planner
-from compdiffuser.train import available_cpus
+from compdiffuser.runtime import available_cpus
 
 BACKENDS = ("eager", "compile", "script")
 

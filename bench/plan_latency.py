@@ -10,7 +10,7 @@ speed-up over a reference-size network on the same plan — all measured side by
    the same run (utilisation %), and the default plan in float32 against bfloat16 autocast.
    Interleaved with the default plan as well: the same plan with map-aware planning (``obstacle_guidance``
    1, compdiffuser.obstacles), and the same plan without, with some and with all of the inference shortcuts
-   (compdiffuser.networks.InferenceShortcuts), alone and as 8 batched problems (what the batcher builds).
+   (compdiffuser.runtime.InferenceShortcuts), alone and as 8 batched problems (what the batcher builds).
 4. The giant plan with the reference's 92.9M-parameter denoiser (method.md §2.8, random weights: only time is
    measured) at its own geometry (160-frame chunks, stride 1), beside ours on the same problem, chunk count,
    mode, candidates and steps (the model's defaults; --reference-candidates / --reference-steps shrink both
@@ -35,9 +35,9 @@ from torch.utils.flop_counter import FlopCounterMode
 from bench import write_report
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.mazes import get_maze
-from compdiffuser.networks import ChunkDenoiser, DenoiserConfig, inference_shortcuts
+from compdiffuser.networks import ChunkDenoiser, DenoiserConfig
 from compdiffuser.planner import Planner
-from compdiffuser.train import available_cpus
+from compdiffuser.runtime import available_cpus, inference_shortcuts
 
 CHUNKS = (1, 2, 4, 8, 12, 16)
 CANDIDATES = (1, 5, 10, 40)
@@ -191,7 +191,7 @@ SHORTCUT_SETS = {"none": (False, False), "mish": (True, False), "mish + encoders
 
 def shortcuts_section(planners: list[Planner], report: dict, repeats: int) -> None:
     print(
-        "\ninference shortcuts (compdiffuser.networks.InferenceShortcuts): none, our Mish, our Mish + skipping "
+        "\ninference shortcuts (compdiffuser.runtime.InferenceShortcuts): none, our Mish, our Mish + skipping "
         "unused overlap encoders; p50 s, interleaved"
     )
     print(f"{'model':<28} {'plan':<26}" + "".join(f"{k:>17}" for k in SHORTCUT_SETS) + f"{'all / none':>12}")

@@ -29,7 +29,7 @@ from bench import write_report
 from bench.replicas import HAProxy, Replica, render_haproxy_config
 from client.client import PlannerClient
 from compdiffuser.mazes import get_maze
-from compdiffuser.train import available_cpus
+from compdiffuser.runtime import available_cpus
 
 WORKLOADS = {"default": {}, "gsc": {"route": "off", "mode": "gsc"}}
 

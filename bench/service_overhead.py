@@ -23,7 +23,7 @@ from client.demo import start_server
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.mazes import get_maze
 from compdiffuser.planner import Planner
-from compdiffuser.train import available_cpus
+from compdiffuser.runtime import available_cpus
 
 PAUSE_S = 0.3
 

@@ -28,7 +28,7 @@ from compdiffuser.networks import (
     MonolithicDenoiser,
     count_parameters,
 )
-from compdiffuser.train import available_cpus
+from compdiffuser.runtime import available_cpus
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 REFERENCE = "reference (method.md §2.8)"

@@ -27,17 +27,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from client.client import PlannerClient
 from client.episodes import CONTROLS, REPLAN_POLICIES, PlannerLike, ReplanPolicy, episode_seed, run_episode
 from client.plots import plot_plan
-from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.mazes import get_maze, make_env
-from compdiffuser.planner import COMPUTE_DTYPES, Planner
-from compdiffuser.train import available_cpus
+from compdiffuser.runtime import available_cpus
 from compdiffuser.types import PlanOptions
 
 
@@ -45,6 +42,8 @@ def resolve_model_dir(path: Path) -> Path:
     """A version directory as given, or the latest version under a model-name directory."""
     if (path / "manifest.json").is_file():
         return path
+    from compdiffuser.checkpoint import find_model_dirs  # in process only (it loads PyTorch)
+
     versions = find_model_dirs(path.parent).get(path.name)
     if not versions:
         raise SystemExit(f"--model {path}: neither a model version directory nor a directory of versions")
@@ -60,7 +59,7 @@ class ModelFacts:
     maze: str
 
     @classmethod
-    def of(cls, planner: Planner) -> ModelFacts:
+    def of(cls, planner) -> ModelFacts:
         return cls(planner.name, planner.version, planner.manifest.data.maze)
 
 
@@ -333,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--compute-dtype",
-        choices=COMPUTE_DTYPES,
+        choices=("float32", "bfloat16"),
         default="float32",
         help="denoiser precision (in-process only)",
     )
@@ -356,7 +355,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.resume and args.json is None:
         parser.error("--resume: needs --json OUT.json (the journal is OUT.json.partial.jsonl)")
-    torch.set_num_threads(available_cpus())
     if args.obstacle_guidance is not None and not 0 <= args.obstacle_guidance <= 1:
         parser.error(f"--obstacle-guidance: expected a number in [0, 1], got {args.obstacle_guidance}")
 
@@ -376,6 +374,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.compute_dtype != "float32":
             raise SystemExit("--compute-dtype: only for an in-process model (without --target)")
     else:
+        import torch  # in process only: evaluating through a server needs neither PyTorch nor the Planner
+
+        from compdiffuser.planner import Planner
+
+        torch.set_num_threads(available_cpus())
         planner = Planner.load(resolve_model_dir(Path(args.model)), compute_dtype=args.compute_dtype)
         facts = ModelFacts.of(planner)
         try:  # every option through the planner's own resolution, before any episode

@@ -20,7 +20,7 @@ import torch
 
 from client.evaluate import ModelFacts, evaluate, resolve_model_dir
 from compdiffuser.planner import Planner
-from compdiffuser.train import available_cpus
+from compdiffuser.runtime import available_cpus
 from compdiffuser.types import PlanOptions
 
 

@@ -36,7 +36,7 @@ from client.episodes import densify
 from client.evaluate import resolve_model_dir
 from compdiffuser.mazes import MazeSpec, cell_to_xy, get_maze
 from compdiffuser.planner import PlanArgumentError, Planner
-from compdiffuser.train import available_cpus
+from compdiffuser.runtime import available_cpus
 
 RESET_NOISE = 1.0  # OGBench's per-axis reset noise, unit / 4 (method.md §9.3)
 SUBSTEPS = 4  # points checked per plan segment, so a jump across a wall between two clear frames counts

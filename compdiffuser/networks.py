@@ -7,9 +7,7 @@ rebuilds the reference's 92.9M-parameter network, and the tests pin its paramete
 
 from __future__ import annotations
 
-import contextlib
 import math
-from collections.abc import Iterator
 from dataclasses import dataclass
 from itertools import pairwise
 
@@ -17,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
+
+from compdiffuser.runtime import SHORTCUTS
 
 GROUPS = 8
 
@@ -63,34 +63,6 @@ class FourierFeatures(nn.Module):
 
 MISH_MIN_ELEMENTS = 4096
 """Below this size PyTorch's single kernel beats our five small ones (``python -m bench.denoiser_parts``)."""
-
-
-@dataclass
-class InferenceShortcuts:
-    """Inference-only ways of computing the same function faster, both on by default.
-
-    ``mish``: ``Mish`` in its sigmoid form instead of PyTorch's kernel. ``skip_unused_encoders``: an overlap
-    encoder runs only on the rows that use its features (none in GSC, half of a guided batch) instead of on
-    every row with the unused ones zeroed afterwards.
-    """
-
-    mish: bool = True
-    skip_unused_encoders: bool = True
-
-
-SHORTCUTS = InferenceShortcuts()
-
-
-@contextlib.contextmanager
-def inference_shortcuts(mish: bool = True, skip_unused_encoders: bool = True) -> Iterator[None]:
-    """Run the block with the given shortcuts on or off, for side-by-side timing (``bench.plan_latency``).
-    The switch is process-wide (every thread), so it is for benchmarks, not for a serving process."""
-    previous = (SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders)
-    SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders = mish, skip_unused_encoders
-    try:
-        yield
-    finally:
-        SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders = previous
 
 
 class Mish(nn.Module):

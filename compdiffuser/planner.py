@@ -16,7 +16,6 @@ from __future__ import annotations
 import logging
 import math
 import secrets
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -51,6 +50,7 @@ from compdiffuser.mazes import get_maze
 from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser
 from compdiffuser.obstacles import ClearanceField
 from compdiffuser.routes import ROUTES_FILE, GraphRoute, RouteGraph, interpolate_at, retime, waypoints_along
+from compdiffuser.runtime import PLANNING_THREADS
 from compdiffuser.types import TIMING_KEYS, Mode, PlanOptions, PlanResult, Route
 from compdiffuser.windows import Normalizer, WindowGeometry
 
@@ -59,44 +59,6 @@ ROUTE_MODES = tuple(Route)
 MAX_GUIDANCE_WEIGHT = 20.0
 
 log = logging.getLogger(__name__)
-
-
-class _PlanningThreads:
-    """Warns once per process when plans run on a second live thread.
-
-    With PyTorch's OpenMP CPU builds every thread that runs a parallel region keeps its own team of worker
-    threads. Two teams on a machine with few cores make OpenMP stop spinning at its barriers, and every plan
-    got 2-3x slower here (docs/BENCHMARKS.md, "Service overhead"). The server plans on one compute thread;
-    library users get this warning instead of a silent slowdown.
-    """
-
-    def __init__(self):
-        self._lock = threading.Lock()
-        self._threads: list[threading.Thread] = []  # threads that planned, as last seen alive
-        self.warned = False
-
-    def note(self) -> None:
-        if self.warned:
-            return
-        current = threading.current_thread()
-        with self._lock:
-            if current in self._threads:
-                return
-            others = [t for t in self._threads if t.is_alive()]
-            self._threads = [*others, current]
-            if not others or self.warned or torch.get_num_threads() == 1:
-                return
-            self.warned = True
-        log.warning(
-            "planning on thread %r while thread %r, which also planned, is alive: with PyTorch's OpenMP CPU "
-            "builds each such thread keeps its own worker team, which can make every plan 2-3x slower on few "
-            "cores; plan from one thread (as the server does) or set torch.set_num_threads(1)",
-            current.name,
-            others[0].name,
-        )
-
-
-PLANNING_THREADS = _PlanningThreads()
 
 
 @dataclass(frozen=True)

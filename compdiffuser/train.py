@@ -36,6 +36,7 @@ from compdiffuser.config import TrainConfig, load_config
 from compdiffuser.diffusion import NoiseSchedule, chunk_denoiser_loss, monolithic_loss
 from compdiffuser.distributed import DataParallel
 from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser, count_parameters
+from compdiffuser.runtime import available_cpus
 from compdiffuser.windows import InverseDynamicsPairs, Normalizer, TrajectoryWindows, WindowGeometry
 
 STATE_FILE = "state.safetensors"
@@ -48,13 +49,6 @@ RESUMABLE_CHANGES = {
     "planner": {"steps", "log_every", "checkpoint_every"},
     "invdyn": {"steps", "log_every", "checkpoint_every"},
 }
-
-
-def available_cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:
-        return os.cpu_count() or 1
 
 
 def _optimizer_tensors(optimizer: torch.optim.Optimizer, prefix: str) -> tuple[dict[str, torch.Tensor], list]:

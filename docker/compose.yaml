@@ -12,6 +12,7 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      target: runtime
     image: compdiffuser-planner:latest
     environment:
       COMPDIFFUSER_LOG_FORMAT: json
@@ -64,9 +65,12 @@ services:
       - prometheus
 
   episodes:
-    image: compdiffuser-planner:latest
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      target: episodes                   # the planner image has no MuJoCo; this one adds it
+    image: compdiffuser-episodes:latest
     profiles: ["episodes"]
-    entrypoint: ["python", "-m", "client.evaluate"]
     command: ["--target", "lb:50051", "--model", "pointmaze-medium-stitch", "--episodes-per-task", "2",
               "--seeds", "0", "--no-progress"]
     depends_on:

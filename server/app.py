@@ -11,7 +11,7 @@ import torch
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from compdiffuser.train import available_cpus
+from compdiffuser.runtime import available_cpus
 from compdiffuser_api.v1 import planner_pb2, planner_pb2_grpc
 from server.auth import BearerTokenInterceptor
 from server.batching import Batcher

@@ -16,8 +16,8 @@ from compdiffuser.networks import (
     MonolithicDenoiser,
     SinusoidalEmbedding,
     count_parameters,
-    inference_shortcuts,
 )
+from compdiffuser.runtime import inference_shortcuts
 
 
 def conditions(rows, use_start=True, use_end=True, start_inpainted=False, end_inpainted=False, seed=0):

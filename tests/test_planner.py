@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import compdiffuser.planner as planner_module
+from compdiffuser import runtime
 from compdiffuser.compose import MODES
 from compdiffuser.planner import PlanArgumentError, Planner
 from compdiffuser.types import PlanOptions
@@ -157,7 +158,7 @@ def _plan_on_thread(planner, name):
 
 
 def test_planning_on_a_second_live_thread_warns_once(planner, monkeypatch, caplog):
-    monkeypatch.setattr(planner_module, "PLANNING_THREADS", planner_module._PlanningThreads())
+    monkeypatch.setattr(planner_module, "PLANNING_THREADS", runtime._PlanningThreads())
     monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
     planner.plan([0.0, 0.0], [4.0, 4.0], seed=0)
     with caplog.at_level(logging.WARNING, logger="compdiffuser.planner"):
@@ -169,7 +170,7 @@ def test_planning_on_a_second_live_thread_warns_once(planner, monkeypatch, caplo
 
 
 def test_threads_that_plan_one_after_another_do_not_warn(planner, monkeypatch, caplog):
-    monkeypatch.setattr(planner_module, "PLANNING_THREADS", planner_module._PlanningThreads())
+    monkeypatch.setattr(planner_module, "PLANNING_THREADS", runtime._PlanningThreads())
     monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
     with caplog.at_level(logging.WARNING, logger="compdiffuser.planner"):
         _plan_on_thread(planner, "first")  # it has exited (and its OpenMP team with it) before the next one

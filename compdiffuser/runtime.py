@@ -1,0 +1,94 @@
+"""Process-wide helpers that are not about training or planning: the CPUs this process may use, the
+planning-thread warning, and the inference-only shortcuts of the networks. Imports nothing heavy: PyTorch
+only when a warning has to ask it for its thread count."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+log = logging.getLogger("compdiffuser.planner")
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask, e.g. a container's cpuset), at least 1."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def _torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
+class _PlanningThreads:
+    """Warns once per process when plans run on a second live thread.
+
+    With PyTorch's OpenMP CPU builds every thread that runs a parallel region keeps its own team of worker
+    threads. Two teams on a machine with few cores make OpenMP stop spinning at its barriers, and every plan
+    got 2-3x slower here (docs/BENCHMARKS.md, "Service overhead"). The server plans on one compute thread;
+    library users get this warning instead of a silent slowdown.
+    """
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._threads: list[threading.Thread] = []  # threads that planned, as last seen alive
+        self.warned = False
+
+    def note(self) -> None:
+        if self.warned:
+            return
+        current = threading.current_thread()
+        with self._lock:
+            if current in self._threads:
+                return
+            others = [t for t in self._threads if t.is_alive()]
+            self._threads = [*others, current]
+            if not others or self.warned or _torch_threads() == 1:
+                return
+            self.warned = True
+        log.warning(
+            "planning on thread %r while thread %r, which also planned, is alive: with PyTorch's OpenMP CPU "
+            "builds each such thread keeps its own worker team, which can make every plan 2-3x slower on few "
+            "cores; plan from one thread (as the server does) or set torch.set_num_threads(1)",
+            current.name,
+            others[0].name,
+        )
+
+
+PLANNING_THREADS = _PlanningThreads()
+
+
+@dataclass
+class InferenceShortcuts:
+    """Inference-only ways of computing the same function faster, both on by default.
+
+    ``mish``: ``Mish`` in its sigmoid form instead of PyTorch's kernel. ``skip_unused_encoders``: an overlap
+    encoder runs only on the rows that use its features (none in GSC, half of a guided batch) instead of on
+    every row with the unused ones zeroed afterwards.
+    """
+
+    mish: bool = True
+    skip_unused_encoders: bool = True
+
+
+SHORTCUTS = InferenceShortcuts()
+
+
+@contextlib.contextmanager
+def inference_shortcuts(mish: bool = True, skip_unused_encoders: bool = True) -> Iterator[None]:
+    """Run the block with the given shortcuts on or off, for side-by-side timing (``bench.plan_latency``).
+    The switch is process-wide (every thread), so it is for benchmarks, not for a serving process."""
+    previous = (SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders)
+    SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders = mish, skip_unused_encoders
+    try:
+        yield
+    finally:
+        SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders = previous
