@@ -25,9 +25,9 @@ from torch.profiler import profile
 from bench import write_report
 from bench.forward_backends import inputs
 from compdiffuser.checkpoint import find_model_dirs
-from compdiffuser.networks import ChunkConditions, ChunkDenoiser, inference_shortcuts, mish_sigmoid_form
+from compdiffuser.networks import ChunkConditions, ChunkDenoiser, mish_sigmoid_form
 from compdiffuser.planner import Planner
-from compdiffuser.runtime import available_cpus
+from compdiffuser.runtime import available_cpus, inference_shortcuts
 
 SIZES = (1024, 2048, 4096, 8192, 32768, 131072, 307200)
 

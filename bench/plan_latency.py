@@ -211,93 +211,51 @@ def shortcuts_section(planners: list[Planner], report: dict, repeats: int) -> No
             )
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.plan_latency", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--models", type=Path, default=Path("models"))
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--reference-repeats", type=int, default=2)
-    parser.add_argument("--reference-candidates", type=int, default=None, help="candidates of the reference plan")
-    parser.add_argument("--reference-steps", type=int, default=None, help="denoising steps of the reference plan")
-    parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--chunks", type=int, nargs="+", default=list(CHUNKS))
-    parser.add_argument("--candidates", type=int, nargs="+", default=list(CANDIDATES))
-    parser.add_argument("--steps", type=int, nargs="+", default=list(STEPS))
-    parser.add_argument("--no-reference", action="store_true", help="skip the reference-size network")
-    parser.add_argument(
-        "--sections",
-        nargs="+",
-        choices=SECTIONS,
-        default=list(SECTIONS),
-        help="run only these parts (default: all); the headline needs 'flops' and 'reference'",
+def sweeps_section(planner: Planner, entry: dict, args: argparse.Namespace) -> None:
+    """p50 by mode × number of chunks (plain composition), then the default plan by candidates × steps."""
+    configs = [(planner, {"mode": m, "num_chunks": n, "route": "off"}) for m in planner.modes for n in args.chunks]
+    for (_, s), samples in zip(configs, measure(configs, args.repeats), strict=True):
+        entry["chunks"].setdefault(s["mode"], {})[s["num_chunks"]] = summary(samples)
+    print(
+        f"\n{planner.name} {planner.version}: p50 seconds by mode × num_chunks "
+        f"({planner.limits.num_candidates} candidates, {planner.limits.denoise_steps} steps)"
     )
-    parser.add_argument("--json", type=Path, default=None)
-    args = parser.parse_args(argv)
-    threads = args.threads or available_cpus()
-    torch.set_num_threads(threads)
+    print(f"{'mode':<24}" + "".join(f"{n:>8}" for n in args.chunks) + f"{'s/chunk':>10}")
+    for mode, by_n in entry["chunks"].items():
+        p50 = [by_n[n]["p50_s"] for n in args.chunks]
+        slope = float(np.polyfit(args.chunks, p50, 1)[0]) if len(args.chunks) > 1 else float("nan")
+        entry.setdefault("slope_s_per_chunk", {})[mode] = slope
+        print(f"{mode:<24}" + "".join(f"{v:>8.3f}" for v in p50) + f"{slope:>10.4f}")
 
-    planners = [Planner.load(versions[-1]) for versions in find_model_dirs(args.models).values()]
-    if not planners:
-        raise SystemExit(f"no models under {args.models}/")
-    report: dict = {"threads": threads, "repeats": args.repeats, "models": {}}
-    print(f"plan latency on {threads} CPU threads, medians of {args.repeats} interleaved repetitions")
+    default_mode = planner.settings().mode
+    grid = [
+        (planner, {"mode": default_mode, "num_candidates": c, "denoise_steps": k})  # with the default route
+        for c in args.candidates
+        for k in args.steps
+        if c <= planner.candidate_limits[1]
+    ]
+    for (_, s), samples in zip(grid, measure(grid, args.repeats), strict=True):
+        entry["grid"][f"{s['num_candidates']}x{s['denoise_steps']}"] = summary(samples)
+    default = planner.settings()
+    print(
+        f"default plan ({default.mode}, route {default.route}, n = {default.num_chunks}): p50 seconds, "
+        "candidates × denoising steps"
+    )
+    print(f"{'candidates':<12}" + "".join(f"{k:>8}" for k in args.steps))
+    for c in args.candidates:
+        row = [entry["grid"].get(f"{c}x{k}", {}).get("p50_s") for k in args.steps]
+        if row[0] is not None:
+            print(f"{c:<12}" + "".join(f"{v:>8.3f}" for v in row))
 
-    for planner in planners:
-        entry: dict = {"version": planner.version, "chunks": {}, "grid": {}}
-        report["models"][planner.name] = entry
-        if "sweeps" not in args.sections:
-            continue
-        configs = [(planner, {"mode": m, "num_chunks": n, "route": "off"}) for m in planner.modes for n in args.chunks]
-        for (_, s), samples in zip(configs, measure(configs, args.repeats), strict=True):
-            entry["chunks"].setdefault(s["mode"], {})[s["num_chunks"]] = summary(samples)
-        print(
-            f"\n{planner.name} {planner.version}: p50 seconds by mode × num_chunks "
-            f"({planner.limits.num_candidates} candidates, {planner.limits.denoise_steps} steps)"
-        )
-        print(f"{'mode':<24}" + "".join(f"{n:>8}" for n in args.chunks) + f"{'s/chunk':>10}")
-        for mode, by_n in entry["chunks"].items():
-            p50 = [by_n[n]["p50_s"] for n in args.chunks]
-            slope = float(np.polyfit(args.chunks, p50, 1)[0]) if len(args.chunks) > 1 else float("nan")
-            entry.setdefault("slope_s_per_chunk", {})[mode] = slope
-            print(f"{mode:<24}" + "".join(f"{v:>8.3f}" for v in p50) + f"{slope:>10.4f}")
 
-        default_mode = planner.settings().mode
-        grid = [
-            (planner, {"mode": default_mode, "num_candidates": c, "denoise_steps": k})  # with the default route
-            for c in args.candidates
-            for k in args.steps
-            if c <= planner.candidate_limits[1]
-        ]
-        for (_, s), samples in zip(grid, measure(grid, args.repeats), strict=True):
-            entry["grid"][f"{s['num_candidates']}x{s['denoise_steps']}"] = summary(samples)
-        default = planner.settings()
-        print(
-            f"default plan ({default.mode}, route {default.route}, n = {default.num_chunks}): p50 seconds, "
-            "candidates × denoising steps"
-        )
-        print(f"{'candidates':<12}" + "".join(f"{k:>8}" for k in args.steps))
-        for c in args.candidates:
-            row = [entry["grid"].get(f"{c}x{k}", {}).get("p50_s") for k in args.steps]
-            if row[0] is not None:
-                print(f"{c:<12}" + "".join(f"{v:>8.3f}" for v in row))
-
-    if "flops" in args.sections:
-        flops_section(planners, report, args.repeats)
-    if "bfloat16" in args.sections:
-        bfloat16_section(planners, report, args.repeats)
-    if "map-aware" in args.sections:
-        map_aware_section(planners, report, args.repeats)
-    if "shortcuts" in args.sections:
-        shortcuts_section(planners, report, args.repeats)
-    if "routes" in args.sections:
-        routes_section(planners, report, args.repeats)
-
+def reference_section(planners: list[Planner], report: dict, args: argparse.Namespace) -> None:
+    """The headline: the giant default plan, and the same plain plan with the reference-size network."""
     giant = next((p for p in planners if p.manifest.data.maze == "giant"), planners[-1])
     p50 = report["models"][giant.name].get("default_plan_p50_s")
     if args.no_reference or "reference" not in args.sections:
         if p50 is not None:
             print(f"headline: {giant.name} default plan p50 {p50:.3f} s (reference-size comparison skipped)")
-        write_report(args.json, report)
-        return 0
+        return
     reference = reference_planner(giant)
     same = {
         "num_candidates": args.reference_candidates or giant.candidate_limits[0],
@@ -320,6 +278,59 @@ def main(argv: list[str] | None = None) -> int:
     )
     p50_text = f"default plan p50 {p50:.3f} s, " if p50 is not None else ""
     print(f"headline: {giant.name} {p50_text}{speedup:.1f}x faster than the reference-size network on the same plan")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m bench.plan_latency", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--models", type=Path, default=Path("models"))
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--reference-repeats", type=int, default=2)
+    parser.add_argument("--reference-candidates", type=int, default=None, help="candidates of the reference plan")
+    parser.add_argument("--reference-steps", type=int, default=None, help="denoising steps of the reference plan")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--chunks", type=int, nargs="+", default=list(CHUNKS))
+    parser.add_argument("--candidates", type=int, nargs="+", default=list(CANDIDATES))
+    parser.add_argument("--steps", type=int, nargs="+", default=list(STEPS))
+    parser.add_argument("--no-reference", action="store_true", help="skip the reference-size network")
+    parser.add_argument(
+        "--sections",
+        nargs="+",
+        choices=SECTIONS,
+        default=list(SECTIONS),
+        help="run only these parts (default: all); the headline needs 'flops' and 'reference'",
+    )
+    parser.add_argument("--json", type=Path, default=None)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    threads = args.threads or available_cpus()
+    torch.set_num_threads(threads)
+
+    planners = [Planner.load(versions[-1]) for versions in find_model_dirs(args.models).values()]
+    if not planners:
+        raise SystemExit(f"no models under {args.models}/")
+    report: dict = {"threads": threads, "repeats": args.repeats, "models": {}}
+    print(f"plan latency on {threads} CPU threads, medians of {args.repeats} interleaved repetitions")
+
+    for planner in planners:
+        entry: dict = {"version": planner.version, "chunks": {}, "grid": {}}
+        report["models"][planner.name] = entry
+        if "sweeps" in args.sections:
+            sweeps_section(planner, entry, args)
+    if "flops" in args.sections:
+        flops_section(planners, report, args.repeats)
+    if "bfloat16" in args.sections:
+        bfloat16_section(planners, report, args.repeats)
+    if "map-aware" in args.sections:
+        map_aware_section(planners, report, args.repeats)
+    if "shortcuts" in args.sections:
+        shortcuts_section(planners, report, args.repeats)
+    if "routes" in args.sections:
+        routes_section(planners, report, args.repeats)
+
+    reference_section(planners, report, args)
     write_report(args.json, report)
     return 0
 

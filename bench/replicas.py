@@ -1,8 +1,8 @@
 """Planner replicas and the HAProxy in front of them, as real processes on loopback: what
 ``bench.scaling`` measures and ``tests/test_scaling.py`` tests.
 
-``Replica`` is ``python -m server`` on ports chosen up front (so that a proxy can list a slot before its
-process exists), ready when its ``/ready`` says so. ``HAProxy`` runs the real binary with the compose
+``Replica`` is ``server.launch.ServerProcess`` on ports chosen up front (so that a proxy can list a slot
+before its process exists), ready when its ``/ready`` says so. ``HAProxy`` runs the real binary with the compose
 stack's own ``docker/haproxy.cfg``, only its ``servers:begin``..``servers:end`` block replaced by the
 loopback replicas (``render_haproxy_config``), and reads HAProxy's view of each server from its stats CSV.
 """
@@ -11,16 +11,16 @@ from __future__ import annotations
 
 import os
 import re
-import signal
 import socket
 import subprocess
-import sys
 import time
 import urllib.error
 import urllib.request
 from pathlib import Path
 
 from prometheus_client.parser import text_string_to_metric_families
+
+from server.launch import ServerProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 HAPROXY_CONFIG = ROOT / "docker" / "haproxy.cfg"
@@ -32,31 +32,21 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
-class Replica:
+class Replica(ServerProcess):
+    """A server on ports chosen here, so that a proxy's config can list it before it runs."""
+
     def __init__(self, models: Path, compute_threads: int = 1, extra_env: dict[str, str] | None = None):
-        self.models, self.port, self.metrics_port = models, free_port(), free_port()
-        self.compute_threads, self.extra_env = compute_threads, extra_env or {}
-        self.process: subprocess.Popen | None = None
+        super().__init__(
+            models, port=free_port(), metrics_port=free_port(), compute_threads=compute_threads, env=extra_env
+        )
 
     @property
     def address(self) -> str:
-        return f"127.0.0.1:{self.port}"
+        return self.target
 
-    def start(self) -> Replica:
-        env = {
-            **os.environ,
-            "COMPDIFFUSER_MODELS": str(self.models),
-            "COMPDIFFUSER_HOST": "127.0.0.1",
-            "COMPDIFFUSER_PORT": str(self.port),
-            "COMPDIFFUSER_METRICS_HOST": "127.0.0.1",
-            "COMPDIFFUSER_METRICS_PORT": str(self.metrics_port),
-            "COMPDIFFUSER_COMPUTE_THREADS": str(self.compute_threads),
-            "COMPDIFFUSER_LOG_LEVEL": "WARNING",
-            **self.extra_env,
-        }
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "server"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-        )
+    def start(self, timeout: float = 300.0, wait: bool = False) -> Replica:
+        """Launch without waiting (``wait_until_answering`` waits), so that replicas load side by side."""
+        super().start(timeout, wait)
         return self
 
     def ready(self) -> tuple[int, str]:
@@ -91,20 +81,6 @@ class Replica:
             for sample in family.samples
             if sample.name == "grpc_server_handled_total" and sample.labels.get("grpc_method") == "Plan"
         )
-
-    def kill(self) -> None:
-        """SIGKILL: no grace, no goodbye (what a crashed replica looks like to the others)."""
-        if self.process is not None and self.process.poll() is None:
-            self.process.send_signal(signal.SIGKILL)
-            self.process.wait()
-
-    def stop(self) -> None:
-        if self.process is not None and self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                self.kill()
 
 
 def render_haproxy_config(servers: list[Replica], source: Path = HAPROXY_CONFIG) -> str:

@@ -19,11 +19,11 @@ import torch
 
 from bench import write_report
 from client.client import PlannerClient
-from client.demo import start_server
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.mazes import get_maze
 from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus
+from server.launch import ServerProcess
 
 PAUSE_S = 0.3
 
@@ -37,7 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(available_cpus())
 
     planners = [Planner.load(versions[-1]) for versions in find_model_dirs(args.models).values()]
-    process, port = start_server(args.models)
+    server = ServerProcess(args.models, metrics_port=None).start()
+    port = server.port
     rows = []
     try:
         for planner in planners:
@@ -57,8 +58,7 @@ def main(argv: list[str] | None = None) -> int:
                 {"model": planner.name, "in_process_p50_s": local, "grpc_p50_s": remote, "ratio": remote / local}
             )
     finally:
-        process.terminate()
-        process.wait(timeout=60)
+        server.stop()
 
     print(f"{'model':<28} {'in-process p50 s':>17} {'gRPC p50 s':>11} {'ratio':>7}")
     for r in rows:

@@ -37,10 +37,11 @@ import numpy as np
 
 from bench import write_report
 from client.client import PlannerClient, PlannerError
-from client.demo import start_server
+from compdiffuser.architectures import architecture
 from compdiffuser.checkpoint import find_model_dirs, read_manifest
-from compdiffuser.compose import MODES
 from compdiffuser.mazes import get_maze
+from compdiffuser.types import PlanOptions
+from server.launch import ServerProcess
 
 EXPECTED = {"plan": {"OK"}, "bad_plan": {"INVALID_ARGUMENT", "NOT_FOUND"}, "query": {"OK"}, "health": {"OK"}}
 
@@ -62,6 +63,111 @@ def add_version(repository: Path, name: str) -> str:
     return version
 
 
+def one_call(client: PlannerClient, rng: random.Random, models: dict) -> tuple[str, str, float | None]:
+    """One random call of the mix: 70 % plans, 10 % malformed plans, 10 % model queries, 10 % health."""
+    name = rng.choice(sorted(models))
+    maze, arch, planning = models[name]
+    start, goal = get_maze(maze).task_xy(rng.randint(1, 5))
+    roll = rng.random()
+    kind = "plan" if roll < 0.7 else "bad_plan" if roll < 0.8 else "query" if roll < 0.9 else "health"
+    latency = None
+    try:
+        if kind == "plan":
+            options = PlanOptions(
+                mode=rng.choice(sorted(arch.modes)) if arch.composes else None,
+                num_chunks=rng.randint(1, planning.default_num_chunks + 2),
+                num_candidates=rng.choice([1, 5, 10]) if arch.composes else 1,
+                denoise_steps=rng.choice([5, 10, 20]),
+            )
+            result = client.plan(start, goal, options, model=name, seed=rng.randrange(2**32), return_chunks=False)
+            latency = result.timings["total_s"]
+        elif kind == "bad_plan":
+            bad = rng.choice(
+                [
+                    {"start": [0.0, 0.0, 0.0]},
+                    {"goal": [float("nan"), 1.0]},
+                    {"model": "no-such-model"},
+                    {"num_chunks": planning.max_num_chunks + 1},
+                ]
+            )
+            kwargs = {"start": start, "goal": goal, "model": name, **bad}
+            client.plan(kwargs.pop("start"), kwargs.pop("goal"), **kwargs)
+        elif kind == "query":
+            client.list_models() if rng.random() < 0.5 else client.get_model(name)
+        elif (status := client.health()) != "SERVING":
+            return kind, status, None
+    except PlannerError as error:
+        return kind, error.code.name, None
+    return kind, "OK", latency
+
+
+class Traffic:
+    """``clients`` threads calling back to back until ``stop_at``; counts outcomes and plan latencies."""
+
+    def __init__(self, target: str, models: dict, clients: int, seed: int, stop_at: float):
+        self.counts: Counter = Counter()
+        self.latencies: list[float] = []
+        self._lock = threading.Lock()
+        self._target, self._models, self._seed, self._stop_at = target, models, seed, stop_at
+        self.threads = [threading.Thread(target=self._loop, args=(i,), daemon=True) for i in range(clients)]
+        for thread in self.threads:
+            thread.start()
+
+    def _loop(self, index: int) -> None:
+        rng = random.Random(self._seed * 1000 + index)
+        with PlannerClient(self._target, timeout=120, retries=0) as client:
+            while time.monotonic() < self._stop_at:
+                kind, code, latency = one_call(client, rng, self._models)
+                with self._lock:
+                    self.counts[(kind, code)] += 1
+                    if latency is not None:
+                        self.latencies.append(latency)
+
+    def running(self) -> bool:
+        return any(thread.is_alive() for thread in self.threads)
+
+    def join(self) -> None:
+        for thread in self.threads:
+            thread.join()
+
+
+def reload_new_version(repository: Path, models: dict, target: str, at_s: float) -> dict:
+    """Publish a new version of the first model and call ReloadModels: what an operator does mid-traffic."""
+    name = sorted(models)[0]
+    version = add_version(repository, name)
+    with PlannerClient(target, retries=0) as admin:
+        response = admin.reload_models()
+    report = {"model": name, "version": version, "loaded": list(response.loaded), "failed": list(response.failed)}
+    print(f"reload at {at_s:.0f} s: {report}", flush=True)
+    return report
+
+
+def summary(traffic: Traffic, samples: list[dict], elapsed: float, clients: int, models: dict, reload) -> dict:
+    counts, latencies = traffic.counts, traffic.latencies
+    unexpected = {f"{k}/{c}": n for (k, c), n in counts.items() if c not in EXPECTED[k]}
+
+    def over_time(key: str, scale: float = 1.0) -> dict:
+        return {
+            "start": samples[0][key] / scale,
+            "peak": max(s[key] for s in samples) / scale,
+            "end": samples[-1][key] / scale,
+        }
+
+    return {
+        "minutes": elapsed / 60,
+        "clients": clients,
+        "models": sorted(models),
+        "calls": {f"{k}/{c}": n for (k, c), n in sorted(counts.items())},
+        "plans_served": counts[("plan", "OK")],
+        "plan_p50_s": float(np.median(latencies)) if latencies else None,
+        "plan_p99_s": float(np.percentile(latencies, 99)) if latencies else None,
+        "rss_mib": over_time("VmRSS", 1024),
+        "threads": over_time("Threads"),
+        "reload": reload,
+        "unexpected": unexpected,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.soak", description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", type=Path, default=Path("models"))
@@ -77,119 +183,32 @@ def main(argv: list[str] | None = None) -> int:
     models = {}
     for name, versions in find_model_dirs(repository).items():
         manifest = read_manifest(versions[-1])
-        models[name] = (manifest.data.maze, manifest.architecture, manifest.planning)
-    process, port = start_server(repository)
-    target = f"127.0.0.1:{port}"
-    counts: Counter = Counter()
-    latencies: list[float] = []
-    lock = threading.Lock()
+        models[name] = (manifest.data.maze, architecture(manifest.architecture), manifest.planning)
+    server = ServerProcess(repository, metrics_port=None).start()
     duration = args.minutes * 60
     began = time.monotonic()
-    stop_at = began + duration
-    samples = [proc_status(process.pid)]
-
-    def one_call(client: PlannerClient, rng: random.Random) -> tuple[str, str, float | None]:
-        name = rng.choice(sorted(models))
-        maze, architecture, planning = models[name]
-        start, goal = get_maze(maze).task_xy(rng.randint(1, 5))
-        roll = rng.random()
-        kind = "plan" if roll < 0.7 else "bad_plan" if roll < 0.8 else "query" if roll < 0.9 else "health"
-        latency = None
-        try:
-            if kind == "plan":
-                result = client.plan(
-                    start,
-                    goal,
-                    model=name,
-                    mode=rng.choice(sorted(MODES) if architecture == "chunk" else [None]),
-                    num_chunks=rng.randint(1, planning.default_num_chunks + 2),
-                    num_candidates=rng.choice([1, 5, 10]) if architecture == "chunk" else 1,
-                    denoise_steps=rng.choice([5, 10, 20]),
-                    seed=rng.randrange(2**32),
-                    return_chunks=False,
-                )
-                latency = result.timings["total_s"]
-            elif kind == "bad_plan":
-                bad = rng.choice(
-                    [
-                        {"start": [0.0, 0.0, 0.0]},
-                        {"goal": [float("nan"), 1.0]},
-                        {"model": "no-such-model"},
-                        {"num_chunks": planning.max_num_chunks + 1},
-                    ]
-                )
-                kwargs = {"start": start, "goal": goal, "model": name, **bad}
-                client.plan(kwargs.pop("start"), kwargs.pop("goal"), **kwargs)
-            elif kind == "query":
-                client.list_models() if rng.random() < 0.5 else client.get_model(name)
-            elif (status := client.health()) != "SERVING":
-                return kind, status, None
-        except PlannerError as error:
-            return kind, error.code.name, None
-        return kind, "OK", latency
-
-    def client_loop(index: int) -> None:
-        rng = random.Random(args.seed * 1000 + index)
-        with PlannerClient(target, timeout=120, retries=0) as client:
-            while time.monotonic() < stop_at:
-                kind, code, latency = one_call(client, rng)
-                with lock:
-                    counts[(kind, code)] += 1
-                    if latency is not None:
-                        latencies.append(latency)
-
-    threads = [threading.Thread(target=client_loop, args=(i,), daemon=True) for i in range(args.clients)]
-    for thread in threads:
-        thread.start()
+    samples = [proc_status(server.pid)]
+    traffic = Traffic(server.target, models, args.clients, args.seed, began + duration)
     reload_report = None
     try:
-        while any(thread.is_alive() for thread in threads):
+        while traffic.running():
             time.sleep(5.0)
-            samples.append(proc_status(process.pid))
+            samples.append(proc_status(server.pid))
             if reload_report is None and time.monotonic() - began >= duration / 2:
-                name = sorted(models)[0]
-                version = add_version(repository, name)
-                with PlannerClient(target, retries=0) as admin:
-                    response = admin.reload_models()
-                reload_report = {"model": name, "version": version, "loaded": list(response.loaded)}
-                reload_report["failed"] = list(response.failed)
-                print(f"reload at {time.monotonic() - began:.0f} s: {reload_report}", flush=True)
-        for thread in threads:
-            thread.join()
-        samples.append(proc_status(process.pid))
+                reload_report = reload_new_version(repository, models, server.target, time.monotonic() - began)
+        traffic.join()
+        samples.append(proc_status(server.pid))
     finally:
-        process.terminate()
-        process.wait(timeout=60)
+        server.stop()
         shutil.rmtree(scratch, ignore_errors=True)
 
     elapsed = time.monotonic() - began
-    unexpected = {f"{k}/{c}": n for (k, c), n in counts.items() if c not in EXPECTED[k]}
-    report = {
-        "minutes": elapsed / 60,
-        "clients": args.clients,
-        "models": sorted(models),
-        "calls": {f"{k}/{c}": n for (k, c), n in sorted(counts.items())},
-        "plans_served": counts[("plan", "OK")],
-        "plan_p50_s": float(np.median(latencies)) if latencies else None,
-        "plan_p99_s": float(np.percentile(latencies, 99)) if latencies else None,
-        "rss_mib": {
-            "start": samples[0]["VmRSS"] / 1024,
-            "peak": max(s["VmRSS"] for s in samples) / 1024,
-            "end": samples[-1]["VmRSS"] / 1024,
-        },
-        "threads": {
-            "start": samples[0]["Threads"],
-            "peak": max(s["Threads"] for s in samples),
-            "end": samples[-1]["Threads"],
-        },
-        "reload": reload_report,
-        "unexpected": unexpected,
-    }
+    report = summary(traffic, samples, elapsed, args.clients, models, reload_report)
     print(json.dumps(report, indent=2))
     write_report(args.json, report)
-    rss = report["rss_mib"]
+    rss, unexpected = report["rss_mib"], report["unexpected"]
     print(
-        f"soak {elapsed / 60:.1f} min, {args.clients} clients: {sum(counts.values())} calls, "
+        f"soak {elapsed / 60:.1f} min, {args.clients} clients: {sum(traffic.counts.values())} calls, "
         f"{report['plans_served']} plans served, unexpected statuses {sum(unexpected.values())}, "
         f"RSS {rss['start']:.0f} -> {rss['end']:.0f} MiB (peak {rss['peak']:.0f})"
     )

@@ -21,8 +21,8 @@ import numpy as np
 
 from bench import write_report
 from client.client import PlannerClient
-from client.demo import start_server
 from compdiffuser.mazes import get_maze
+from server.launch import ServerProcess
 
 
 def closed_loop(target: str, model: str, maze: str, clients: int, seconds: float) -> dict:
@@ -74,21 +74,26 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     servers = {
-        "batching on": start_server(args.models, ("--max-batch-requests", "16", "--queue-size", "64")),
-        "batching off": start_server(args.models, ("--max-batch-requests", "1", "--queue-size", "64")),
+        "batching on": ServerProcess(
+            args.models, "--max-batch-requests", "16", "--queue-size", "64", metrics_port=None
+        ),
+        "batching off": ServerProcess(
+            args.models, "--max-batch-requests", "1", "--queue-size", "64", metrics_port=None
+        ),
     }
+    for server in servers.values():
+        server.start()
     results: dict[str, list[dict]] = {name: [] for name in servers}
     try:
-        with PlannerClient(f"127.0.0.1:{servers['batching on'][1]}", model=args.model) as probe:
+        with PlannerClient(f"127.0.0.1:{servers['batching on'].port}", model=args.model) as probe:
             maze = probe.get_model().maze
         for clients in args.clients:
-            for name, (_, port) in servers.items():
+            for name, server in servers.items():
                 time.sleep(0.5)  # let the other server's idle threads settle
-                results[name].append(closed_loop(f"127.0.0.1:{port}", args.model, maze, clients, args.seconds))
+                results[name].append(closed_loop(server.target, args.model, maze, clients, args.seconds))
     finally:
-        for process, _ in servers.values():
-            process.terminate()
-            process.wait(timeout=60)
+        for server in servers.values():
+            server.stop()
 
     print(f"{args.model}, default plan settings, closed loop for {args.seconds:.0f} s per point")
     print(

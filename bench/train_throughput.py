@@ -19,13 +19,12 @@ from pathlib import Path
 import torch
 
 from bench import write_report
+from compdiffuser.architectures import CHUNK, architecture
 from compdiffuser.config import TrainConfig, load_config
-from compdiffuser.diffusion import NoiseSchedule, chunk_denoiser_loss, monolithic_loss
+from compdiffuser.diffusion import NoiseSchedule
 from compdiffuser.networks import (
-    ChunkDenoiser,
     DenoiserConfig,
     InverseDynamics,
-    MonolithicDenoiser,
     count_parameters,
 )
 from compdiffuser.runtime import available_cpus
@@ -41,10 +40,8 @@ class Workload:
     def __init__(self, name: str, config: TrainConfig):
         self.name, self.config = name, config
         g = config.geometry
-        if config.architecture == "chunk":
-            self.model: torch.nn.Module = ChunkDenoiser(2, g.horizon, g.overlap, config.denoiser)
-        else:
-            self.model = MonolithicDenoiser(2, g.horizon, config.monolithic)
+        self.architecture = architecture(config.architecture)
+        self.model = self.architecture.build(2, g.horizon, g.overlap, self.architecture.config_of(config))
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.planner.learning_rate)
         self.invdyn = InverseDynamics(2, 2, config.invdyn.network)
         self.invdyn_optimizer = torch.optim.Adam(self.invdyn.parameters(), lr=config.invdyn.learning_rate)
@@ -57,10 +54,8 @@ class Workload:
         self.invdyn_rates: list[float] = []
 
     def planner_step(self) -> None:
-        if self.config.architecture == "chunk":
-            loss = chunk_denoiser_loss(self.model, self.batch, self.schedule, self.generator)
-        else:
-            loss = monolithic_loss(self.model, self.batch, self.schedule, self.generator)
+        overlap = self.config.geometry.overlap
+        loss = self.architecture.loss(self.model, self.batch, self.schedule, self.generator, slice(None), overlap)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
@@ -118,9 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     workloads = [Workload(path.stem, load_config(path)) for path in args.configs]
     if not workloads:
         raise SystemExit(f"no configs found in {CONFIG_DIR}")
-    medium = next(
-        (w for w in workloads if w.config.architecture == "chunk" and w.config.data.maze == "medium"), workloads[0]
-    )
+    medium = next((w for w in workloads if w.architecture is CHUNK and w.config.data.maze == "medium"), workloads[0])
     workloads.append(Workload(UNSTRIDED, unstrided_config(medium.config)))
     if not args.no_reference:
         workloads.append(Workload(REFERENCE, reference_config(medium.config)))

@@ -11,11 +11,7 @@ one PNG per task (plan and executed path), then stops the server with SIGTERM.
 from __future__ import annotations
 
 import argparse
-import os
-import signal
-import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -26,44 +22,7 @@ from client.client import PlannerClient
 from client.episodes import episode_seed, run_episode
 from client.plots import plot_plan
 from compdiffuser.mazes import get_maze, make_env
-
-
-def serving_ports(line: str) -> tuple[int, int | None]:
-    """(gRPC port, metrics port or None with --no-metrics) from the server's "serving on H:P, metrics on H:P"."""
-    words = line.split()
-    metrics = words[5].rsplit(":", 1)[1]
-    return int(words[2].rsplit(":", 1)[1].rstrip(",")), None if metrics == "None" else int(metrics)
-
-
-def start_server(
-    models: Path, extra_args: tuple[str, ...] = (), startup_timeout: float = 300.0
-) -> tuple[subprocess.Popen, int]:
-    """Launch ``python -m server`` on a free port; returns once it reports serving."""
-    env = {**os.environ, "COMPDIFFUSER_LOG_LEVEL": "WARNING"}
-    process = subprocess.Popen(
-        [sys.executable, "-m", "server", "--models", str(models), "--port", "0", "--no-metrics", *extra_args],
-        env=env,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    found: dict[str, int] = {}
-
-    def read_stderr() -> None:  # keep draining the pipe so the server never blocks on its log
-        assert process.stderr is not None
-        for line in process.stderr:
-            if line.startswith("serving on") and "port" not in found:
-                found["port"] = serving_ports(line)[0]
-            elif not line.startswith("serving on"):
-                sys.stderr.write(line)
-
-    threading.Thread(target=read_stderr, daemon=True).start()
-    deadline = time.monotonic() + startup_timeout
-    while "port" not in found:
-        if process.poll() is not None or time.monotonic() > deadline:
-            process.kill()
-            raise SystemExit(f"the server did not start (exit code {process.poll()})")
-        time.sleep(0.1)
-    return process, found["port"]
+from server.launch import ServerProcess
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,8 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     began = time.monotonic()
-    process, port = start_server(args.models)
-    print(f"server up on 127.0.0.1:{port} after {time.monotonic() - began:.1f} s", file=sys.stderr)
+    server = ServerProcess(args.models, log_level="WARNING").start()
+    port = server.port
+    print(f"server up on {server.target} after {time.monotonic() - began:.1f} s", file=sys.stderr)
     rows = []
     try:
         with PlannerClient(f"127.0.0.1:{port}", timeout=120) as client:
@@ -126,8 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                     )
                 )
     finally:
-        process.send_signal(signal.SIGTERM)
-        process.wait(timeout=60)
+        server.stop()  # SIGTERM: the server finishes what is in flight and exits
 
     header = f"{'model':<26} {'version':>7} {'episodes':>8} {'success %':>9} {'plan p50 s':>10} {'plan p95 s':>10}"
     print(header)

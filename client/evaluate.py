@@ -300,7 +300,7 @@ def replay(
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m client.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "--model", required=True, help="models/<name> or models/<name>/<version>; with --target, the model's name"
@@ -352,21 +352,13 @@ def main(argv: list[str] | None = None) -> int:
         help="keep the finished episodes of a stopped run with the same settings (from --json's .partial.jsonl)",
     )
     parser.add_argument("--no-progress", action="store_true")
-    args = parser.parse_args(argv)
-    if args.resume and args.json is None:
-        parser.error("--resume: needs --json OUT.json (the journal is OUT.json.partial.jsonl)")
-    if args.obstacle_guidance is not None and not 0 <= args.obstacle_guidance <= 1:
-        parser.error(f"--obstacle-guidance: expected a number in [0, 1], got {args.obstacle_guidance}")
+    return parser
 
-    options = PlanOptions(
-        num_chunks=args.num_chunks,
-        mode=args.mode,
-        num_candidates=args.num_candidates,
-        denoise_steps=args.denoise_steps,
-        obstacle_guidance=args.obstacle_guidance,
-        guidance_weight=args.guidance_weight,
-        route=args.route,
-    )
+
+def _planner(args: argparse.Namespace, options: PlanOptions):
+    """The planner to evaluate (a server's model through PlannerClient, or a model loaded here), its facts,
+    and, in process, ``options`` resolved against it (every option checked before any episode)."""
+    resolved = None
     if args.target:
         planner = PlannerClient(args.target, model=args.model, timeout=300)
         info = planner.get_model()
@@ -385,6 +377,49 @@ def main(argv: list[str] | None = None) -> int:
             resolved = planner.settings(options)
         except PlanArgumentError as error:
             raise SystemExit(f"--{error.field.replace('_', '-')}: {error}") from None
+    return planner, facts, resolved
+
+
+def _journal(args: argparse.Namespace, facts: ModelFacts, replan: ReplanPolicy | None) -> Journal:
+    header = {  # everything that decides the episodes
+        "model": facts.name,
+        "version": facts.version,
+        "seeds": args.seeds,
+        "tasks": args.tasks,
+        "episodes_per_task": args.episodes_per_task,
+        "guidance_weight": args.guidance_weight,
+        "compute_dtype": args.compute_dtype,
+        "target": bool(args.target),
+        "control": args.control,
+        "mode": args.mode,
+        "num_chunks": args.num_chunks,
+        "num_candidates": args.num_candidates,
+        "denoise_steps": args.denoise_steps,
+        "replan": None if replan is None else asdict(replan),
+        "obstacle_guidance": args.obstacle_guidance,
+        "route": args.route,
+    }
+    return Journal(args.json.with_name(args.json.name + ".partial.jsonl"), header, args.resume)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.resume and args.json is None:
+        parser.error("--resume: needs --json OUT.json (the journal is OUT.json.partial.jsonl)")
+    if args.obstacle_guidance is not None and not 0 <= args.obstacle_guidance <= 1:
+        parser.error(f"--obstacle-guidance: expected a number in [0, 1], got {args.obstacle_guidance}")
+
+    options = PlanOptions(
+        num_chunks=args.num_chunks,
+        mode=args.mode,
+        num_candidates=args.num_candidates,
+        denoise_steps=args.denoise_steps,
+        obstacle_guidance=args.obstacle_guidance,
+        guidance_weight=args.guidance_weight,
+        route=args.route,
+    )
+    planner, facts, resolved = _planner(args, options)
     replan = None
     if args.max_replans is not None:
         base = REPLAN_POLICIES[facts.maze]
@@ -394,27 +429,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.figures is None:
             raise SystemExit("--replay: needs --figures DIR for its pictures")
         return replay(planner, facts, *args.replay, args.figures, options, **episode)
-    journal = None
-    if args.json is not None:
-        header = {  # everything that decides the episodes
-            "model": facts.name,
-            "version": facts.version,
-            "seeds": args.seeds,
-            "tasks": args.tasks,
-            "episodes_per_task": args.episodes_per_task,
-            "guidance_weight": args.guidance_weight,
-            "compute_dtype": args.compute_dtype,
-            "target": bool(args.target),
-            "control": args.control,
-            "mode": args.mode,
-            "num_chunks": args.num_chunks,
-            "num_candidates": args.num_candidates,
-            "denoise_steps": args.denoise_steps,
-            "replan": None if replan is None else asdict(replan),
-            "obstacle_guidance": args.obstacle_guidance,
-            "route": args.route,
-        }
-        journal = Journal(args.json.with_name(args.json.name + ".partial.jsonl"), header, args.resume)
+    journal = _journal(args, facts, replan) if args.json is not None else None
     report = evaluate(
         planner,
         facts,

@@ -126,8 +126,9 @@ class Manifest(BaseModel):
     files: dict[str, str] = Field(description="sha256 of every other file in the directory")
 
     def denoiser_config(self) -> DenoiserConfig | MonolithicConfig:
-        cls = DenoiserConfig if self.architecture == "chunk" else MonolithicConfig
-        return cls.model_validate(self.denoiser)
+        from compdiffuser.architectures import architecture  # networks -> compose -> ... imports this module
+
+        return architecture(self.architecture).config_type.model_validate(self.denoiser)
 
 
 def sha256_file(path: Path) -> str:

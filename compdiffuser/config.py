@@ -8,6 +8,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from compdiffuser.architectures import architecture
 from compdiffuser.checkpoint import PlanningDefaults
 from compdiffuser.networks import DenoiserConfig, InverseDynamicsConfig, MonolithicConfig
 
@@ -78,7 +79,7 @@ class TrainConfig(_Strict):
     def _geometry_fits(self) -> TrainConfig:
         if self.geometry.horizon < 2 * self.geometry.overlap:
             raise ValueError("geometry: overlap must be at most half the horizon")
-        mults = self.denoiser.dim_mults if self.architecture == "chunk" else self.monolithic.dim_mults
+        mults = architecture(self.architecture).config_of(self).dim_mults
         multiple = 2 ** (len(mults) - 1)
         if self.geometry.horizon % multiple:
             raise ValueError(f"geometry.horizon: expected a multiple of {multiple}, got {self.geometry.horizon}")

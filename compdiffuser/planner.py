@@ -14,7 +14,6 @@ place, ``Planner.settings``; ``Planner.limits_under(caps)`` says what that resol
 from __future__ import annotations
 
 import logging
-import math
 import secrets
 import time
 from collections.abc import Sequence
@@ -24,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from compdiffuser.architectures import architecture
 from compdiffuser.checkpoint import (
     INVDYN_WEIGHTS,
     PLANNER_WEIGHTS,
@@ -34,15 +34,11 @@ from compdiffuser.checkpoint import (
     verify_files,
 )
 from compdiffuser.compose import (
-    MODES,
-    MONOLITHIC_MODE,
     StepHook,
     X0Refiner,
     blend_chunks,
-    compose,
     junction_scores,
     rank_candidates,
-    sample_monolithic,
 )
 from compdiffuser.diffusion import DDIMSampler, NoiseSchedule
 from compdiffuser.errors import PlanArgumentError
@@ -163,6 +159,7 @@ class Planner:
             raise ValueError(f"compute_dtype: expected one of {list(COMPUTE_DTYPES)}, got {compute_dtype!r}")
         self.compute_dtype = compute_dtype
         self.manifest = manifest
+        self.architecture = architecture(manifest.architecture)  # what the network is, chosen once
         self.directory = directory
         self.denoiser = denoiser.eval()
         # What the sampler calls: the denoiser itself, or the denoiser under bfloat16 autocast.
@@ -194,11 +191,9 @@ class Planner:
         verify_files(directory, manifest)
         g = manifest.geometry
         try:
-            config = manifest.denoiser_config()
-            if manifest.architecture == "chunk":
-                denoiser = ChunkDenoiser(manifest.state_dim, g.horizon, g.overlap, config)
-            else:
-                denoiser = MonolithicDenoiser(manifest.state_dim, g.horizon, config)
+            denoiser = architecture(manifest.architecture).build(
+                manifest.state_dim, g.horizon, g.overlap, manifest.denoiser_config()
+            )
         except ValueError as error:
             raise ModelLoadError(f"{directory / 'manifest.json'}: invalid architecture: {error}") from None
         invdyn = InverseDynamics(manifest.state_dim, manifest.action_dim, manifest.invdyn)
@@ -210,14 +205,15 @@ class Planner:
                 planner.routes = RouteGraph.load(directory / ROUTES_FILE, manifest.state_dim)
             except ValueError as error:
                 raise ModelLoadError(f"{directory / ROUTES_FILE}: invalid route graph: {error}") from None
-        if manifest.planning.route != "off" and (planner.routes is None or manifest.architecture != "chunk"):
+        if manifest.planning.route != Route.OFF and (planner.routes is None or not planner.architecture.routes):
             raise ModelLoadError(
                 f"{directory / 'manifest.json'}: planning.route is {manifest.planning.route!r}, which needs a chunk "
                 f"model with {ROUTES_FILE}; this one has none"
             )
-        if manifest.architecture == "chunk" and manifest.planning.default_mode not in MODES:
+        modes = planner.architecture.modes
+        if planner.architecture.composes and manifest.planning.default_mode not in modes:
             raise ModelLoadError(
-                f"{directory / 'manifest.json'}: planning.default_mode: expected one of {list(MODES)}, "
+                f"{directory / 'manifest.json'}: planning.default_mode: expected one of {[m.value for m in modes]}, "
                 f"got {manifest.planning.default_mode!r}"
             )
         return planner
@@ -241,28 +237,22 @@ class Planner:
 
     @property
     def modes(self) -> tuple[Mode, ...]:
-        return MODES if self.manifest.architecture == "chunk" else (MONOLITHIC_MODE,)
+        return self.architecture.modes
 
     @property
     def route_modes(self) -> tuple[Route, ...]:
         """Route options this model accepts: all of ``ROUTE_MODES`` with a route graph, else ``off``."""
-        return ROUTE_MODES if self.routes is not None and self.manifest.architecture == "chunk" else (Route.OFF,)
+        return ROUTE_MODES if self.routes is not None and self.architecture.routes else (Route.OFF,)
 
     @property
     def candidate_limits(self) -> tuple[int, int]:
         """(default, maximum) candidates per plan. A monolithic plan has no junctions to rank candidates by,
         so it draws exactly one sample (method.md §6.1)."""
-        if self.manifest.architecture == "monolithic":
-            return 1, 1
-        return self.limits.num_candidates, self.limits.max_candidates
+        return self.architecture.candidate_limits(self.limits.num_candidates, self.limits.max_candidates)
 
     def plan_length(self, num_chunks: int) -> int:
         """Frames of the merged plan for ``num_chunks`` chunks."""
-        length = self.geometry.plan_length(num_chunks)
-        if self.manifest.architecture == "monolithic":
-            multiple = self.denoiser.unet.length_multiple
-            length = math.ceil(length / multiple) * multiple
-        return length
+        return self.architecture.plan_frames(self.geometry, self.denoiser, num_chunks)
 
     # ---------------------------------------------------------------- validation
     def _state(self, name: str, value: object) -> np.ndarray:
@@ -291,7 +281,7 @@ class Planner:
     def limits_under(self, caps: Caps | None = None) -> Limits:
         """Every default and bound of this model's plans, with the server's ``caps`` applied."""
         caps = caps or Caps()
-        limits, chunk = self.limits, self.manifest.architecture == "chunk"
+        limits, arch = self.limits, self.architecture
         default_candidates, max_candidates = self.candidate_limits
         capped = set()
 
@@ -303,7 +293,7 @@ class Planner:
 
         return Limits(
             modes=self.modes,
-            default_mode=Mode(limits.default_mode) if chunk else MONOLITHIC_MODE,
+            default_mode=arch.default_mode(limits.default_mode),
             routes=self.route_modes,
             default_route=Route(limits.route),
             default_num_chunks=limits.default_num_chunks,
@@ -314,7 +304,7 @@ class Planner:
             default_denoise_steps=limits.denoise_steps,
             max_denoise_steps=bound("denoise_steps", self.sampler.schedule.steps, caps.max_denoise_steps),
             default_obstacle_guidance=limits.obstacle_guidance,
-            default_guidance_weight=limits.guidance_weight if chunk else None,
+            default_guidance_weight=limits.guidance_weight if arch.guided else None,
             capped=frozenset(capped),
         )
 
@@ -477,24 +467,19 @@ class Planner:
         repeated; returns world-unit chunks (n, rows, H, D) with the endpoints written exactly."""
         starts_n, goals_n = self.normalizer.normalize(starts), self.normalizer.normalize(goals)
         refine = self._obstacle_refiner(settings.obstacle_guidance) if settings.obstacle_guidance > 0 else None
-        if settings.mode == MONOLITHIC_MODE:
-            samples = sample_monolithic(
-                self._network, self.sampler, starts_n, goals_n, settings.denoise_steps, noise, on_step, refine
-            )[None]
-        else:
-            samples = compose(
-                self._network,
-                self.sampler,
-                starts_n,
-                goals_n,
-                settings.num_chunks,
-                settings.mode,
-                settings.denoise_steps,
-                noise,
-                settings.guidance_weight,
-                on_step,
-                refine,
-            )
+        samples = self.architecture.sample(
+            self._network,
+            self.sampler,
+            starts_n,
+            goals_n,
+            settings.num_chunks,
+            settings.mode,
+            settings.denoise_steps,
+            noise,
+            settings.guidance_weight,
+            on_step,
+            refine,
+        )
         world = self.normalizer.unnormalize(samples)
         # The normalize/unnormalize round trip moves the endpoints by float rounding; put them back exactly.
         world[0, :, 0] = starts
@@ -507,7 +492,7 @@ class Planner:
         began = time.perf_counter()
         starts = torch.as_tensor(np.stack([p.start for p in problems]), dtype=torch.float32)
         goals = torch.as_tensor(np.stack([p.goal for p in problems]), dtype=torch.float32)
-        monolithic = settings.mode == MONOLITHIC_MODE
+        monolithic = not self.architecture.composes  # one sample: no junctions to rank or blend
         if monolithic:
             horizon = self.plan_length(n)
             noise = torch.cat([self._noise(p.seed, (c, horizon, dim)) for p in problems])

@@ -31,11 +31,12 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from compdiffuser import data as datasets
+from compdiffuser.architectures import architecture
 from compdiffuser.checkpoint import code_commit, write_model_dir
 from compdiffuser.config import TrainConfig, load_config
-from compdiffuser.diffusion import NoiseSchedule, chunk_denoiser_loss, monolithic_loss
+from compdiffuser.diffusion import NoiseSchedule
 from compdiffuser.distributed import DataParallel
-from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser, count_parameters
+from compdiffuser.networks import InverseDynamics, count_parameters
 from compdiffuser.runtime import available_cpus
 from compdiffuser.windows import InverseDynamicsPairs, Normalizer, TrajectoryWindows, WindowGeometry
 
@@ -110,10 +111,8 @@ class Trainer:
         self.schedule = NoiseSchedule()
 
         torch.manual_seed(config.seed)  # initial weights
-        if config.architecture == "chunk":
-            self.model: torch.nn.Module = ChunkDenoiser(self.state_dim, g.horizon, g.overlap, config.denoiser)
-        else:
-            self.model = MonolithicDenoiser(self.state_dim, g.horizon, config.monolithic)
+        self.architecture = architecture(config.architecture)
+        self.model = self.architecture.build(self.state_dim, g.horizon, g.overlap, self.architecture.config_of(config))
         self.ema = copy.deepcopy(self.model).requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.planner.learning_rate)
         self.invdyn = InverseDynamics(self.state_dim, self.action_dim, config.invdyn.network)
@@ -222,10 +221,8 @@ class Trainer:
                 ema_param.lerp_(param, 1.0 - cfg.ema_decay)
 
     def _planner_loss(self, x0: torch.Tensor) -> torch.Tensor:
-        net, rows = self._planner_net, self._planner_rows
-        if self.config.architecture == "chunk":
-            return chunk_denoiser_loss(net, x0, self.schedule, self.generator, rows=rows, overlap=self.model.overlap)
-        return monolithic_loss(net, x0, self.schedule, self.generator, rows=rows)
+        overlap = self.config.geometry.overlap
+        return self.architecture.loss(self._planner_net, x0, self.schedule, self.generator, self._planner_rows, overlap)
 
     def _invdyn_loss(self) -> torch.Tensor:
         inputs, actions = self.pairs.sample(self.config.invdyn.batch_size, self.invdyn_generator)
@@ -327,7 +324,7 @@ class Trainer:
             "action_dim": self.action_dim,
             "geometry": {"horizon": g.horizon, "overlap": g.overlap, "stride": g.stride, "pad": g.pad},
             "diffusion": {"steps": self.schedule.steps},
-            "denoiser": (cfg.denoiser if cfg.architecture == "chunk" else cfg.monolithic).model_dump(mode="json"),
+            "denoiser": self.architecture.config_of(cfg).model_dump(mode="json"),
             "invdyn": cfg.invdyn.network.model_dump(mode="json"),
             "normalizer": {"low": list(self.normalizer.low), "high": list(self.normalizer.high)},
             "planning": cfg.planning.model_dump(mode="json"),
@@ -358,11 +355,7 @@ class Trainer:
         return (
             f"# {cfg.name} {version or cfg.version}\n\n"
             + unfinished
-            + (
-                "CompDiffuser chunk denoiser"
-                if cfg.architecture == "chunk"
-                else "Decision-Diffuser baseline (one monolithic denoiser, no composition)"
-            )
+            + self.architecture.description
             + f" for OGBench pointmaze-{cfg.data.maze}-{cfg.data.kind}, with an inverse-dynamics head.\n\n"
             "## Training\n\n"
             f"- data: {self.episodes} episodes regenerated with `python -m compdiffuser.data generate "

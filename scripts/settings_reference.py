@@ -1,7 +1,7 @@
-"""Regenerate the README's server configuration reference from ``server.settings.ServerSettings``.
+"""Regenerate the server configuration reference (docs/CONFIGURATION.md) from ``server.settings.ServerSettings``.
 
-python scripts/settings_reference.py          # rewrite the table between the README's markers
-python scripts/settings_reference.py --check  # exit 1 if the README's table is stale
+python scripts/settings_reference.py          # rewrite the table between the markers in docs/CONFIGURATION.md
+python scripts/settings_reference.py --check  # exit 1 if that table is stale
 """
 
 from __future__ import annotations
@@ -39,12 +39,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--check", action="store_true")
     args = parser.parse_args(argv)
-    path = ROOT / "README.md"
+    path = ROOT / "docs" / "CONFIGURATION.md"
     current = path.read_text()
     wanted = render(current)
     if args.check:
         if wanted != current:
-            print("README.md settings reference is stale: run python scripts/settings_reference.py", file=sys.stderr)
+            stale = "docs/CONFIGURATION.md settings reference is stale: run python scripts/settings_reference.py"
+            print(stale, file=sys.stderr)
             return 1
         return 0
     path.write_text(wanted)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
@@ -35,6 +36,11 @@ def main(argv: list[str] | None = None) -> int:
         file=sys.stderr,
         flush=True,
     )
+    if settings.ports_file is not None:  # written last and atomically: a reader sees all of it or nothing
+        ports = {"port": server.port, "metrics_port": server.metrics_port, "pid": os.getpid()}
+        partial = settings.ports_file.with_name(settings.ports_file.name + ".tmp")
+        partial.write_text(json.dumps(ports) + "\n")
+        os.replace(partial, settings.ports_file)
     server.wait()
     return 0
 

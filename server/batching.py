@@ -22,6 +22,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -39,7 +40,7 @@ class _BatchAbandoned(Exception):
 
 @dataclass(eq=False)
 class PendingPlan:
-    """One admitted request, from admission until its result or error is set."""
+    """One admitted request, from admission until ``future`` holds its result or error."""
 
     model: ServedModel
     problem: Problem
@@ -51,10 +52,12 @@ class PendingPlan:
     started: float | None = None
     finished: float | None = None
     batch_size: int = 0
-    result: PlanResult | None = None
-    error: Exception | None = None
     left: Exception | None = None  # why the caller left, once it has
-    done: threading.Event = field(default_factory=threading.Event)
+    future: Future = field(default_factory=Future)  # the PlanResult, or the error that answers the caller
+
+    @property
+    def done(self) -> bool:
+        return self.future.done()
 
     def key(self) -> tuple:
         return (id(self.model), self.settings)
@@ -77,20 +80,18 @@ class PendingPlan:
         return None
 
     def finish(self, result: PlanResult | None = None, error: Exception | None = None) -> None:
-        if self.done.is_set():
-            return
-        self.result, self.error, self.finished = result, error, time.monotonic()
-        self.done.set()
+        """Answer the caller once: the first answer wins (a caller who left is answered at once)."""
+        with _FINISH_LOCK:
+            if self.future.done():
+                return
+            self.finished = time.monotonic()
+            if error is not None:
+                self.future.set_exception(error)
+            else:
+                self.future.set_result(result)
 
 
-@dataclass(eq=False)
-class _Job:
-    """Work other than a batch handed to the compute thread (loading and warming up a model)."""
-
-    fn: Callable[[], Any]
-    result: Any = None
-    error: BaseException | None = None
-    done: threading.Event = field(default_factory=threading.Event)
+_FINISH_LOCK = threading.Lock()  # finish() runs on the compute thread and on gRPC's callback threads
 
 
 class Batcher:
@@ -101,7 +102,7 @@ class Batcher:
         self.queue_size, self.window_s = queue_size, window_s
         self.max_batch, self.max_batch_candidates = max_batch, max_batch_candidates
         self._queue: list[PendingPlan] = []
-        self._jobs: list[_Job] = []
+        self._jobs: list[tuple[Callable[[], Any], Future]] = []
         self._admitted = 0  # queued + computing
         self._cond = threading.Condition()
         self._running = True
@@ -125,26 +126,22 @@ class Batcher:
         Batches queued meanwhile wait until it returns."""
         if threading.current_thread() is self._thread:
             return fn()
-        job = _Job(fn)
+        future: Future = Future()
         with self._cond:
             if not self._running:
                 raise Unavailable("the server is shutting down")
-            self._jobs.append(job)
+            self._jobs.append((fn, future))
             self._cond.notify()
-        job.done.wait()
-        if job.error is not None:
-            raise job.error
-        return job.result
+        return future.result()
 
     def _run_jobs(self) -> None:
         with self._cond:
             jobs, self._jobs = self._jobs, []
-        for job in jobs:
+        for fn, future in jobs:
             try:
-                job.result = job.fn()
+                future.set_result(fn())
             except BaseException as error:  # handed back to the caller of run()
-                job.error = error
-            job.done.set()
+                future.set_exception(error)
 
     def withdraw(self, pending: PendingPlan, deadline_passed: bool) -> None:
         """The caller left: answer it and free its slot now if it is still queued; a running batch notices
@@ -232,7 +229,7 @@ class Batcher:
         def between_steps(step: int, total: int) -> None:
             remaining = 0
             for pending in live:
-                if not pending.done.is_set():
+                if not pending.done:
                     reason = pending.gone()
                     if reason is not None:
                         pending.finish(error=reason)
@@ -255,7 +252,7 @@ class Batcher:
             return
         seconds = time.monotonic() - began
         for pending, result in zip(live, results, strict=True):
-            if pending.done.is_set():
+            if pending.done:
                 continue  # left during the batch; already answered
             if not pending.return_chunks:
                 result.chunks = None

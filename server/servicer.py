@@ -105,20 +105,16 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
             pending = self._pending(request, request_id, deadline)
 
             def caller_left() -> None:  # gRPC runs this when the RPC ends: done, cancelled or timed out
-                if not pending.done.is_set():
+                if not pending.done:
                     passed = deadline is not None and time.monotonic() >= deadline - DEADLINE_SLACK_S
                     self.batcher.withdraw(pending, deadline_passed=passed)
 
-            context.add_callback(caller_left)
             self.batcher.submit(pending)
-            while not pending.done.wait(0.25):
-                if not context.is_active():  # a safety net: the callback normally answers first
-                    caller_left()
-            if pending.error is not None:
-                raise pending.error
+            if not context.add_callback(caller_left):  # the RPC ended before the callback could be added
+                caller_left()
+            result = pending.future.result()  # the plan, or the error that answers the caller (raised here)
         except Exception as error:  # every failure is answered with a status code
             self._fail(context, error, request_id, "Plan")
-        result = pending.result
         log.info(
             "plan",
             extra={

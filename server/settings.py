@@ -60,6 +60,10 @@ class ServerSettings(BaseSettings):
     auth_reflection: bool = Field(True, description="with auth_token, also require it for reflection")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="log threshold")
     log_format: Literal["json", "text"] = Field("json", description="one JSON object per line, or plain text")
+    ports_file: Path | None = Field(
+        None,
+        description="once serving, write the bound ports here as JSON (for launchers that ask for port 0)",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> ServerSettings:

@@ -9,9 +9,6 @@ from __future__ import annotations
 
 import os
 import re
-import socket
-import subprocess
-import sys
 import threading
 import time
 import urllib.request
@@ -23,9 +20,9 @@ import pytest
 from conftest import build_model_dir
 
 from bench.soak import proc_status
-from client.client import PlannerClient, PlannerError
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
+from server.launch import ServerProcess
 
 pytestmark = pytest.mark.slow
 
@@ -37,12 +34,6 @@ REQUEST = pb.PlanRequest(
 )
 
 
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 def gauge(metrics_port: int, name: str) -> float:
     body = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read().decode()
     return float(re.search(rf"^{name} (\S+)$", body, re.M).group(1))
@@ -51,31 +42,11 @@ def gauge(metrics_port: int, name: str) -> float:
 @pytest.fixture
 def server_process(tmp_path):
     build_model_dir(tmp_path)
-    port, metrics_port = free_port(), free_port()
-    env = {
-        **os.environ,
-        "COMPDIFFUSER_MODELS": str(tmp_path),
-        "COMPDIFFUSER_PORT": str(port),
-        "COMPDIFFUSER_METRICS_PORT": str(metrics_port),
-        "COMPDIFFUSER_QUEUE_SIZE": str(QUEUE_SIZE),
-        "COMPDIFFUSER_COMPUTE_THREADS": "1",  # the other core generates the load
-        "COMPDIFFUSER_LOG_LEVEL": "WARNING",
-    }
-    process = subprocess.Popen([sys.executable, "-m", "server"], cwd=ROOT, env=env, stderr=subprocess.DEVNULL)
-    client = PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=0)
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if client.health() == "SERVING":
-                break
-        except PlannerError:  # not listening yet
-            pass
-        assert process.poll() is None and time.monotonic() < deadline, "server did not start"
-        time.sleep(0.2)
-    client.close()
+    # One compute thread: the other core generates the load.
+    server = ServerProcess(tmp_path, "--queue-size", str(QUEUE_SIZE), compute_threads=1).start()
+    process, port, metrics_port = server.process, server.port, server.metrics_port
     yield process, port, metrics_port
-    process.terminate()
-    process.wait(timeout=30)
+    server.stop(timeout=30)
 
 
 def closed_loop(stub, clients: int, seconds: float) -> tuple[float, list[float]]:

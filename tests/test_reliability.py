@@ -5,10 +5,7 @@ from __future__ import annotations
 import math
 import os
 import resource
-import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -24,6 +21,7 @@ from client.episodes import ReplanPolicy, run_episode
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 from server.app import PlanningServer
+from server.launch import ServerProcess
 from server.settings import ServerSettings
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -132,16 +130,9 @@ def test_episode_survives_a_server_killed_mid_episode(tmp_path):
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    env = {
-        **os.environ,
-        "COMPDIFFUSER_MODELS": str(tmp_path),
-        "COMPDIFFUSER_PORT": str(port),
-        "COMPDIFFUSER_METRICS": "false",
-        "COMPDIFFUSER_LOG_LEVEL": "WARNING",
-    }
 
     def launch():
-        return subprocess.Popen([sys.executable, "-m", "server"], cwd=ROOT, env=env, stderr=subprocess.DEVNULL)
+        return ServerProcess(tmp_path, port=port, metrics_port=None).start(wait=False)
 
     servers = [launch()]
     client = PlannerClient(f"127.0.0.1:{port}", model="tiny", timeout=60, wait_for_ready=True, reconnect_backoff=0.5)
@@ -155,8 +146,7 @@ def test_episode_survives_a_server_killed_mid_episode(tmp_path):
         def plan(self, *args, **kwargs):
             self.calls += 1
             if self.calls == 2:
-                servers[0].send_signal(signal.SIGKILL)
-                servers[0].wait()
+                servers[0].kill()
                 threading.Timer(1.5, lambda: servers.append(launch())).start()
             return client.plan(*args, **kwargs)
 
@@ -178,7 +168,6 @@ def test_episode_survives_a_server_killed_mid_episode(tmp_path):
         time.sleep(2.0)
         for server in servers:
             server.kill()
-            server.wait()
         client.close()
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -30,12 +29,12 @@ from client.client import (
     Unauthenticated,
     Unavailable,
 )
-from client.demo import serving_ports
 from client.episodes import run_episode
 from compdiffuser.types import TIMING_KEYS, PlanOptions
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 from server.app import PlanningServer
+from server.launch import ServerProcess
 from server.settings import ServerSettings, parse_settings
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -445,37 +444,17 @@ def test_inflight_request_finishes_on_the_version_it_started_with(server, repo):
 
 # -------------------------------------------------------------------------------- process lifecycle
 def test_sighup_reloads_a_new_version(repo):
-    env = {**os.environ, "COMPDIFFUSER_MODELS": str(repo)}
-    process = subprocess.Popen(
-        [sys.executable, "-m", "server", "--port", "0", "--no-metrics"],
-        cwd=ROOT,
-        env=env,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    server = ServerProcess(repo, metrics_port=None).start()
     try:
-        port = wait_for_port(process)
         build_model_dir(repo, name="tiny", version="v2", seed=5)
-        process.send_signal(signal.SIGHUP)
-        with PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=0) as c:
+        server.signal(signal.SIGHUP)
+        with PlannerClient(server.target, model="tiny", retries=0) as c:
             deadline = time.monotonic() + 30
             while c.get_model().version != "v2" and time.monotonic() < deadline:
                 time.sleep(0.1)
             assert c.get_model().version == "v2"
     finally:
-        process.terminate()
-        process.wait(timeout=30)
-
-
-def wait_for_ports(process: subprocess.Popen) -> tuple[int, int | None]:
-    for line in process.stderr:
-        if line.startswith("serving on"):
-            return serving_ports(line)
-    raise AssertionError("server did not start")
-
-
-def wait_for_port(process: subprocess.Popen) -> int:
-    return wait_for_ports(process)[0]
+        server.stop(timeout=30)
 
 
 def wait_until_in_flight(metrics_url: str, count: int = 1, timeout: float = 30.0) -> None:
@@ -490,34 +469,25 @@ def wait_until_in_flight(metrics_url: str, count: int = 1, timeout: float = 30.0
 
 
 def test_sigterm_completes_the_inflight_call(repo):
-    env = {**os.environ, "COMPDIFFUSER_MODELS": str(repo), "COMPDIFFUSER_LOG_FORMAT": "json"}
-    process = subprocess.Popen(
-        [sys.executable, "-m", "server", "--port", "0", "--metrics-port", "0", "--grace-seconds", "120"],
-        cwd=ROOT,
-        env=env,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    server = ServerProcess(repo, "--grace-seconds", "120", env={"COMPDIFFUSER_LOG_FORMAT": "json"}).start()
     try:
-        port, metrics_port = wait_for_ports(process)
         outcome = {}
 
         def long_plan():  # a few seconds of work, far inside the grace even on a loaded machine
-            with PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=0, timeout=120) as c:
+            with PlannerClient(server.target, model="tiny", retries=0, timeout=120) as c:
                 outcome["result"] = c.plan(START, GOAL, num_chunks=8, num_candidates=32, denoise_steps=20)
 
         worker = threading.Thread(target=long_plan)
         worker.start()
-        wait_until_in_flight(f"http://127.0.0.1:{metrics_port}/metrics")
-        process.send_signal(signal.SIGTERM)
+        wait_until_in_flight(f"http://127.0.0.1:{server.metrics_port}/metrics")
+        server.signal(signal.SIGTERM)
         worker.join(timeout=150)
         assert outcome["result"].trajectory.shape == (86, 2)
-        assert process.wait(timeout=60) == 0
-        with PlannerClient(f"127.0.0.1:{port}", model="tiny", retries=0, timeout=2) as c, pytest.raises(Unavailable):
+        assert server.process.wait(timeout=60) == 0
+        with PlannerClient(server.target, model="tiny", retries=0, timeout=2) as c, pytest.raises(Unavailable):
             c.plan(START, GOAL)
     finally:
-        process.kill()
-        process.wait()
+        server.kill()
 
 
 def test_settings_from_flags_and_environment(monkeypatch, tmp_path):
