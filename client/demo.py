@@ -25,6 +25,47 @@ from compdiffuser.mazes import get_maze, make_env
 from server.launch import ServerProcess
 
 
+def drive_model(target: str, info, episodes_per_task: int, seed: int, out: Path) -> tuple:
+    """One model's episodes through the server: one figure per task (its first episode), and the table row
+    (name, version, episodes, success %, plan p50 and p95 as the client measured them)."""
+    maze = get_maze(info.maze)
+    env = make_env(info.maze)
+    successes, latencies = [], []
+    tasks = range(1, len(maze.tasks) + 1)
+    try:
+        with (
+            PlannerClient(target, model=info.name, timeout=120) as remote,
+            tqdm(total=len(tasks) * episodes_per_task, desc=info.name, unit="ep") as bar,
+        ):
+            for task in tasks:
+                for episode in range(episodes_per_task):
+                    result = run_episode(remote, info.maze, task, episode_seed(seed, task, episode), env=env)
+                    successes.append(result.success)
+                    latencies.extend(result.plan_seconds)
+                    if episode == 0:
+                        draw(maze, info, task, result, out / f"{info.name}-task{task}.png")
+                    bar.update(1)
+    finally:
+        env.close()
+    p50, p95 = np.percentile(latencies, 50), np.percentile(latencies, 95)
+    return info.name, info.version, len(successes), 100 * np.mean(successes), p50, p95
+
+
+def draw(maze, info, task: int, result, path: Path) -> None:
+    outcome = "success" if result.success else "failure"
+    plot_plan(
+        maze,
+        result.plans[0][1],
+        result.start,
+        result.goal,
+        path,
+        executed=result.path,
+        waypoints=result.plan_waypoints[0],
+        title=f"{info.name} {info.version} task {task}: {outcome} (over gRPC, seed {result.seed}, "
+        f"route {result.settings.get('route', 'off')})",
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m client.demo", description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", type=Path, default=Path("models"), help="model repository")
@@ -35,56 +76,13 @@ def main(argv: list[str] | None = None) -> int:
 
     began = time.monotonic()
     server = ServerProcess(args.models, log_level="WARNING").start()
-    port = server.port
     print(f"server up on {server.target} after {time.monotonic() - began:.1f} s", file=sys.stderr)
-    rows = []
     try:
-        with PlannerClient(f"127.0.0.1:{port}", timeout=120) as client:
-            models = client.list_models()
-            if not models:
-                raise SystemExit(f"the server found no models under {args.models}/")
-            for info in models:
-                if info.maze not in ("medium", "large", "giant"):
-                    continue
-                maze = get_maze(info.maze)
-                env = make_env(info.maze)
-                remote = PlannerClient(f"127.0.0.1:{port}", model=info.name, timeout=120)
-                successes, latencies = [], []
-                tasks = range(1, len(maze.tasks) + 1)
-                with tqdm(total=len(tasks) * args.episodes_per_task, desc=info.name, unit="ep") as bar:
-                    for task in tasks:
-                        for episode in range(args.episodes_per_task):
-                            result = run_episode(
-                                remote, info.maze, task, episode_seed(args.seed, task, episode), env=env
-                            )
-                            successes.append(result.success)
-                            latencies.extend(result.plan_seconds)
-                            if episode == 0:
-                                plot_plan(
-                                    maze,
-                                    result.plans[0][1],
-                                    result.start,
-                                    result.goal,
-                                    args.out / f"{info.name}-task{task}.png",
-                                    executed=result.path,
-                                    waypoints=result.plan_waypoints[0],
-                                    title=f"{info.name} {info.version} task {task}: "
-                                    f"{'success' if result.success else 'failure'} (over gRPC, seed {result.seed}, "
-                                    f"route {result.settings.get('route', 'off')})",
-                                )
-                            bar.update(1)
-                remote.close()
-                env.close()
-                rows.append(
-                    (
-                        info.name,
-                        info.version,
-                        len(successes),
-                        100 * np.mean(successes),
-                        np.percentile(latencies, 50),
-                        np.percentile(latencies, 95),
-                    )
-                )
+        with PlannerClient(server.target, timeout=120) as client:
+            models = [info for info in client.list_models() if info.maze in ("medium", "large", "giant")]
+        if not models:
+            raise SystemExit(f"the server found no maze models under {args.models}/")
+        rows = [drive_model(server.target, info, args.episodes_per_task, args.seed, args.out) for info in models]
     finally:
         server.stop()  # SIGTERM: the server finishes what is in flight and exits
 

@@ -85,7 +85,7 @@ def check_row(planner: Planner, maze: MazeSpec, pairs: list[tuple], chunks: int 
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m client.wallcheck", description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", type=Path, required=True, help="models/<name> or models/<name>/<version>")
     parser.add_argument("--modes", nargs="+", default=None, help="composition modes (default: the model's)")
@@ -102,6 +102,38 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--seed", type=int, default=0, help="draws the problems")
     parser.add_argument("--json", type=Path, default=None)
+    return parser
+
+
+def problem_rows(args: argparse.Namespace, maze) -> list[tuple[str, list[tuple], int | None, float | None]]:
+    """(label, problems, chunks, route spacing) of every row: cell-distance rows, task rows, per spacing."""
+    rng = np.random.default_rng(args.seed)
+    rows: list[tuple[str, list[tuple], int | None]] = [
+        (f"d{d}:n{n}", cell_pairs(maze, d, args.problems, rng), n) for d, n in args.cell_distances
+    ]
+    if args.tasks:
+        for task in range(1, len(maze.tasks) + 1):
+            rows.append((f"task{task}", [maze.tasks[task - 1]] * args.problems, args.num_chunks))
+    if not args.route_spacings:
+        return [(label, pairs, chunks, None) for label, pairs, chunks in rows]
+    return [
+        (f"{label}@s{spacing:g}", pairs, chunks, spacing)
+        for spacing in args.route_spacings
+        for label, pairs, chunks in rows
+    ]
+
+
+def print_table(report: dict, modes: list, labels: list[str], problems: int) -> None:
+    print(f"{report['model']} {report['version']}: % of plans through a wall ({problems} problems per row)")
+    print("| mode | " + " | ".join(labels) + " |")
+    print("|---" * (len(labels) + 1) + "|")
+    for mode in modes:
+        cells = [f"{report['rows'][mode][label]['crossing_pct']:.0f}" for label in labels]
+        print(f"| {mode} | " + " | ".join(cells) + " |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
     args = parser.parse_args(argv)
     torch.set_num_threads(available_cpus())
     if args.problems < 1:
@@ -128,13 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     except PlanArgumentError as error:
         parser.error(str(error))
 
-    rng = np.random.default_rng(args.seed)
-    rows: list[tuple[str, list[tuple], int | None]] = [
-        (f"d{d}:n{n}", cell_pairs(maze, d, args.problems, rng), n) for d, n in args.cell_distances
-    ]
-    if args.tasks:
-        for task in range(1, len(maze.tasks) + 1):
-            rows.append((f"task{task}", [maze.tasks[task - 1]] * args.problems, args.num_chunks))
+    rows = problem_rows(args, maze)
 
     report = {
         "model": planner.name,
@@ -144,14 +170,6 @@ def main(argv: list[str] | None = None) -> int:
         "command": "python -m client.wallcheck " + " ".join(argv if argv is not None else sys.argv[1:]),
         "rows": {},
     }
-    if args.route_spacings:
-        rows = [
-            (f"{label}@s{spacing:g}", pairs, chunks, spacing)
-            for spacing in args.route_spacings
-            for label, pairs, chunks in rows
-        ]
-    else:
-        rows = [(label, pairs, chunks, None) for label, pairs, chunks in rows]
     defaults = planner.limits
     work = [(mode, row) for mode in modes for row in rows]
     for mode, (label, pairs, chunks, spacing) in tqdm(work, desc="wallcheck", unit="row"):
@@ -159,13 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         report["rows"].setdefault(mode, {})[label] = check_row(planner, maze, pairs, chunks, mode, **settings)
     planner.limits = defaults
 
-    print(f"{planner.name} {planner.version}: % of plans through a wall ({args.problems} problems per row)")
-    labels = [row[0] for row in rows]
-    print("| mode | " + " | ".join(labels) + " |")
-    print("|---" * (len(labels) + 1) + "|")
-    for mode in modes:
-        cells = [f"{report['rows'][mode][label]['crossing_pct']:.0f}" for label in labels]
-        print(f"| {mode} | " + " | ".join(cells) + " |")
+    print_table(report, modes, [row[0] for row in rows], args.problems)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n")

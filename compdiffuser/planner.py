@@ -183,7 +183,7 @@ class Planner:
 
         ``compute_dtype="bfloat16"`` runs the denoiser's convolutions and matmuls under bfloat16 autocast
         (weights and the sampler's arithmetic stay float32). It needs AMX / AVX512-BF16 to be fast at all, and
-        even with AMX the shipped models' default plans measured 0.88-0.91x float32 (docs/BENCHMARKS.md)."""
+        even with AMX it measured slower than float32 on the shipped models (docs/BENCHMARKS.md has the figures)."""
         directory = Path(directory)
         if not directory.is_dir():
             raise ModelLoadError(f"{directory}: not a directory")

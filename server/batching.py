@@ -11,9 +11,8 @@ The compute thread is the only thread of the server that runs PyTorch: model loa
 to it too (``run``), between batches. With OpenMP (the CPU wheels), every thread that runs a parallel
 region keeps a team of worker threads for as long as it lives; once two such teams exist on a machine with
 fewer cores than their threads, OpenMP stops spinning at its barriers and every parallel region pays for
-a sleep and a wake-up. Measured on 2 cores with `python -m bench.service_overhead` before this was done
-(`results/bench/before-compute-thread-fix.txt`): the default medium plan took 1.69 s served against 0.70 s
-in process. `tests/test_batching.py::test_torch_runs_only_on_the_compute_thread` guards it.
+a sleep and a wake-up (docs/BENCHMARKS.md, "Service overhead", has what that cost before this was done).
+`tests/test_batching.py::test_torch_runs_only_on_the_compute_thread` guards it.
 """
 
 from __future__ import annotations
