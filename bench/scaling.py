@@ -81,6 +81,41 @@ def one_model_repository(models: Path, name: str, into: Path) -> Path:
     return into
 
 
+def measure_replicas(haproxy: str, scratch: Path, count: int, threads: int, args) -> list[dict]:
+    """``count`` replicas of ``threads`` threads behind the proxy: one row per workload."""
+    replicas = [Replica(scratch / "models", compute_threads=threads).start() for _ in range(count)]
+    config = scratch / f"haproxy-{count}.cfg"
+    config.write_text(render_haproxy_config(replicas))
+    proxy = None
+    rows = []
+    try:
+        for replica in replicas:
+            status, body = replica.wait_until_answering()
+            if status != 200:
+                raise SystemExit(f"replica {replica.address} is not ready: {body}")
+        proxy = HAProxy(haproxy, config)
+        proxy.wait_for_states({f"r{i}": "UP" for i in range(count)})
+        with PlannerClient(proxy.target, model=args.model) as probe:
+            maze = probe.get_model().maze
+        for workload in args.plans:
+            time.sleep(1.0)  # let the last row's threads settle
+            before = [r.plans() for r in replicas]
+            result = closed_loop(proxy.target, args.model, maze, args.callers, args.seconds, WORKLOADS[workload])
+            share = [r.plans() - b for r, b in zip(replicas, before, strict=True)]
+            rows.append({"replicas": count, "threads": threads, "plan": workload, **result, "per_replica": share})
+            print(
+                f"{count} replica(s) × {threads} thread(s), {workload}: {result['requests_per_s']:.2f} req/s, "
+                f"p50 {result['p50_s']:.3f} s, p99 {result['p99_s']:.3f} s, per replica {share}",
+                flush=True,
+            )
+    finally:
+        if proxy is not None:
+            proxy.stop()
+        for replica in replicas:
+            replica.stop()
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.scaling", description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", type=Path, default=Path("models"))
@@ -95,45 +130,13 @@ def main(argv: list[str] | None = None) -> int:
     haproxy = shutil.which("haproxy")
     if haproxy is None:
         raise SystemExit("haproxy is not installed (`apt-get install haproxy`)")
-    maze = None
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="bench-scaling-") as scratch:
-        repository = one_model_repository(args.models, args.model, Path(scratch))
+        (Path(scratch) / "models").mkdir()
+        one_model_repository(args.models, args.model, Path(scratch) / "models")
         for count in args.replicas:
             threads = args.threads_per_replica or max(1, available_cpus() // count)
-            replicas = [Replica(repository, compute_threads=threads).start() for _ in range(count)]
-            config = Path(scratch) / f"haproxy-{count}.cfg"
-            config.write_text(render_haproxy_config(replicas))
-            proxy = None
-            try:
-                for replica in replicas:
-                    status, body = replica.wait_until_answering()
-                    if status != 200:
-                        raise SystemExit(f"replica {replica.address} is not ready: {body}")
-                proxy = HAProxy(haproxy, config)
-                proxy.wait_for_states({f"r{i}": "UP" for i in range(count)})
-                if maze is None:
-                    with PlannerClient(proxy.target, model=args.model) as probe:
-                        maze = probe.get_model().maze
-                for workload in args.plans:
-                    time.sleep(1.0)  # let the last row's threads settle
-                    before = [r.plans() for r in replicas]
-                    plan = WORKLOADS[workload]
-                    result = closed_loop(proxy.target, args.model, maze, args.callers, args.seconds, plan)
-                    share = [r.plans() - b for r, b in zip(replicas, before, strict=True)]
-                    row = {"replicas": count, "threads": threads, "plan": workload, **result, "per_replica": share}
-                    rows.append(row)
-                    print(
-                        f"{count} replica(s) × {threads} thread(s), {workload}: {result['requests_per_s']:.2f} req/s, "
-                        f"p50 {result['p50_s']:.3f} s, p99 {result['p99_s']:.3f} s, per replica {share}",
-                        flush=True,
-                    )
-            finally:
-                if proxy is not None:
-                    proxy.stop()
-                for replica in replicas:
-                    replica.stop()
-
+            rows += measure_replicas(haproxy, Path(scratch), count, threads, args)
     cpus = available_cpus()
     print(
         f"\n{args.model}, {args.callers} closed-loop callers through haproxy, {args.seconds:.0f} s per row, {cpus} CPUs"
