@@ -40,10 +40,6 @@ class Replica(ServerProcess):
             models, port=free_port(), metrics_port=free_port(), compute_threads=compute_threads, env=extra_env
         )
 
-    @property
-    def address(self) -> str:
-        return self.target
-
     def start(self, timeout: float = 300.0, wait: bool = False) -> Replica:
         """Launch without waiting (``wait_until_answering`` waits), so that replicas load side by side."""
         super().start(timeout, wait)
@@ -60,16 +56,10 @@ class Replica(ServerProcess):
             return 0, str(error)
 
     def wait_until_answering(self, timeout: float = 300) -> tuple[int, str]:
-        """Block until the first load has finished and /ready answers 200 or 503; returns the answer."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.process is None or self.process.poll() is not None:
-                raise RuntimeError(f"replica {self.address} exited")
-            status, body = self.ready()
-            if status in (200, 503) and "warming up" not in body:
-                return status, body
-            time.sleep(0.2)
-        raise TimeoutError(f"replica {self.address} did not finish loading within {timeout} s")
+        """Block until the first load has finished (the server writes its ports file only then), and
+        return what ``/ready`` answers: 200, or 503 with the reason."""
+        self.wait_started(timeout)
+        return self.ready()
 
     def plans(self) -> float:
         """Plan calls this replica has answered, from its own /metrics."""
@@ -89,7 +79,7 @@ def render_haproxy_config(servers: list[Replica], source: Path = HAPROXY_CONFIG)
     block = re.search(r"^ *# servers:begin\n.*?^ *# servers:end\n", text, re.M | re.S)
     if block is None:
         raise ValueError(f"{source} lost its servers:begin / servers:end markers")
-    lines = "".join(f"    server r{i} {r.address} port {r.metrics_port}\n" for i, r in enumerate(servers))
+    lines = "".join(f"    server r{i} {r.target} port {r.metrics_port}\n" for i, r in enumerate(servers))
     return text[: block.start()] + lines + text[block.end() :]
 
 

@@ -17,59 +17,17 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import statistics
 import tempfile
-import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 from bench import write_report
 from bench.replicas import HAProxy, Replica, render_haproxy_config
-from client.client import PlannerClient
-from compdiffuser.mazes import get_maze
+from bench.throughput import closed_loop
+from client.client import MAX_RETRIES, PlannerClient
 from compdiffuser.runtime import available_cpus
 
 WORKLOADS = {"default": {}, "gsc": {"route": "off", "mode": "gsc"}}
-
-
-def closed_loop(target: str, model: str, maze: str, callers: int, seconds: float, plan: dict) -> dict:
-    start, goal = get_maze(maze).task_xy(1)
-    latencies: list[float] = []
-    errors: list[str] = []
-    lock = threading.Lock()
-    stop_at = time.monotonic() + seconds
-
-    def caller(index: int) -> None:
-        with PlannerClient(target, model=model, timeout=300) as client:
-            seed = index * 100_000
-            while time.monotonic() < stop_at:
-                began = time.perf_counter()
-                try:
-                    client.plan(start, goal, seed=seed, return_chunks=False, **plan)
-                except Exception as error:  # counted and reported
-                    with lock:
-                        errors.append(type(error).__name__)
-                    continue
-                with lock:
-                    latencies.append(time.perf_counter() - began)
-                seed += 1
-
-    began = time.monotonic()
-    threads = [threading.Thread(target=caller, args=(i,)) for i in range(callers)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    elapsed = time.monotonic() - began
-    return {
-        "requests": len(latencies),
-        "errors": len(errors),
-        "requests_per_s": len(latencies) / elapsed,
-        "p50_s": statistics.median(latencies) if latencies else float("nan"),
-        "p99_s": float(np.percentile(latencies, 99)) if latencies else float("nan"),
-    }
 
 
 def one_model_repository(models: Path, name: str, into: Path) -> Path:
@@ -92,7 +50,7 @@ def measure_replicas(haproxy: str, scratch: Path, count: int, threads: int, args
         for replica in replicas:
             status, body = replica.wait_until_answering()
             if status != 200:
-                raise SystemExit(f"replica {replica.address} is not ready: {body}")
+                raise SystemExit(f"replica {replica.target} is not ready: {body}")
         proxy = HAProxy(haproxy, config)
         proxy.wait_for_states({f"r{i}": "UP" for i in range(count)})
         with PlannerClient(proxy.target, model=args.model) as probe:
@@ -100,7 +58,8 @@ def measure_replicas(haproxy: str, scratch: Path, count: int, threads: int, args
         for workload in args.plans:
             time.sleep(1.0)  # let the last row's threads settle
             before = [r.plans() for r in replicas]
-            result = closed_loop(proxy.target, args.model, maze, args.callers, args.seconds, WORKLOADS[workload])
+            plan = WORKLOADS[workload]  # through the proxy, with the client's retries as a controller has them
+            result = closed_loop(proxy.target, args.model, maze, args.callers, args.seconds, plan, retries=MAX_RETRIES)
             share = [r.plans() - b for r, b in zip(replicas, before, strict=True)]
             rows.append({"replicas": count, "threads": threads, "plan": workload, **result, "per_replica": share})
             print(

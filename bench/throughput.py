@@ -25,7 +25,12 @@ from compdiffuser.mazes import get_maze
 from server.launch import ServerProcess
 
 
-def closed_loop(target: str, model: str, maze: str, clients: int, seconds: float) -> dict:
+def closed_loop(
+    target: str, model: str, maze: str, clients: int, seconds: float, plan: dict | None = None, retries: int = 0
+) -> dict:
+    """``clients`` threads, each its own ``PlannerClient`` (its own connection), planning task 1 back to back
+    for ``seconds`` (``plan``: options of every request; ``retries``: the client's gRPC retries, 0 so that
+    every failure is counted). Seeds are fixed: caller i plans with seeds i·100000, i·100000 + 1, ..."""
     start, goal = get_maze(maze).task_xy(1)
     latencies: list[float] = []
     errors: list[str] = []
@@ -33,12 +38,12 @@ def closed_loop(target: str, model: str, maze: str, clients: int, seconds: float
     stop_at = time.monotonic() + seconds
 
     def client_loop(index: int) -> None:
-        with PlannerClient(target, model=model, timeout=120, retries=0) as client:
+        with PlannerClient(target, model=model, timeout=300, retries=retries) as client:
             seed = index * 100_000
             while time.monotonic() < stop_at:
                 began = time.perf_counter()
                 try:
-                    client.plan(start, goal, seed=seed, return_chunks=False)
+                    client.plan(start, goal, seed=seed, return_chunks=False, **(plan or {}))
                 except Exception as error:  # counted, reported
                     with lock:
                         errors.append(type(error).__name__)

@@ -181,7 +181,7 @@ class PlannerClient:
         if health_check is None:
             several = self.target.startswith(("ipv4:", "ipv6:")) and "," in self.target
             health_check = several or self.target.startswith("dns:")
-        self.timeout, self.retries, self.wait_for_ready = timeout, retries, wait_for_ready
+        self.timeout, self.wait_for_ready = timeout, wait_for_ready
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         options = [
             ("grpc.max_send_message_length", max_message_bytes),

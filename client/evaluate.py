@@ -119,11 +119,8 @@ def evaluate(
     if not set(tasks) <= set(range(1, len(maze.tasks) + 1)):
         raise SystemExit(f"--tasks: expected task ids 1..{len(maze.tasks)}, got {tasks}")
     options = options or PlanOptions()
-    done = (
-        {(e["record"]["seed"], e["record"]["task"], e["record"]["episode"]): e for e in journal.entries}
-        if (journal is not None)
-        else {}
-    )
+    entries = journal.entries if journal is not None else []
+    done = {(e["record"]["seed"], e["record"]["task"], e["record"]["episode"]): e for e in entries}
     runs = _Runs(facts, maze, figures, control, seeds[0])
     env = make_env(facts.maze)
     total = len(seeds) * len(tasks) * episodes_per_task
@@ -444,8 +441,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     if not args.target:
         # A monolithic model has no condition to guide (method.md §6.1): no weight, rather than the manifest's.
-        guided = planner.limits_under().default_guidance_weight is not None
-        report["guidance_weight"] = resolved.guidance_weight if guided else None
+        report["guidance_weight"] = resolved.guidance_weight if planner.architecture.guided else None
         report["compute_dtype"] = args.compute_dtype
     report["command"] = "python -m client.evaluate " + " ".join(argv if argv is not None else sys.argv[1:])
     print_report(report)

@@ -28,6 +28,8 @@ class Architecture:
     description: str  # for model cards
     modes: tuple[Mode, ...]
     config_type: type  # the network's config class (DenoiserConfig / MonolithicConfig)
+    config_section: str  # its section of a training config (``[denoiser]`` / ``[monolithic]``)
+    rounds_length: bool  # the plan's length is rounded up to a multiple of the U-Net's downsampling
     guided: bool  # has a classifier-free guidance weight
     composes: bool  # samples chunks and composes them: modes, candidates ranked by junctions, blending
     routes: bool  # can plan along a route graph
@@ -37,7 +39,7 @@ class Architecture:
 
     def config_of(self, train_config) -> DenoiserConfig | MonolithicConfig:
         """This architecture's network section of a ``TrainConfig``."""
-        return train_config.denoiser if self is CHUNK else train_config.monolithic
+        return getattr(train_config, self.config_section)
 
     def build(self, state_dim: int, horizon: int, overlap: int, config) -> torch.nn.Module:
         return self._build(state_dim, horizon, overlap, config)
@@ -52,7 +54,7 @@ class Architecture:
     def plan_frames(self, geometry, denoiser: torch.nn.Module, num_chunks: int) -> int:
         """Frames of a merged plan of ``num_chunks`` chunks' length (a monolithic U-Net rounds it up)."""
         frames = geometry.plan_length(num_chunks)
-        if self is MONOLITHIC:
+        if self.rounds_length:
             multiple = denoiser.unet.length_multiple
             frames = math.ceil(frames / multiple) * multiple
         return frames
@@ -89,10 +91,6 @@ class Architecture:
         )
 
 
-def _compose(network, sampler, starts, goals, n, mode, steps, noise, weight, on_step, refine):
-    return compose(network, sampler, starts, goals, n, mode, steps, noise, weight, on_step, refine)
-
-
 def _one_sample(network, sampler, starts, goals, n, mode, steps, noise, weight, on_step, refine):
     return sample_monolithic(network, sampler, starts, goals, steps, noise, on_step, refine)[None]
 
@@ -102,6 +100,8 @@ CHUNK = Architecture(
     description="CompDiffuser chunk denoiser",
     modes=CHUNK_MODES,
     config_type=DenoiserConfig,
+    config_section="denoiser",
+    rounds_length=False,
     guided=True,
     composes=True,
     routes=True,
@@ -109,13 +109,15 @@ CHUNK = Architecture(
     _loss=lambda net, x0, schedule, gen, rows, overlap: chunk_denoiser_loss(
         net, x0, schedule, gen, rows=rows, overlap=overlap
     ),
-    _sample=_compose,
+    _sample=compose,  # takes exactly Architecture.sample's arguments
 )
 MONOLITHIC = Architecture(
     name="monolithic",
     description="Decision-Diffuser baseline (one monolithic denoiser, no composition)",
     modes=(Mode.MONOLITHIC,),
     config_type=MonolithicConfig,
+    config_section="monolithic",
+    rounds_length=True,
     guided=False,
     composes=False,
     routes=False,

@@ -19,35 +19,32 @@ import numpy as np
 from compdiffuser.errors import PlanArgumentError
 
 
-class Mode(StrEnum):
-    PARALLEL = "parallel"  # every chunk denoised together, conditioned on its neighbours' previous step
-    AUTOREGRESSIVE = "autoregressive"  # first to last within each step (the reference's default)
-    BACKWARD_AUTOREGRESSIVE = "backward_autoregressive"  # last to first
-    GSC = "gsc"  # baseline: score averaging over the overlaps, no neighbour conditioning
-    MONOLITHIC = "monolithic"  # Decision-Diffuser baseline models: one sample over the whole horizon
+class _Choice(StrEnum):
+    """A string enum whose ``parse`` refuses an unknown name with a ``PlanArgumentError`` naming the field."""
 
     @classmethod
-    def parse(cls, value: object, field_name: str = "mode") -> Mode:
+    def parse(cls, value: object, field_name: str):
         try:
             return cls(value)
         except ValueError:
             raise PlanArgumentError(field_name, f"one of {[m.value for m in cls]}", repr(value)) from None
 
 
+class Mode(_Choice):
+    PARALLEL = "parallel"  # every chunk denoised together, conditioned on its neighbours' previous step
+    AUTOREGRESSIVE = "autoregressive"  # first to last within each step (the reference's default)
+    BACKWARD_AUTOREGRESSIVE = "backward_autoregressive"  # last to first
+    GSC = "gsc"  # baseline: score averaging over the overlaps, no neighbour conditioning
+    MONOLITHIC = "monolithic"  # Decision-Diffuser baseline models: one sample over the whole horizon
+
+
 CHUNK_MODES = (Mode.PARALLEL, Mode.AUTOREGRESSIVE, Mode.BACKWARD_AUTOREGRESSIVE, Mode.GSC)
 
 
-class Route(StrEnum):
+class Route(_Choice):
     OFF = "off"  # plain composition from start to goal (the method as published)
     SEGMENTS = "segments"  # composed chunks between waypoints along the route graph
     DIRECT = "direct"  # the route graph's path itself, re-timed; no diffusion
-
-    @classmethod
-    def parse(cls, value: object, field_name: str = "route") -> Route:
-        try:
-            return cls(value)
-        except ValueError:
-            raise PlanArgumentError(field_name, f"one of {[r.value for r in cls]}", repr(value)) from None
 
 
 @dataclass(frozen=True)
@@ -69,9 +66,9 @@ class PlanOptions:
 
     def __post_init__(self) -> None:  # strings are accepted and kept as enum members
         if self.mode is not None and not isinstance(self.mode, Mode):
-            object.__setattr__(self, "mode", Mode.parse(self.mode))
+            object.__setattr__(self, "mode", Mode.parse(self.mode, "mode"))
         if self.route is not None and not isinstance(self.route, Route):
-            object.__setattr__(self, "route", Route.parse(self.route))
+            object.__setattr__(self, "route", Route.parse(self.route, "route"))
 
     @classmethod
     def of(cls, options: PlanOptions | None = None, **overrides) -> PlanOptions:
@@ -83,10 +80,6 @@ class PlanOptions:
         base = options if options is not None else cls()
         given = {name: value for name, value in overrides.items() if value is not None}
         return dataclasses.replace(base, **given) if given else base
-
-    def given(self) -> dict[str, object]:
-        """The fields that are set, by name (what a caller asked for)."""
-        return {name: getattr(self, name) for name in OPTION_FIELDS if getattr(self, name) is not None}
 
 
 OPTION_FIELDS = tuple(f.name for f in dataclasses.fields(PlanOptions))

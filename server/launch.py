@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -39,7 +40,7 @@ class ServerProcess:
         self.port, self.metrics_port = port, metrics_port
         self.compute_threads, self.env, self.log_level = compute_threads, env or {}, log_level
         self.process: subprocess.Popen | None = None
-        self._scratch = Path(tempfile.mkdtemp(prefix="compdiffuser-server-"))
+        self._scratch = Path(tempfile.mkdtemp(prefix="compdiffuser-server-"))  # removed once the process is gone
         self.log_path = self._scratch / "server.log"
 
     @property
@@ -53,6 +54,7 @@ class ServerProcess:
     def start(self, timeout: float = 300.0, wait: bool = True) -> ServerProcess:
         """Launch and block until the server has loaded its models and bound its ports (``wait=False``:
         return at once; ``wait_started`` blocks later, so that several servers load side by side)."""
+        self._scratch.mkdir(parents=True, exist_ok=True)
         ports_file = self._ports_file = self._scratch / "ports.json"
         ports_file.unlink(missing_ok=True)
         command = [sys.executable, "-m", "server", "--models", str(self.models), "--host", "127.0.0.1"]
@@ -75,10 +77,13 @@ class ServerProcess:
         deadline = time.monotonic() + timeout
         while not ports_file.exists():
             if self.process.poll() is not None:
-                raise RuntimeError(f"the server exited with code {self.process.returncode}:\n{self.log_tail()}")
+                tail = self.log_tail()
+                self._remove_scratch()
+                raise RuntimeError(f"the server exited with code {self.process.returncode}:\n{tail}")
             if time.monotonic() > deadline:
+                tail = self.log_tail()
                 self.kill()
-                raise TimeoutError(f"the server did not start within {timeout} s:\n{self.log_tail()}")
+                raise TimeoutError(f"the server did not start within {timeout} s:\n{tail}")
             time.sleep(0.05)
         ports = json.loads(ports_file.read_text())
         self.port, self.metrics_port = ports["port"], ports["metrics_port"]
@@ -100,15 +105,22 @@ class ServerProcess:
             return None
         self.signal(signal.SIGTERM)
         try:
-            return self.process.wait(timeout=timeout)
+            code = self.process.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             self.kill()
             return self.process.returncode
+        self._remove_scratch()
+        return code
 
     def kill(self) -> None:
         if self.process is not None and self.process.poll() is None:
             self.process.kill()
             self.process.wait()
+        self._remove_scratch()
+
+    def _remove_scratch(self) -> None:
+        """The log and the ports file go with the process; a later ``start`` makes the folder again."""
+        shutil.rmtree(self._scratch, ignore_errors=True)
 
     def __enter__(self) -> ServerProcess:
         return self.start() if self.process is None else self

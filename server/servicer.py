@@ -64,6 +64,7 @@ def model_info(model: ServedModel, settings: ServerSettings) -> pb.ModelInfo:
 class PlannerServicer(planner_pb2_grpc.PlannerServicer):
     def __init__(self, repository: ModelRepository, batcher: Batcher, settings: ServerSettings, reload):
         self.repository, self.batcher, self.settings = repository, batcher, settings
+        self.caps = caps(settings)
         self.reload = reload  # PlanningServer.reload: rescan, swap, update health and metrics
 
     # ---------------------------------------------------------------- helpers
@@ -89,7 +90,7 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
         model = self.repository.get(request.model, request.version)
         planner = model.planner
         options, seed = plan_options(request)
-        settings = planner.settings(options, caps(self.settings))
+        settings = planner.settings(options, self.caps)
         problem = planner.problem(list(request.start), list(request.goal), seed)
         if settings.route != Route.OFF:  # refuse an unroutable start or goal here, not inside a batch; found once
             problem = dataclasses.replace(problem, route=planner.route(problem.start, problem.goal))

@@ -114,14 +114,9 @@ def test_replicas_behind_haproxy(replicas, tmp_path):
     try:
         # HAProxy starts every server as UP until its checks say otherwise (`fall 2` at 500 ms): wait until
         # the broken replica and the empty slot have been checked DOWN, the healthy ones UP.
-        def settled():
-            states = proxy.states()
-            ups = [states.get(f"r{i}") for i in range(3)]
-            return ups == ["UP"] * 3 and states.get("r3") == "DOWN" and states.get("r4") == "DOWN"
+        proxy.wait_for_states({"r0": "UP", "r1": "UP", "r2": "UP", "r3": "DOWN", "r4": "DOWN"}, timeout=30)
 
-        wait_for(settled, 30, "haproxy never saw three replicas UP and the broken one and the empty slot DOWN")
-
-        with PlannerClient(f"127.0.0.1:{proxy.port}", model="tiny", timeout=20, backoff=0.05) as client:
+        with PlannerClient(proxy.target, model="tiny", timeout=20, backoff=0.05) as client:
             before = [r.plans() for r in healthy]
             results, errors = traffic(client, 30)
             assert not errors and all(r.trajectory.shape == (36, 2) for r in results)
@@ -132,13 +127,13 @@ def test_replicas_behind_haproxy(replicas, tmp_path):
             assert results, "no request succeeded while one replica of three was killed"
             assert all(e.code.name in ("UNAVAILABLE", "DEADLINE_EXCEEDED") for e in errors), errors
 
-            wait_for(lambda: proxy.states()["r1"].startswith("DOWN"), 10, "haproxy never marked the killed replica")
+            proxy.wait_for_states({"r1": "DOWN"}, timeout=10)  # its checks noticed the killed replica
             results, errors = traffic(client, 20)
             assert not errors and len(results) == 20
 
             pid = proxy.process.pid
             later.start()
-            wait_for(lambda: proxy.states()["r4"] == "UP", 60, "the replica started later never came UP")
+            proxy.wait_for_states({"r4": "UP"}, timeout=60)  # the replica started later came in
             before = later.plans()
             results, errors = traffic(client, 30)
             assert not errors and later.plans() - before >= 5  # it joined; nothing was restarted
@@ -151,7 +146,7 @@ def test_replicas_behind_haproxy(replicas, tmp_path):
 # -------------------------------------------------------------------------------- client-side balancing
 def test_replicas_behind_client_side_balancing(replicas):
     healthy, broken, later = replicas
-    addresses = [r.address for r in [*healthy, broken, later]]
+    addresses = [r.target for r in [*healthy, broken, later]]
     with PlannerClient(addresses, model="tiny", timeout=20, backoff=0.05, reconnect_backoff=0.5) as client:
         assert client.target.startswith("ipv4:127.0.0.1:")
         before = [r.plans() for r in healthy]
