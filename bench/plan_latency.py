@@ -37,7 +37,7 @@ from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.mazes import get_maze
 from compdiffuser.networks import ChunkDenoiser, DenoiserConfig
 from compdiffuser.planner import Planner
-from compdiffuser.runtime import available_cpus, inference_shortcuts
+from compdiffuser.runtime import available_cpus, inference_shortcuts, matmul_peak
 
 CHUNKS = (1, 2, 4, 8, 12, 16)
 CANDIDATES = (1, 5, 10, 40)
@@ -100,16 +100,6 @@ def time_batch(planner: Planner, problems: int) -> float:
 
 def summary(samples: list[float]) -> dict:
     return {"p50_s": statistics.median(samples), "p95_s": float(np.percentile(samples, 95)), "n": len(samples)}
-
-
-def matmul_peak(seconds: float = 1.0, size: int = 1024) -> float:
-    a, b = torch.randn(size, size), torch.randn(size, size)
-    a @ b
-    count, began = 0, time.perf_counter()
-    while time.perf_counter() - began < seconds:
-        a @ b
-        count += 1
-    return 2 * size**3 * count / (time.perf_counter() - began)
 
 
 def plan_flops(planner: Planner, **settings) -> int:

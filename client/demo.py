@@ -66,6 +66,19 @@ def draw(maze, info, task: int, result, path: Path) -> None:
     )
 
 
+def _machine() -> str:
+    """The machine's measured fp32 matmul peak, so that the latencies below compare with other machines'
+    (the server ran here, on the same CPUs). Measured after the server stopped, with as many threads."""
+    try:
+        import torch
+
+        from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
+    except ImportError:
+        return "machine: matmul peak not measured (PyTorch is not installed beside the client)"
+    torch.set_num_threads(available_cpus())
+    return machine_line(matmul_peak())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m client.demo", description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", type=Path, default=Path("models"), help="model repository")
@@ -86,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         server.stop()  # SIGTERM: the server finishes what is in flight and exits
 
+    print(_machine())
     header = f"{'model':<26} {'version':>7} {'episodes':>8} {'success %':>9} {'plan p50 s':>10} {'plan p95 s':>10}"
     print(header)
     print("-" * len(header))

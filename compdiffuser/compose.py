@@ -46,17 +46,18 @@ def _chunk_conditions(
     rows, horizon, dim = chunks[k].shape
     first, last = k == 0, k == n - 1
     zeros = chunks[k].new_zeros(rows, overlap, dim)
+    device = chunks[k].device
     start_overlap = zeros if first else chunks[k - 1][:, horizon - overlap :]
     end_overlap = zeros if last else chunks[k + 1][:, :overlap]
     return ChunkConditions(
         start_overlap=start_overlap,
-        start_t=torch.full((rows,), start_level, dtype=torch.long),
-        use_start=torch.full((rows,), use_overlaps and not first),
+        start_t=torch.full((rows,), start_level, dtype=torch.long, device=device),
+        use_start=torch.full((rows,), use_overlaps and not first, device=device),
         end_overlap=end_overlap,
-        end_t=torch.full((rows,), end_level, dtype=torch.long),
-        use_end=torch.full((rows,), use_overlaps and not last),
-        start_inpainted=torch.full((rows,), first),
-        end_inpainted=torch.full((rows,), last),
+        end_t=torch.full((rows,), end_level, dtype=torch.long, device=device),
+        use_end=torch.full((rows,), use_overlaps and not last, device=device),
+        start_inpainted=torch.full((rows,), first, device=device),
+        end_inpainted=torch.full((rows,), last, device=device),
     )
 
 
@@ -99,7 +100,7 @@ def compose(
     def update(indices: list[int], conditions: list[ChunkConditions], t: int, t_prev: int, guided: bool):
         x_in = torch.cat([inpaint(k, chunks[k]) for k in indices])
         cond = ChunkConditions.cat(conditions)
-        t_vec = torch.full((x_in.shape[0],), t, dtype=torch.long)
+        t_vec = torch.full((x_in.shape[0],), t, dtype=torch.long, device=x_in.device)
         if guided:
             x0 = guided_x0(model, x_in, t_vec, cond, guidance_weight)
         else:
@@ -178,7 +179,7 @@ def sample_monolithic(
         if on_step is not None:
             on_step(index, len(pairs))
         x[:, 0], x[:, -1] = starts, goals
-        t_vec = torch.full((x.shape[0],), t, dtype=torch.long)
+        t_vec = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
         x0 = model(x, t_vec).clamp(-1.0, 1.0)
         x = sampler.step(x, x0 if refine_x0 is None else refine_x0(x0), t, t_prev)
     x[:, 0], x[:, -1] = starts, goals
@@ -189,7 +190,7 @@ def junction_scores(chunks: torch.Tensor, overlap: int) -> torch.Tensor:
     """Overlap inconsistency of every candidate: the sum over junctions of the mean squared difference
     between the two chunks' copies of the shared frames (world units). chunks: (n, rows, H, D) -> (rows,)."""
     if chunks.shape[0] < 2:
-        return torch.zeros(chunks.shape[1])
+        return chunks.new_zeros(chunks.shape[1])
     tails, heads = chunks[:-1, :, -overlap:], chunks[1:, :, :overlap]
     return ((tails - heads) ** 2).mean(dim=(2, 3)).sum(dim=0)
 

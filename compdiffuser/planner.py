@@ -46,7 +46,7 @@ from compdiffuser.mazes import get_maze
 from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser
 from compdiffuser.obstacles import ClearanceField
 from compdiffuser.routes import ROUTES_FILE, GraphRoute, RouteGraph, interpolate_at, retime, waypoints_along
-from compdiffuser.runtime import PLANNING_THREADS
+from compdiffuser.runtime import PLANNING_THREADS, resolve_device
 from compdiffuser.types import TIMING_KEYS, Mode, PlanOptions, PlanResult, Route
 from compdiffuser.windows import Normalizer, WindowGeometry
 
@@ -75,17 +75,17 @@ COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
 class BFloat16Autocast:
-    """A denoiser run under CPU bfloat16 autocast, its output handed back in float32 so that guidance and
-    the DDIM step stay in float32. Attributes (``overlap``, ...) are the wrapped network's."""
+    """A denoiser run under bfloat16 autocast on its device, its output handed back in float32 so that
+    guidance and the DDIM step stay in float32. Attributes (``overlap``, ...) are the wrapped network's."""
 
-    def __init__(self, network: torch.nn.Module):
-        self.network = network
+    def __init__(self, network: torch.nn.Module, device_type: str = "cpu"):
+        self.network, self.device_type = network, device_type
 
     def __getattr__(self, name: str):
         return getattr(self.network, name)
 
     def __call__(self, *args) -> torch.Tensor:
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with torch.autocast(self.device_type, dtype=torch.bfloat16):
             return self.network(*args).float()
 
 
@@ -154,16 +154,20 @@ class Planner:
         invdyn: InverseDynamics,
         directory: Path | None = None,
         compute_dtype: str = "float32",
+        device: str = "cpu",
     ):
         if compute_dtype not in COMPUTE_DTYPES:
             raise ValueError(f"compute_dtype: expected one of {list(COMPUTE_DTYPES)}, got {compute_dtype!r}")
         self.compute_dtype = compute_dtype
+        self.device = resolve_device(device)  # where the denoiser runs; everything else stays on the CPU
         self.manifest = manifest
         self.architecture = architecture(manifest.architecture)  # what the network is, chosen once
         self.directory = directory
-        self.denoiser = denoiser.eval()
+        self.denoiser = denoiser.eval().to(self.device)
         # What the sampler calls: the denoiser itself, or the denoiser under bfloat16 autocast.
-        self._network = BFloat16Autocast(self.denoiser) if compute_dtype == "bfloat16" else self.denoiser
+        self._network = (
+            BFloat16Autocast(self.denoiser, self.device.type) if compute_dtype == "bfloat16" else self.denoiser
+        )
         self.invdyn = invdyn.eval()
         self.normalizer = Normalizer(tuple(manifest.normalizer.low), tuple(manifest.normalizer.high))
         g = manifest.geometry
@@ -178,8 +182,13 @@ class Planner:
 
     # ---------------------------------------------------------------- loading
     @classmethod
-    def load(cls, directory: str | Path, compute_dtype: str = "float32") -> Planner:
+    def load(cls, directory: str | Path, compute_dtype: str = "float32", device: str = "cpu") -> Planner:
         """Load and verify ``models/<name>/<version>/``; raises ``ModelLoadError`` naming the bad file.
+
+        ``device``: where the denoiser runs, ``cpu`` (the default), ``cuda`` / ``cuda:N`` or ``auto`` (a GPU
+        when PyTorch sees one). Only the denoising loop moves: noise is drawn on the CPU from each problem's
+        seed whatever the device (so a seed means the same starting noise everywhere), and ranking,
+        blending, the route and inverse dynamics stay on the CPU, where they cost a few milliseconds.
 
         ``compute_dtype="bfloat16"`` runs the denoiser's convolutions and matmuls under bfloat16 autocast
         (weights and the sampler's arithmetic stay float32). It needs AMX / AVX512-BF16 to be fast at all, and
@@ -199,7 +208,7 @@ class Planner:
         invdyn = InverseDynamics(manifest.state_dim, manifest.action_dim, manifest.invdyn)
         load_weights(directory / PLANNER_WEIGHTS, denoiser)
         load_weights(directory / INVDYN_WEIGHTS, invdyn)
-        planner = cls(manifest, denoiser, invdyn, directory, compute_dtype)
+        planner = cls(manifest, denoiser, invdyn, directory, compute_dtype, device)
         if ROUTES_FILE in manifest.files:
             try:
                 planner.routes = RouteGraph.load(directory / ROUTES_FILE, manifest.state_dim)
@@ -465,7 +474,8 @@ class Planner:
     ) -> torch.Tensor:
         """One denoising pass over rows of world-unit ``starts``/``goals`` (rows, D), the candidates already
         repeated; returns world-unit chunks (n, rows, H, D) with the endpoints written exactly."""
-        starts_n, goals_n = self.normalizer.normalize(starts), self.normalizer.normalize(goals)
+        device = self.device
+        starts_n, goals_n = self.normalizer.normalize(starts).to(device), self.normalizer.normalize(goals).to(device)
         refine = self._obstacle_refiner(settings.obstacle_guidance) if settings.obstacle_guidance > 0 else None
         samples = self.architecture.sample(
             self._network,
@@ -475,12 +485,12 @@ class Planner:
             settings.num_chunks,
             settings.mode,
             settings.denoise_steps,
-            noise,
+            noise.to(device),
             settings.guidance_weight,
             on_step,
             refine,
         )
-        world = self.normalizer.unnormalize(samples)
+        world = self.normalizer.unnormalize(samples.cpu())
         # The normalize/unnormalize round trip moves the endpoints by float rounding; put them back exactly.
         world[0, :, 0] = starts
         world[-1, :, -1] = goals
@@ -604,9 +614,9 @@ class Planner:
     def _obstacle_refiner(self, weight: float) -> X0Refiner:
         field, margin, normalizer = self.clearance, self.limits.obstacle_margin, self.normalizer
 
-        def refine(x0: torch.Tensor) -> torch.Tensor:
-            world = field.project(normalizer.unnormalize(x0), margin, weight)
-            return normalizer.normalize(world).clamp(-1.0, 1.0)
+        def refine(x0: torch.Tensor) -> torch.Tensor:  # on the CPU, where the field lives
+            world = field.project(normalizer.unnormalize(x0.cpu()), margin, weight)
+            return normalizer.normalize(world).clamp(-1.0, 1.0).to(x0.device)
 
         return refine
 

@@ -92,3 +92,53 @@ def inference_shortcuts(mish: bool = True, skip_unused_encoders: bool = True) ->
         yield
     finally:
         SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders = previous
+
+
+def matmul_peak(seconds: float = 1.0, size: int = 1024) -> float:
+    """This process's fp32 matmul rate (FLOP/s) on its current torch threads: square ``size`` products for
+    about ``seconds``. Printed beside every latency a user sees, so that figures from two machines compare."""
+    import time
+
+    import torch
+
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b
+    count, began = 0, time.perf_counter()
+    while time.perf_counter() - began < seconds:
+        a @ b
+        count += 1
+    return 2 * size**3 * count / (time.perf_counter() - began)
+
+
+def machine_line(peak: float) -> str:
+    """One line naming the machine's measured compute, for the head of a benchmark's or the demo's table."""
+    return (
+        f"machine: fp32 matmul peak {peak / 1e9:.1f} GFLOP/s on {_torch_threads()} torch threads "
+        f"({available_cpus()} CPUs available)"
+    )
+
+
+DEVICES = ("cpu", "cuda", "auto")  # and "cuda:N"
+
+
+def resolve_device(name: str):
+    """The ``torch.device`` a planner computes on: ``cpu`` (the default everywhere), ``cuda`` / ``cuda:N``
+    (refused with a clear error where PyTorch sees no such GPU), or ``auto`` (the first GPU if there is one,
+    else the CPU)."""
+    import torch
+
+    text = str(name).strip().lower()
+    if text == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if text == "cpu":
+        return torch.device("cpu")
+    if text == "cuda" or (text.startswith("cuda:") and text[5:].isdigit()):
+        index = int(text[5:]) if ":" in text else 0
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if index >= count:
+            raise ValueError(
+                f"device: {name!r} asked for, but PyTorch sees {count} CUDA device(s)"
+                f"{' (this PyTorch build has no CUDA)' if torch.version.cuda is None else ''}; use 'cpu' or 'auto'"
+            )
+        return torch.device("cuda", index)
+    raise ValueError(f"device: expected 'cpu', 'cuda', 'cuda:N' or 'auto', got {name!r}")

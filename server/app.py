@@ -32,7 +32,11 @@ class PlanningServer:
         self.settings = settings
         self.metrics = ServiceMetrics()
         self.repository = ModelRepository(
-            settings.models, settings.pins, warmup=settings.warmup, compute_dtype=settings.compute_dtype
+            settings.models,
+            settings.pins,
+            warmup=settings.warmup,
+            compute_dtype=settings.compute_dtype,
+            device=settings.device,
         )
         self.health = health.HealthServicer(experimental_non_blocking=True)
         self.port: int | None = None

@@ -49,10 +49,15 @@ def _quote(text: str, limit: int = 64) -> str:
 
 class ModelRepository:
     def __init__(
-        self, root: Path, pins: dict[str, str] | None = None, warmup: bool = True, compute_dtype: str = "float32"
+        self,
+        root: Path,
+        pins: dict[str, str] | None = None,
+        warmup: bool = True,
+        compute_dtype: str = "float32",
+        device: str = "cpu",
     ):
         self.root = Path(root)
-        self.compute_dtype = compute_dtype
+        self.compute_dtype, self.device = compute_dtype, device
         self.pins = dict(pins or {})
         self.warmup = warmup
         # Where loading and warm-up run: the server hands them to its compute thread (``Batcher.run``), so
@@ -63,7 +68,7 @@ class ModelRepository:
 
     # ---------------------------------------------------------------- loading
     def _load(self, directory: Path) -> ServedModel:
-        planner = Planner.load(directory, compute_dtype=self.compute_dtype)
+        planner = Planner.load(directory, compute_dtype=self.compute_dtype, device=self.device)
         if planner.name != directory.parent.name or planner.version != directory.name:
             raise ModelLoadError(
                 f"{directory / 'manifest.json'}: names {planner.name}/{planner.version}, but the directory is "

@@ -10,7 +10,7 @@ import argparse
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 MIB = 1024 * 1024
@@ -41,6 +41,11 @@ class ServerSettings(BaseSettings):
         description="denoiser precision: bfloat16 autocast needs AMX or AVX512-BF16 to be fast, and even with "
         "AMX it measured slower than float32 on the shipped models (docs/BENCHMARKS.md)",
     )
+    device: str = Field(
+        "cpu",
+        description="where the denoisers run: cpu, cuda, cuda:N, or auto (a GPU when PyTorch sees one); the "
+        "route, ranking and inverse dynamics stay on the CPU",
+    )
     queue_size: int = Field(
         32, ge=1, description="admitted Plan requests waiting or computing; more get RESOURCE_EXHAUSTED"
     )
@@ -64,6 +69,14 @@ class ServerSettings(BaseSettings):
         None,
         description="once serving, write the bound ports here as JSON (for launchers that ask for port 0)",
     )
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, value: str) -> str:
+        from compdiffuser.runtime import resolve_device
+
+        resolve_device(value)  # refuses a malformed name or a GPU PyTorch does not see, naming the field
+        return value.strip().lower()
 
     @model_validator(mode="after")
     def _consistent(self) -> ServerSettings:

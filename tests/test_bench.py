@@ -103,9 +103,36 @@ def test_service_benchmarks_run(tmp_path, bench):
             "--json",
             str(out),
         ]
-        assert throughput.main(args) == 0
+        assert throughput.main([*args, "--ceiling-callers", "2", "--ceiling-repeats", "1"]) == 0
         report = json.loads(out.read_text())
         assert report["batching on"][0]["requests"] > 0 and report["batching off"][1]["errors"] == 0
+        assert report["ceiling"]["callers"] == 2 and report["ceiling"]["ceiling_per_s"] > 0
+        assert report["ceiling_ratio"] > 0 and report["single_ratio"] > 0
+
+
+def test_controller_loop_runs_real_episodes(tmp_path):
+    from bench import controller_loop
+
+    build_model_dir(tmp_path / "models")
+    out = tmp_path / "loop.json"
+    args = [
+        "--models",
+        str(tmp_path / "models"),
+        "--cycles",
+        "2",
+        "--steps",
+        "20",
+        "--plans",
+        "composed",
+        "--json",
+        str(out),
+    ]
+    assert controller_loop.main(args) == 0
+    report = json.loads(out.read_text())
+    (row,) = report["rows"]
+    assert row["model"] == "tiny" and row["plan"] == "composed" and report["matmul_peak_flops"] > 0
+    assert len(row["samples"]["served"]["plan_s"]) == len(row["samples"]["in_process"]["plan_s"]) == 2
+    assert row["served_compute_p50_s"] > 0 and row["ratio"] > 0
 
 
 def test_soak_runs_mixed_traffic_and_reloads_halfway(tmp_path, capsys):

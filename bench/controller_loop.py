@@ -1,0 +1,185 @@
+"""What a controller pays for a plan: MuJoCo steps, then Plan, back to back, in process and served.
+
+    python -m bench.controller_loop [--models models] [--model NAME ...] [--cycles 24] [--steps 300]
+                                    [--plans composed default] [--json OUT.json]
+
+A controller's loop, as our users run it: step the OGBench point maze ``--steps`` times following the
+current plan with the waypoint controller (the episode runner's), then plan again from where the point is,
+with no pause. The same loop runs with an in-process ``Planner`` and with a ``PlannerClient`` against a
+server process on loopback (``python -m server``, as in production), in alternating blocks of four cycles
+so that both see the same machine state. ``composed`` plans with the route off (the model's composition
+mode, candidates and steps: what the diffusion model costs); ``default`` is the model's own default (the
+route where the model has a graph).
+
+Each row gives the plan call's p50 in process and served and their ratio (target ≤ 1.05), the served
+call's parts from the server's own timings (queue, compute) and what is left for the transport and the
+two conversions, and the whole cycle's p50. The first line is the machine: its fp32 matmul peak on the
+threads the planner uses, so that figures from two machines can be compared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bench import write_report
+from client.client import PlannerClient
+from client.episodes import P_GAIN, densify
+from compdiffuser.checkpoint import find_model_dirs
+from compdiffuser.mazes import get_maze, make_env
+from compdiffuser.planner import Planner
+from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
+from server.launch import ServerProcess
+
+BLOCK = 4  # cycles per side before switching
+PLANS = {"composed": {"route": "off"}, "default": {}}
+
+
+class Controller:
+    """One simulated robot: a point-maze env reset to task 1 under a seed, following its last plan."""
+
+    def __init__(self, maze: str, seed: int):
+        self.spec = get_maze(maze)
+        self.env = make_env(maze, terminate_at_goal=False, max_episode_steps=None)
+        self.seed = seed
+        self.reset()
+
+    def reset(self) -> None:
+        observation, info = self.env.reset(seed=self.seed, options={"task_id": 1})
+        self.seed += 1
+        self.xy = np.asarray(observation, dtype=np.float64)
+        self.goal = np.asarray(info["goal"], dtype=np.float64)
+        self.targets = self.xy[None]
+
+    def follow(self, steps: int) -> None:
+        unwrapped = self.env.unwrapped
+        for step in range(steps):
+            target = self.targets[min(step, len(self.targets) - 1)]
+            observation, _, _, _, info = unwrapped.step(np.clip(P_GAIN * (target - self.xy), -1.0, 1.0))
+            self.xy = np.asarray(observation, dtype=np.float64)
+            if info["success"]:
+                self.reset()  # a new episode: the loop keeps planning real problems
+                return
+
+    def take(self, result) -> None:
+        self.targets = densify(result.trajectory, result.stride)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def run_block(call, controller: Controller, cycles: int, steps: int, seed: int, rows: dict) -> None:
+    for cycle in range(cycles):
+        began = time.perf_counter()
+        controller.follow(steps)
+        planned = time.perf_counter()
+        result = call(controller.xy, controller.goal, seed=seed + cycle)
+        done = time.perf_counter()
+        controller.take(result)
+        rows["plan_s"].append(done - planned)
+        rows["cycle_s"].append(done - began)
+        rows["queue_s"].append(result.timings.get("queue_s", 0.0))
+        rows["compute_s"].append(result.timings.get("compute_s", done - planned))
+
+
+def measure(planner: Planner, client: PlannerClient, plan: dict, cycles: int, steps: int) -> dict:
+    sides = {"in_process": planner.plan, "served": client.plan}
+    rows = {side: {"plan_s": [], "cycle_s": [], "queue_s": [], "compute_s": []} for side in sides}
+    controllers = {side: Controller(planner.manifest.data.maze, seed=1000) for side in sides}
+    try:
+        for side, call in sides.items():  # warm-up, not counted
+            run_block(
+                lambda s, g, seed, call=call: call(s, g, seed=seed, **plan),
+                controllers[side],
+                1,
+                steps,
+                0,
+                {k: [] for k in rows[side]},
+            )
+        for block in range(0, cycles, BLOCK):
+            for side, call in sides.items():
+                run_block(
+                    lambda s, g, seed, call=call: call(s, g, seed=seed, **plan),
+                    controllers[side],
+                    min(BLOCK, cycles - block),
+                    steps,
+                    block,
+                    rows[side],
+                )
+    finally:
+        for controller in controllers.values():
+            controller.close()
+    local, served = rows["in_process"], rows["served"]
+    p50 = statistics.median
+    return {
+        "in_process_plan_p50_s": p50(local["plan_s"]),
+        "served_plan_p50_s": p50(served["plan_s"]),
+        "ratio": p50(served["plan_s"]) / p50(local["plan_s"]),
+        "served_queue_p50_s": p50(served["queue_s"]),
+        "served_compute_p50_s": p50(served["compute_s"]),
+        "served_rest_p50_s": p50(
+            [a - b - c for a, b, c in zip(served["plan_s"], served["queue_s"], served["compute_s"], strict=True)]
+        ),
+        "in_process_cycle_p50_s": p50(local["cycle_s"]),
+        "served_cycle_p50_s": p50(served["cycle_s"]),
+        "samples": rows,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.controller_loop", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--models", type=Path, default=Path("models"))
+    parser.add_argument("--model", nargs="+", default=None, help="model names (default: every model)")
+    parser.add_argument("--cycles", type=int, default=24, help="plans per side and row")
+    parser.add_argument("--steps", type=int, default=300, help="env steps between two plans")
+    parser.add_argument("--plans", nargs="+", choices=tuple(PLANS), default=list(PLANS))
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(available_cpus())
+
+    found = find_model_dirs(args.models)
+    names = args.model or sorted(found)
+    planners = [Planner.load(found[name][-1]) for name in names]
+    peak = matmul_peak()
+    print(machine_line(peak))
+    print(f"{args.steps} env steps then one Plan, back to back; {args.cycles} plans per side, blocks of {BLOCK}")
+    server = ServerProcess(args.models, metrics_port=None).start()
+    report: dict = {"matmul_peak_flops": peak, "steps": args.steps, "cycles": args.cycles, "rows": []}
+    try:
+        header = (
+            f"{'model':<25} {'plan':<9} {'in-proc p50':>11} {'served p50':>10} {'ratio':>6} | "
+            f"{'queue':>6} {'compute':>8} {'rest':>6} | {'cycle in/served':>16}"
+        )
+        print(header)
+        for planner in planners:
+            with PlannerClient(server.target, model=planner.name, timeout=300, retries=0) as client:
+                for plan_name in args.plans:
+                    row = measure(planner, client, PLANS[plan_name], args.cycles, args.steps)
+                    report["rows"].append({"model": planner.name, "plan": plan_name, **row})
+                    print(
+                        f"{planner.name:<25} {plan_name:<9} {row['in_process_plan_p50_s']:>11.4f} "
+                        f"{row['served_plan_p50_s']:>10.4f} {row['ratio']:>6.3f} | "
+                        f"{row['served_queue_p50_s']:>6.4f} {row['served_compute_p50_s']:>8.4f} "
+                        f"{row['served_rest_p50_s']:>6.4f} | "
+                        f"{row['in_process_cycle_p50_s']:>7.3f}/{row['served_cycle_p50_s']:.3f}",
+                        flush=True,
+                    )
+    finally:
+        server.stop()
+    composed = [r for r in report["rows"] if r["plan"] == "composed"] or report["rows"]
+    worst = max(composed, key=lambda r: r["ratio"])
+    print(
+        f"headline: served / in-process plan p50 in the controller loop {worst['ratio']:.3f} "
+        f"(worst: {worst['model']} {worst['plan']}; target <= 1.05)"
+    )
+    write_report(args.json, report)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
