@@ -87,7 +87,7 @@ def run_block(call, controller: Controller, cycles: int, steps: int, seed: int, 
         rows["compute_s"].append(result.timings.get("compute_s", done - planned))
 
 
-def measure(planner: Planner, client: PlannerClient, plan: dict, cycles: int, steps: int) -> dict:
+def measure(planner: Planner, client: PlannerClient, plan: dict, cycles: int, steps: int, block: int = BLOCK) -> dict:
     sides = {"in_process": planner.plan, "served": client.plan}
     rows = {side: {"plan_s": [], "cycle_s": [], "queue_s": [], "compute_s": []} for side in sides}
     controllers = {side: Controller(planner.manifest.data.maze, seed=1000) for side in sides}
@@ -101,14 +101,14 @@ def measure(planner: Planner, client: PlannerClient, plan: dict, cycles: int, st
                 0,
                 {k: [] for k in rows[side]},
             )
-        for block in range(0, cycles, BLOCK):
+        for first in range(0, cycles, block):
             for side, call in sides.items():
                 run_block(
                     lambda s, g, seed, call=call: call(s, g, seed=seed, **plan),
                     controllers[side],
-                    min(BLOCK, cycles - block),
+                    min(block, cycles - first),
                     steps,
-                    block,
+                    first,
                     rows[side],
                 )
     finally:
@@ -137,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", nargs="+", default=None, help="model names (default: every model)")
     parser.add_argument("--cycles", type=int, default=24, help="plans per side and row")
     parser.add_argument("--steps", type=int, default=300, help="env steps between two plans")
+    parser.add_argument("--block", type=int, default=BLOCK, help="cycles per side before switching")
     parser.add_argument("--plans", nargs="+", choices=tuple(PLANS), default=list(PLANS))
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -147,9 +148,15 @@ def main(argv: list[str] | None = None) -> int:
     planners = [Planner.load(found[name][-1]) for name in names]
     peak = matmul_peak()
     print(machine_line(peak))
-    print(f"{args.steps} env steps then one Plan, back to back; {args.cycles} plans per side, blocks of {BLOCK}")
+    print(f"{args.steps} env steps then one Plan, back to back; {args.cycles} plans per side, blocks of {args.block}")
     server = ServerProcess(args.models, metrics_port=None).start()
-    report: dict = {"matmul_peak_flops": peak, "steps": args.steps, "cycles": args.cycles, "rows": []}
+    report: dict = {
+        "matmul_peak_flops": peak,
+        "steps": args.steps,
+        "cycles": args.cycles,
+        "block": args.block,
+        "rows": [],
+    }
     try:
         header = (
             f"{'model':<25} {'plan':<9} {'in-proc p50':>11} {'served p50':>10} {'ratio':>6} | "
@@ -159,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         for planner in planners:
             with PlannerClient(server.target, model=planner.name, timeout=300, retries=0) as client:
                 for plan_name in args.plans:
-                    row = measure(planner, client, PLANS[plan_name], args.cycles, args.steps)
+                    row = measure(planner, client, PLANS[plan_name], args.cycles, args.steps, args.block)
                     report["rows"].append({"model": planner.name, "plan": plan_name, **row})
                     print(
                         f"{planner.name:<25} {plan_name:<9} {row['in_process_plan_p50_s']:>11.4f} "

@@ -1,7 +1,14 @@
-"""Does a compiler pay for the denoiser on this CPU? One forward pass of each shipped model's chunk denoiser,
-eager against ``torch.compile`` (inductor) and frozen TorchScript, side by side in one run.
+"""Does a compiler or another runtime pay for the denoiser on this CPU? One forward pass of each shipped
+model's chunk denoiser, eager against ``torch.compile`` (inductor), frozen TorchScript and ONNX Runtime's CPU
+execution provider, side by side in one run.
 
-    python -m bench.forward_backends [--models models] [--rows 30 240] [--backends eager compile script]
+    python -m bench.forward_backends [--models models] [--rows 30 240]
+                                     [--backends eager compile script ort ort-spin]
+
+ONNX Runtime runs the graph exported once per model (``torch.onnx``, opset 17, rows dynamic) with two
+intra-op threads, without spinning (``ort``: its worker threads sleep between calls, as a server next to
+PyTorch needs) and with its default spinning (``ort-spin``: idle threads busy-wait, which makes each call
+faster and every other thread on the cores slower).
 
 Rows: 30 is one default plan's pass (10 candidates × 3 chunks, GSC), 240 what the server's batcher builds
 from 8 such requests. Every backend's output is checked against eager (max abs difference), and its start-up
@@ -26,7 +33,43 @@ from compdiffuser.networks import ChunkConditions, ChunkDenoiser
 from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus
 
-BACKENDS = ("eager", "compile", "script")
+BACKENDS = ("eager", "compile", "script", "ort", "ort-spin")
+
+
+class OrtDenoiser:
+    """The denoiser exported to ONNX and run by ONNX Runtime's CPU execution provider. The export computes
+    every overlap encoder on every row (the inference shortcut that skips unused ones depends on the data,
+    which a traced graph cannot), so the graph does a little more work than eager."""
+
+    def __init__(self, flat: FlatDenoiser, example: tuple[torch.Tensor, ...], threads: int, spin: bool):
+        import io
+
+        import onnxruntime
+
+        from compdiffuser.runtime import inference_shortcuts
+
+        names = [f"input{k}" for k in range(len(example))]
+        buffer = io.BytesIO()
+        with inference_shortcuts(skip_unused_encoders=False):
+            torch.onnx.export(
+                flat,
+                example,
+                buffer,
+                dynamo=False,
+                opset_version=17,
+                input_names=names,
+                output_names=["x0"],
+                dynamic_axes={**{name: {0: "rows"} for name in names}, "x0": {0: "rows"}},
+            )
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+        options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
+        self.names = names
+        self.session = onnxruntime.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+
+    def __call__(self, *tensors: torch.Tensor) -> torch.Tensor:
+        feed = {name: t.numpy() for name, t in zip(self.names, tensors, strict=True)}
+        return torch.from_numpy(self.session.run(None, feed)[0])
 
 
 class FlatDenoiser(torch.nn.Module):
@@ -59,6 +102,8 @@ def build(backend: str, flat: FlatDenoiser, rows: list[int]):
         fn = flat
     elif backend == "compile":
         fn = torch.compile(flat, dynamic=True)
+    elif backend in ("ort", "ort-spin"):
+        fn = OrtDenoiser(flat, inputs(flat.network, rows[0]), torch.get_num_threads(), spin=backend == "ort-spin")
     else:
         fn = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(flat, inputs(flat.network, rows[0]))))
     for r in rows:

@@ -2,8 +2,9 @@
 
 Admitted requests wait in one bounded queue (overflow is refused at once). One compute thread takes the
 oldest request, waits up to the batch window for more requests with the same model version and settings
-(at most ``max_batch`` requests and ``max_batch_candidates`` candidates in all), and plans them in one
-batched denoising pass; each request keeps its own seed, result and error. A caller who leaves — cancels
+(at most ``max_batch`` requests and ``max_batch_candidates`` candidates in all; the wait ends as soon as
+as many are in as the last batch of those settings held, so a lone caller never waits), and plans them in
+one batched denoising pass; each request keeps its own seed, result and error. A caller who leaves — cancels
 or runs out of deadline — is withdrawn at once if still queued (its slot is freed), and between denoising
 steps a running batch drops such requests and stops computing when none is left.
 
@@ -90,6 +91,8 @@ class PendingPlan:
                 self.future.set_result(result)
 
 
+MAX_REMEMBERED_KEYS = 256  # distinct (model, settings) keys whose last batch size is kept
+
 _FINISH_LOCK = threading.Lock()  # finish() runs on the compute thread and on gRPC's callback threads
 
 
@@ -103,6 +106,7 @@ class Batcher:
         self._queue: list[PendingPlan] = []
         self._jobs: list[tuple[Callable[[], Any], Future]] = []
         self._admitted = 0  # queued + computing
+        self._last_sizes: dict[tuple, int] = {}  # per settings key: how many requests to wait for next time
         self._cond = threading.Condition()
         self._running = True
         self._thread = threading.Thread(target=self._work, name="plan-compute", daemon=True)
@@ -175,6 +179,10 @@ class Batcher:
             key = batch[0].key()
             candidates = batch[0].settings.num_candidates
             closes = time.monotonic() + self.window_s
+            # The window closes early once as many requests as the last batch of these settings had are in:
+            # a lone caller (the last batch held one request) never waits, and callers who were batched
+            # together stop waiting as soon as they are all back.
+            expected = min(self.max_batch, self._last_sizes.get(key, 1))
             while True:
                 for pending in [p for p in self._queue if p.key() == key]:
                     if len(batch) >= self.max_batch or candidates + pending.settings.num_candidates > (
@@ -185,9 +193,12 @@ class Batcher:
                     batch.append(pending)
                     candidates += pending.settings.num_candidates
                 remaining = closes - time.monotonic()
-                if len(batch) >= self.max_batch or remaining <= 0 or not self._running:
+                if len(batch) >= expected or remaining <= 0 or not self._running:
                     break
                 self._cond.wait(remaining)
+            if len(self._last_sizes) >= MAX_REMEMBERED_KEYS and key not in self._last_sizes:
+                self._last_sizes.clear()  # many distinct settings: forget, and wait the whole window again
+            self._last_sizes[key] = len(batch)
             self._update_gauges()
             return batch
 

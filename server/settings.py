@@ -49,7 +49,12 @@ class ServerSettings(BaseSettings):
     queue_size: int = Field(
         32, ge=1, description="admitted Plan requests waiting or computing; more get RESOURCE_EXHAUSTED"
     )
-    batch_window_ms: float = Field(5.0, ge=0, description="how long a batch waits for compatible requests")
+    batch_window_ms: float = Field(
+        5.0,
+        ge=0,
+        description="how long a batch waits at most for compatible requests (it stops waiting once as many are "
+        "in as the last batch of the same settings held)",
+    )
     max_batch_requests: int = Field(16, ge=1, description="requests merged into one denoising pass at most")
     max_batch_candidates: int = Field(256, ge=1, description="candidates (summed over requests) in one pass at most")
     max_num_chunks: int | None = Field(None, ge=1, description="cap below the models' own max_num_chunks")

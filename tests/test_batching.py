@@ -72,3 +72,49 @@ def test_torch_runs_only_on_the_compute_thread(tmp_path, monkeypatch):
     finally:
         server.stop(grace=0)
     assert threads == {"load": {"plan-compute"}, "plan": {"plan-compute"}}  # warm-ups plan too
+
+
+def _pending(model, seed: int):
+    from server.batching import PendingPlan
+
+    planner = model.planner
+    settings = planner.settings(num_chunks=2, num_candidates=2, denoise_steps=2)
+    problem = planner.problem([0.0, 0.0], [20.0, 20.0], seed)
+    return PendingPlan(model, problem, settings, return_chunks=False, request_id=f"r{seed}")
+
+
+def test_the_window_closes_early_for_a_lone_caller_and_for_callers_who_are_all_back(tmp_path):
+    """A 2 s window: a lone caller does not wait it out; once two callers were batched together, the next
+    batch of the same settings closes as soon as both are back, not when the window ends."""
+    from server.repository import ServedModel
+
+    model = ServedModel(Planner.load(build_model_dir(tmp_path)), tmp_path)
+    batcher = Batcher(ServiceMetrics(), queue_size=8, window_s=2.0, max_batch=8, max_batch_candidates=64)
+    try:
+        for seed in range(3):  # one caller, back to back
+            alone = _pending(model, seed)
+            batcher.submit(alone)
+            alone.future.result(timeout=30)
+            assert alone.batch_size == 1 and alone.started - alone.enqueued < 1.0
+
+        hold = threading.Event()
+        held = threading.Thread(target=batcher.run, args=(hold.wait,))  # keeps the compute thread busy
+        held.start()
+        pair = [_pending(model, 10), _pending(model, 11)]
+        for pending in pair:
+            batcher.submit(pending)
+        hold.set()
+        held.join()
+        for pending in pair:
+            pending.future.result(timeout=30)
+        assert [p.batch_size for p in pair] == [2, 2]
+
+        first, second = _pending(model, 20), _pending(model, 21)
+        batcher.submit(first)
+        threading.Timer(0.3, batcher.submit, args=(second,)).start()
+        for pending in (first, second):
+            pending.future.result(timeout=30)
+        assert first.batch_size == second.batch_size == 2  # waited for its companion ...
+        assert 0.2 < first.started - first.enqueued < 1.5  # ... and no longer (the window is 2 s)
+    finally:
+        batcher.stop()

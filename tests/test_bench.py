@@ -156,11 +156,11 @@ def test_soak_runs_mixed_traffic_and_reloads_halfway(tmp_path, capsys):
 def test_forward_backends_runs_and_checks_outputs(tmp_path):
     build_model_dir(tmp_path / "models")
     out = tmp_path / "backends.json"
-    args = ["--models", str(tmp_path / "models"), "--rows", "3", "6", "--backends", "script", "--repeats", "2"]
+    args = ["--models", str(tmp_path / "models"), "--rows", "3", "6", "--backends", "script", "ort", "--repeats", "2"]
     assert forward_backends.main([*args, "--json", str(out)]) == 0
     tiny = json.loads(out.read_text())["models"]["tiny"]
-    assert set(tiny["startup_s"]) == {"eager", "script"}
-    assert tiny["max_abs_diff"] < 1e-4  # the traced network computes the same function
+    assert set(tiny["startup_s"]) == {"eager", "script", "ort"}
+    assert tiny["max_abs_diff"] < 1e-4  # the traced and the exported networks compute the same function
 
 
 def test_denoiser_parts_runs(tmp_path):
