@@ -8,7 +8,8 @@ execution provider, side by side in one run.
 ONNX Runtime runs the graph exported once per model (``torch.onnx``, opset 17, rows dynamic) with two
 intra-op threads, without spinning (``ort``: its worker threads sleep between calls, as a server next to
 PyTorch needs) and with its default spinning (``ort-spin``: idle threads busy-wait, which makes each call
-faster and every other thread on the cores slower).
+faster and every other thread on the cores slower; the loop pauses 0.2 s after each of its calls so that
+the spinning does not land on the next backend's time).
 
 Rows: 30 is one default plan's pass (10 candidates × 3 chunks, GSC), 240 what the server's batcher builds
 from 8 such requests. Every backend's output is checked against eager (max abs difference), and its start-up
@@ -34,6 +35,8 @@ from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus
 
 BACKENDS = ("eager", "compile", "script", "ort", "ort-spin")
+SPINNING = {"ort-spin"}  # backends whose idle threads busy-wait after a call and would slow the next one
+SETTLE_S = 0.2
 
 
 class OrtDenoiser:
@@ -153,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
                         began = time.perf_counter()
                         built[b][0](*a)
                         times[b].append(time.perf_counter() - began)
+                        if b in SPINNING:
+                            time.sleep(SETTLE_S)  # its idle threads busy-wait; let them stop before the next
                 p50 = {b: statistics.median(v) for b, v in times.items()}
                 error = {b: float((built[b][0](*a) - exact).abs().max()) for b in backends}
                 entry["rows"][rows] = {"p50_s": p50, "max_abs_diff": error}

@@ -37,7 +37,7 @@ from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.mazes import get_maze
 from compdiffuser.networks import ChunkDenoiser, DenoiserConfig
 from compdiffuser.planner import Planner
-from compdiffuser.runtime import available_cpus, inference_shortcuts, matmul_peak
+from compdiffuser.runtime import available_cpus, inference_shortcuts, machine_line, matmul_peak
 
 CHUNKS = (1, 2, 4, 8, 12, 16)
 CANDIDATES = (1, 5, 10, 40)
@@ -53,7 +53,7 @@ def problem(planner: Planner) -> tuple[np.ndarray, np.ndarray]:
 def time_plan(planner: Planner, batch: int = 0, **settings) -> float:
     """Seconds of one plan, or with ``batch`` > 0 of one batched pass over that many problems."""
     if batch:
-        return time_batch(planner, batch)
+        return time_batch(planner, batch, **settings)
     start, goal = problem(planner)
     began = time.perf_counter()
     planner.plan(start, goal, seed=0, return_chunks=False, **settings)
@@ -89,12 +89,13 @@ class WithShortcuts:
             return self.planner.plan_batch(*args, **kwargs)
 
 
-def time_batch(planner: Planner, problems: int) -> float:
-    """One batched sampling pass of ``problems`` copies of the benchmark problem at the model's defaults."""
+def time_batch(planner: Planner, problems: int, **settings) -> float:
+    """One batched sampling pass of ``problems`` copies of the benchmark problem (the model's defaults
+    where ``settings`` leaves them)."""
     start, goal = problem(planner)
     batch = [planner.problem(start, goal, seed) for seed in range(problems)]
     began = time.perf_counter()
-    planner.plan_batch(batch, planner.settings(), return_chunks=False)
+    planner.plan_batch(batch, planner.settings(**settings), return_chunks=False)
     return time.perf_counter() - began
 
 
@@ -119,34 +120,58 @@ def reference_planner(like: Planner) -> Planner:
     return Planner(manifest, denoiser, like.invdyn)
 
 
+def batch_flops(planner: Planner, problems: int) -> int:
+    start, goal = problem(planner)
+    settings = planner.settings(route="off")
+    batch = [planner.problem(start, goal, seed=i) for i in range(problems)]
+    with FlopCounterMode(display=False) as counter:
+        planner.plan_batch(batch, settings, return_chunks=False)
+    return counter.get_total_flops()
+
+
 def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
+    """Achieved FLOP/s against the matmul peak, per model and composition mode (the route off: the
+    diffusion plan; a route-direct default does no denoising), and for 8 default plans in one pass."""
     peak = matmul_peak()
     report["matmul_peak_flops"] = peak
-    print(f"\nfp32 matmul peak of this CPU: {peak / 1e9:.1f} GFLOP/s")
+    print(f"\n{machine_line(peak)}")
+    print("utilisation of the composed plans (route off, the model's candidates and steps; 8 batched: one pass)")
     for planner in planners:
-        flops = plan_flops(planner)
-        p50 = statistics.median(measure([(planner, {})], repeats)[0])
-        utilisation = flops / p50 / peak
-        report["models"][planner.name].update(default_plan_flops=flops, default_plan_p50_s=p50, utilisation=utilisation)
-        print(
-            f"{planner.name:<28} default plan {flops / 1e9:8.2f} GFLOP in {p50:.3f} s = "
-            f"{flops / p50 / 1e9:6.1f} GFLOP/s ({utilisation:.0%} of peak)"
-        )
+        configs = [(planner, {"route": "off", "mode": mode}) for mode in planner.modes]
+        configs.append((planner, {"batch": 8, "route": "off"}))
+        times = measure(configs, repeats)
+        rows = {}
+        for (_, settings), samples in zip(configs, times, strict=True):
+            p50 = statistics.median(samples)
+            batched = "batch" in settings
+            flops = batch_flops(planner, 8) if batched else plan_flops(planner, **settings)
+            label = "8 batched" if batched else str(settings["mode"])
+            rows[label] = {"flops": flops, "p50_s": p50, "utilisation": flops / p50 / peak}
+            print(
+                f"{planner.name:<28} {label:<24} {flops / 1e9:8.2f} GFLOP in {p50:.3f} s = "
+                f"{flops / p50 / 1e9:6.1f} GFLOP/s ({flops / p50 / peak:.0%} of peak)"
+            )
+        report["models"][planner.name]["utilisation"] = rows
 
 
 def bfloat16_section(planners: list[Planner], report: dict, repeats: int) -> None:
-    print("\ndefault plan p50, float32 vs bfloat16 autocast (interleaved)")
+    print("\ncomposed plan (route off) p50, float32 vs bfloat16 autocast (interleaved)")
     for planner in planners:
         fast = Planner(planner.manifest, planner.denoiser, planner.invdyn, planner.directory, "bfloat16")
-        exact, bf16 = (statistics.median(t) for t in measure([(planner, {}), (fast, {})], repeats))
+        exact, bf16 = (
+            statistics.median(t) for t in measure([(planner, {"route": "off"}), (fast, {"route": "off"})], repeats)
+        )
         report["models"][planner.name]["bfloat16"] = {"float32_p50_s": exact, "bfloat16_p50_s": bf16}
         print(f"{planner.name:<28} {exact:.3f} s vs {bf16:.3f} s: {exact / bf16:.2f}x")
 
 
 def map_aware_section(planners: list[Planner], report: dict, repeats: int) -> None:
-    print("\ndefault plan p50 without vs with map-aware planning (obstacle_guidance 1, interleaved)")
+    print("\ncomposed plan (route off) p50 without vs with map-aware planning (obstacle_guidance 1, interleaved)")
     for planner in planners:
-        pair = [(planner, {"obstacle_guidance": 0.0}), (planner, {"obstacle_guidance": 1.0})]
+        pair = [
+            (planner, {"obstacle_guidance": 0.0, "route": "off"}),
+            (planner, {"obstacle_guidance": 1.0, "route": "off"}),
+        ]
         plain, aware = (statistics.median(t) for t in measure(pair, repeats))
         report["models"][planner.name]["map_aware"] = {"off_p50_s": plain, "on_p50_s": aware}
         print(f"{planner.name:<28} {plain:.3f} s vs {aware:.3f} s: {aware / plain:.2f}x the time")
@@ -188,8 +213,8 @@ def shortcuts_section(planners: list[Planner], report: dict, repeats: int) -> No
     for planner in planners:
         default = planner.settings().mode
         modes = [default, *[m for m in ("parallel", "autoregressive") if m in planner.modes and m != default]]
-        cases = [(f"{m} plan" + (" (default)" if m == default else ""), {"mode": m}) for m in modes]
-        cases.append(("8 problems batched", {"batch": 8}))
+        cases = [(f"{m} plan" + (" (default)" if m == default else ""), {"mode": m, "route": "off"}) for m in modes]
+        cases.append(("8 problems batched", {"batch": 8, "route": "off"}))
         for label, settings in cases:
             configs = [(WithShortcuts(planner, *flags), settings) for flags in SHORTCUT_SETS.values()]
             p50 = [statistics.median(t) for t in measure(configs, repeats)]

@@ -3,10 +3,11 @@
 Admitted requests wait in one bounded queue (overflow is refused at once). One compute thread takes the
 oldest request, waits up to the batch window for more requests with the same model version and settings
 (at most ``max_batch`` requests and ``max_batch_candidates`` candidates in all; the wait ends as soon as
-as many are in as the last batch of those settings held, so a lone caller never waits), and plans them in
-one batched denoising pass; each request keeps its own seed, result and error. A caller who leaves — cancels
-or runs out of deadline — is withdrawn at once if still queued (its slot is freed), and between denoising
-steps a running batch drops such requests and stops computing when none is left.
+as many are in as were answered with those settings since their last batch, so a lone caller never
+waits), and plans them in one batched denoising pass; each request keeps its own seed, result and error.
+A caller who leaves — cancels or runs out of deadline — is withdrawn at once if still queued (its slot is
+freed), and between denoising steps a running batch drops such requests and stops computing when none is
+left.
 
 The compute thread is the only thread of the server that runs PyTorch: model loading and warm-up are handed
 to it too (``run``), between batches. With OpenMP (the CPU wheels), every thread that runs a parallel
@@ -52,6 +53,7 @@ class PendingPlan:
     started: float | None = None
     finished: float | None = None
     batch_size: int = 0
+    route_search_s: float = 0.0  # the route graph search made at admission (routed plans)
     left: Exception | None = None  # why the caller left, once it has
     future: Future = field(default_factory=Future)  # the PlanResult, or the error that answers the caller
 
@@ -91,7 +93,7 @@ class PendingPlan:
                 self.future.set_result(result)
 
 
-MAX_REMEMBERED_KEYS = 256  # distinct (model, settings) keys whose last batch size is kept
+MAX_REMEMBERED_KEYS = 256  # distinct (model, settings) keys whose answered count is kept
 
 _FINISH_LOCK = threading.Lock()  # finish() runs on the compute thread and on gRPC's callback threads
 
@@ -106,7 +108,7 @@ class Batcher:
         self._queue: list[PendingPlan] = []
         self._jobs: list[tuple[Callable[[], Any], Future]] = []
         self._admitted = 0  # queued + computing
-        self._last_sizes: dict[tuple, int] = {}  # per settings key: how many requests to wait for next time
+        self._answered: dict[tuple, int] = {}  # per settings key: plans answered since its last batch was taken
         self._cond = threading.Condition()
         self._running = True
         self._thread = threading.Thread(target=self._work, name="plan-compute", daemon=True)
@@ -179,10 +181,10 @@ class Batcher:
             key = batch[0].key()
             candidates = batch[0].settings.num_candidates
             closes = time.monotonic() + self.window_s
-            # The window closes early once as many requests as the last batch of these settings had are in:
-            # a lone caller (the last batch held one request) never waits, and callers who were batched
-            # together stop waiting as soon as they are all back.
-            expected = min(self.max_batch, self._last_sizes.get(key, 1))
+            # The window closes early once as many requests are in as were answered with these settings since
+            # the last batch of them was taken (the callers who will be back soon): a lone caller never waits,
+            # and callers who were answered together stop waiting as soon as they are all back.
+            expected = min(self.max_batch, max(1, self._answered.pop(key, 0)))
             while True:
                 for pending in [p for p in self._queue if p.key() == key]:
                     if len(batch) >= self.max_batch or candidates + pending.settings.num_candidates > (
@@ -196,9 +198,6 @@ class Batcher:
                 if len(batch) >= expected or remaining <= 0 or not self._running:
                     break
                 self._cond.wait(remaining)
-            if len(self._last_sizes) >= MAX_REMEMBERED_KEYS and key not in self._last_sizes:
-                self._last_sizes.clear()  # many distinct settings: forget, and wait the whole window again
-            self._last_sizes[key] = len(batch)
             self._update_gauges()
             return batch
 
@@ -261,6 +260,7 @@ class Batcher:
             log.info("batch abandoned by every caller", extra={"request_ids": [p.request_id for p in live]})
             return
         seconds = time.monotonic() - began
+        answered = 0
         for pending, result in zip(live, results, strict=True):
             if pending.done:
                 continue  # left during the batch; already answered
@@ -268,6 +268,12 @@ class Batcher:
                 result.chunks = None
             self.metrics.plan_seconds.labels(model=model.name, mode=settings.mode).observe(seconds)
             pending.finish(result=result)
+            answered += 1
+        key = live[0].key()
+        with self._cond:
+            if len(self._answered) >= MAX_REMEMBERED_KEYS and key not in self._answered:
+                self._answered.clear()  # many distinct settings: forget them (their next batches wait the window)
+            self._answered[key] = self._answered.get(key, 0) + answered
 
     # ---------------------------------------------------------------- shutdown
     def stop(self) -> None:

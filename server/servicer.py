@@ -92,9 +92,14 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
         options, seed = plan_options(request)
         settings = planner.settings(options, self.caps)
         problem = planner.problem(list(request.start), list(request.goal), seed)
+        searched = 0.0
         if settings.route != Route.OFF:  # refuse an unroutable start or goal here, not inside a batch; found once
+            began = time.perf_counter()
             problem = dataclasses.replace(problem, route=planner.route(problem.start, problem.goal))
-        return PendingPlan(model, problem, settings, request.return_chunks, request_id, deadline=deadline)
+            searched = time.perf_counter() - began
+        pending = PendingPlan(model, problem, settings, request.return_chunks, request_id, deadline=deadline)
+        pending.route_search_s = searched
+        return pending
 
     # ---------------------------------------------------------------- RPCs
     def Plan(self, request: pb.PlanRequest, context: grpc.ServicerContext) -> pb.PlanResponse:
@@ -130,11 +135,13 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
                 "compute_s": round(pending.finished - pending.started, 4),
             },
         )
+        # The route search ran at admission; it is part of this plan's route and compute time, as in process.
+        result.timings["route_s"] = result.timings.get("route_s", 0.0) + pending.route_search_s
         return plan_response(
             result,
             request_id,
             queue_s=pending.started - pending.enqueued,
-            compute_s=pending.finished - pending.started,
+            compute_s=pending.finished - pending.started + pending.route_search_s,
             batch_size=pending.batch_size,
         )
 

@@ -53,7 +53,7 @@ class ServerSettings(BaseSettings):
         5.0,
         ge=0,
         description="how long a batch waits at most for compatible requests (it stops waiting once as many are "
-        "in as the last batch of the same settings held)",
+        "in as were answered with the same settings since their last batch)",
     )
     max_batch_requests: int = Field(16, ge=1, description="requests merged into one denoising pass at most")
     max_batch_candidates: int = Field(256, ge=1, description="candidates (summed over requests) in one pass at most")

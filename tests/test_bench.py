@@ -63,7 +63,9 @@ def test_plan_latency_runs(tmp_path):
     )
     report = json.loads(out.read_text())
     assert set(report["models"]["tiny"]["chunks"]) == {"parallel", "autoregressive", "backward_autoregressive", "gsc"}
-    assert 0 < report["models"]["tiny"]["utilisation"] < 1
+    utilisation = report["models"]["tiny"]["utilisation"]
+    assert set(utilisation) == {"parallel", "autoregressive", "backward_autoregressive", "gsc", "8 batched"}
+    assert all(0 < row["utilisation"] < 1 and row["flops"] > 0 for row in utilisation.values())
     assert set(report["models"]["tiny"]["bfloat16"]) == {"float32_p50_s", "bfloat16_p50_s"}
     assert report["models"]["tiny"]["map_aware"]["on_p50_s"] > 0
     shortcuts = report["models"]["tiny"]["shortcuts"]

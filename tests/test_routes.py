@@ -283,6 +283,9 @@ def test_a_served_route_plan_equals_the_in_process_one(remote, routed, route):
     np.testing.assert_allclose(served.trajectory, local.trajectory, atol=1e-5)
     np.testing.assert_allclose(served.actions, local.actions, atol=1e-5)
     assert served.chunks.shape == local.chunks.shape
+    # the route search ran at admission on the server, and is counted in the served route and compute times
+    assert served.timings["route_s"] >= local.timings["route_s"] * 0.2 > 0
+    assert served.timings["compute_s"] >= served.timings["route_s"]
 
 
 def test_bad_routes_are_invalid_argument_naming_the_field(remote, routed_server):
