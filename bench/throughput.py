@@ -5,11 +5,12 @@
 
 Two servers run as separate processes, one batching (``--max-batch-requests 16``) and one not
 (``--max-batch-requests 1``), alternately: for every client count, each server gets the same closed-loop
-load (every client sends its next Plan as soon as the last one returns) for the same time. Before them,
-the same plans in this process give the ceiling: one plan alone, and 8 plans in one batched pass (what
-the network can do on these cores; batching cannot beat it). The last line is the headline: the served
-rate at 8 callers as a share of that ceiling (target ≥ 0.85), one caller's rate as a share of one
-in-process plan's (target ≥ 0.9), and whether p99 at 8 callers stays within 8 × the single-caller p50.
+load (every client sends its next Plan as soon as the last one returns) for the same time. In turn with
+them (at 1 and 8 callers), the same plans in this process give the references: one plan at a time, and 8
+plans per batched pass, the ceiling (what the network can do on these cores; batching cannot beat it).
+The last line is the headline: the served rate at 8 callers as a share of that ceiling (target ≥ 0.85),
+one caller's rate as a share of one in-process plan's (target ≥ 0.9), and whether p99 at 8 callers stays
+within 8 × the single-caller p50.
 """
 
 from __future__ import annotations
@@ -80,29 +81,27 @@ def closed_loop(
 PLANS = {"composed": {"route": "off"}, "default": {}}
 
 
-def in_process_ceiling(planner: Planner, maze: str, plan: dict, callers: int, repeats: int) -> dict:
-    """What the network itself allows: one plan, and ``callers`` plans in one batched pass (what a perfect
-    batching server would compute), in this process on the same threads; medians of ``repeats``,
-    interleaved."""
+def in_process_rate(planner: Planner, maze: str, plan: dict, problems: int, seconds: float) -> dict:
+    """What the network itself allows, in this process on the same threads: back-to-back passes of
+    ``problems`` plans in one batch (1: one plan alone; 8: what a perfect batching server computes for 8
+    callers) for ``seconds``; plans per second and the pass's p50."""
     start, goal = get_maze(maze).task_xy(1)
     settings = planner.settings(PlanOptions.of(**plan))
-    one = [planner.problem(start, goal, seed=0)]
-    many = [planner.problem(start, goal, seed=i) for i in range(callers)]
-    planner.plan_batch(one, settings, return_chunks=False)  # warm-up
-    planner.plan_batch(many, settings, return_chunks=False)
-    single, batched = [], []
-    for _ in range(repeats):
-        for problems, times in ((one, single), (many, batched)):
-            began = time.perf_counter()
-            planner.plan_batch(problems, settings, return_chunks=False)
-            times.append(time.perf_counter() - began)
-    one_s, many_s = statistics.median(single), statistics.median(batched)
+    seed, passes = 0, []
+    planner.plan_batch([planner.problem(start, goal, seed=0)] * problems, settings, return_chunks=False)  # warm
+    stop_at = time.monotonic() + seconds
+    began = time.monotonic()
+    while time.monotonic() < stop_at:
+        batch = [planner.problem(start, goal, seed=seed + i) for i in range(problems)]
+        seed += problems
+        tick = time.perf_counter()
+        planner.plan_batch(batch, settings, return_chunks=False)
+        passes.append(time.perf_counter() - tick)
+    elapsed = time.monotonic() - began
     return {
-        "callers": callers,
-        "single_s": one_s,
-        "batched_s": many_s,
-        "single_per_s": 1.0 / one_s,
-        "ceiling_per_s": callers / many_s,
+        "problems": problems,
+        "plans_per_s": problems * len(passes) / elapsed,
+        "pass_p50_s": statistics.median(passes),
     }
 
 
@@ -120,7 +119,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=15.0)
     parser.add_argument("--clients", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     parser.add_argument("--ceiling-callers", type=int, default=8, help="the batched in-process pass's plans")
-    parser.add_argument("--ceiling-repeats", type=int, default=5)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     plan = PLANS[args.plan]
@@ -139,13 +137,20 @@ def main(argv: list[str] | None = None) -> int:
     for server in servers.values():
         server.start()
     results: dict[str, list[dict]] = {name: [] for name in servers}
+    k = args.ceiling_callers
+    in_process: dict[int, dict] = {}
     try:
-        time.sleep(0.5)
-        ceiling = in_process_ceiling(planner, maze, plan, args.ceiling_callers, args.ceiling_repeats)
         for clients in args.clients:
+            if clients in (1, k):  # the in-process reference, measured in turn with the servers
+                time.sleep(0.5)
+                in_process[clients] = in_process_rate(planner, maze, plan, clients, args.seconds)
             for name, server in servers.items():
                 time.sleep(0.5)  # let the other server's idle threads settle
                 results[name].append(closed_loop(server.target, args.model, maze, clients, args.seconds, plan))
+        if 1 not in in_process:
+            in_process[1] = in_process_rate(planner, maze, plan, 1, args.seconds)
+        if k not in in_process:
+            in_process[k] = in_process_rate(planner, maze, plan, k, args.seconds)
     finally:
         for server in servers.values():
             server.stop()
@@ -162,22 +167,23 @@ def main(argv: list[str] | None = None) -> int:
             f"{on['clients']:>7} | {on['requests_per_s']:>9.2f} {on['p50_s']:>7.3f} {on['p99_s']:>7.3f} | "
             f"{off['requests_per_s']:>9.2f} {off['p50_s']:>7.3f} {off['p99_s']:>7.3f} | {ratio:>6.2f}"
         )
-    k = ceiling["callers"]
+    one, ceiling = in_process[1], in_process[k]
     print(
-        f"in process: 1 plan {ceiling['single_s']:.3f} s ({ceiling['single_per_s']:.2f}/s); {k} plans in one "
-        f"pass {ceiling['batched_s']:.3f} s (ceiling {ceiling['ceiling_per_s']:.2f} plans/s)"
+        f"in process, in turn with the servers: 1 plan at a time {one['plans_per_s']:.2f}/s (p50 "
+        f"{one['pass_p50_s']:.3f} s); {k} plans per pass {ceiling['plans_per_s']:.2f}/s (pass p50 "
+        f"{ceiling['pass_p50_s']:.3f} s): the ceiling"
     )
     on = results["batching on"]
-    single = on[0]
+    single = next((r for r in on if r["clients"] == 1), on[0])
     at_k = next((r for r in on if r["clients"] == k), on[-1])
     off_k = next(r for r in results["batching off"] if r["clients"] == at_k["clients"])
-    ceiling_ratio = at_k["requests_per_s"] / ceiling["ceiling_per_s"]
-    single_ratio = single["requests_per_s"] / ceiling["single_per_s"] if single["clients"] == 1 else float("nan")
+    ceiling_ratio = at_k["requests_per_s"] / ceiling["plans_per_s"]
+    single_ratio = single["requests_per_s"] / one["plans_per_s"]
     fair = at_k["p99_s"] <= 8 * single["p50_s"]
     print(
         f"headline: {at_k['clients']} callers served {at_k['requests_per_s']:.2f}/s = {ceiling_ratio:.2f} x the "
         f"in-process ceiling (target >= 0.85); 1 caller {single['requests_per_s']:.2f}/s = {single_ratio:.2f} x "
-        f"one in-process plan (target >= 0.9); p99 at {at_k['clients']} {at_k['p99_s']:.3f} s "
+        f"one in-process plan at a time (target >= 0.9); p99 at {at_k['clients']} {at_k['p99_s']:.3f} s "
         f"{'<=' if fair else '>'} 8 x single p50 {8 * single['p50_s']:.3f} s; batching on/off "
         f"{at_k['requests_per_s'] / off_k['requests_per_s']:.2f}x"
     )
@@ -187,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
             "model": args.model,
             "plan": args.plan,
             "seconds": args.seconds,
-            "ceiling": ceiling,
+            "in_process": {str(n): row for n, row in in_process.items()},
             "ceiling_ratio": ceiling_ratio,
             "single_ratio": single_ratio,
             **results,

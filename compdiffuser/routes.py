@@ -137,28 +137,34 @@ class RouteGraph:
                 "episode joins)",
                 np.round(goal, 4).tolist(),
             )
-        n = self.num_nodes
-        source, sink = n, n + 1
-        rows = np.concatenate([np.full(len(s_idx), source), g_idx])
-        cols = np.concatenate([s_idx, np.full(len(g_idx), sink)])
-        costs = np.concatenate([s_dist / speed + 1.0, g_dist / speed + 1.0])
-        extra = coo_matrix((costs, (rows, cols)), shape=(n + 2, n + 2)).tocsr()
-        base = self.matrix
-        augmented = csr_matrix(
-            (base.data, base.indices, np.concatenate([base.indptr, [base.nnz, base.nnz]])), shape=(n + 2, n + 2)
+        # The start joins the graph as one extra node with edges to its nearest nodes: a row appended to the
+        # CSR arrays (the other rows are untouched, so nothing is re-sorted). The goal's links are added after
+        # the search: its distance is the best of (distance to a linked node + the link's cost).
+        n, base = self.num_nodes, self.matrix
+        source = n
+        order = np.argsort(s_idx, kind="stable")
+        graph = csr_matrix(
+            (
+                np.concatenate([base.data, (s_dist / speed + 1.0)[order]]),
+                np.concatenate([base.indices, s_idx[order].astype(base.indices.dtype)]),
+                np.concatenate([base.indptr, np.array([base.nnz + len(s_idx)], dtype=base.indptr.dtype)]),
+            ),
+            shape=(n + 1, n + 1),
         )
-        graph = augmented + extra
         distances, predecessors = dijkstra(graph, directed=True, indices=source, return_predecessors=True)
-        if not np.isfinite(distances[sink]):
+        arrivals = distances[g_idx] + g_dist / speed + 1.0
+        best = int(np.argmin(arrivals))
+        if not np.isfinite(arrivals[best]):
             raise RouteError("goal", "a state reachable from the start through the route graph", goal.tolist())
+        total = float(arrivals[best])
         path = []
-        node = predecessors[sink]
+        node = int(g_idx[best])
         while node != source:
             path.append(node)
             node = predecessors[node]
         path = np.asarray(path[::-1], dtype=np.int64)
         points = np.concatenate([start[None], self.nodes[path].astype(np.float64), goal[None]])
-        cost = np.concatenate([[0.0], distances[path], [distances[sink]]])
+        cost = np.concatenate([[0.0], distances[path], [total]])
         return GraphRoute(points, cost, path)
 
     # ------------------------------------------------------------------ storage

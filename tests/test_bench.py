@@ -105,10 +105,10 @@ def test_service_benchmarks_run(tmp_path, bench):
             "--json",
             str(out),
         ]
-        assert throughput.main([*args, "--ceiling-callers", "2", "--ceiling-repeats", "1"]) == 0
+        assert throughput.main([*args, "--ceiling-callers", "2"]) == 0
         report = json.loads(out.read_text())
         assert report["batching on"][0]["requests"] > 0 and report["batching off"][1]["errors"] == 0
-        assert report["ceiling"]["callers"] == 2 and report["ceiling"]["ceiling_per_s"] > 0
+        assert report["in_process"]["2"]["problems"] == 2 and report["in_process"]["2"]["plans_per_s"] > 0
         assert report["ceiling_ratio"] > 0 and report["single_ratio"] > 0
 
 
