@@ -139,17 +139,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=300, help="env steps between two plans")
     parser.add_argument("--block", type=int, default=BLOCK, help="cycles per side before switching")
     parser.add_argument("--plans", nargs="+", choices=tuple(PLANS), default=list(PLANS))
+    parser.add_argument("--device", default="cpu", help="where the denoisers run: cpu, cuda, cuda:N, auto")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     torch.set_num_threads(available_cpus())
 
     found = find_model_dirs(args.models)
     names = args.model or sorted(found)
-    planners = [Planner.load(found[name][-1]) for name in names]
+    planners = [Planner.load(found[name][-1], device=args.device) for name in names]
     peak = matmul_peak()
     print(machine_line(peak))
     print(f"{args.steps} env steps then one Plan, back to back; {args.cycles} plans per side, blocks of {args.block}")
-    server = ServerProcess(args.models, metrics_port=None).start()
+    server = ServerProcess(args.models, "--device", args.device, metrics_port=None).start()
     report: dict = {
         "matmul_peak_flops": peak,
         "steps": args.steps,

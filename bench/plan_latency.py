@@ -132,9 +132,10 @@ def batch_flops(planner: Planner, problems: int) -> int:
 def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
     """Achieved FLOP/s against the matmul peak, per model and composition mode (the route off: the
     diffusion plan; a route-direct default does no denoising), and for 8 default plans in one pass."""
-    peak = matmul_peak()
+    device = planners[0].device if planners else "cpu"
+    peak = matmul_peak(device=str(device))  # a GPU run's utilisation is against the GPU's peak
     report["matmul_peak_flops"] = peak
-    print(f"\n{machine_line(peak)}")
+    print(f"\n{machine_line(peak, str(device))}")
     print("utilisation of the composed plans (route off, the model's candidates and steps; 8 batched: one pass)")
     for planner in planners:
         configs = [(planner, {"route": "off", "mode": mode}) for mode in planner.modes]
@@ -314,6 +315,7 @@ def _parser() -> argparse.ArgumentParser:
         default=list(SECTIONS),
         help="run only these parts (default: all); the headline needs 'flops' and 'reference'",
     )
+    parser.add_argument("--device", default="cpu", help="where the denoisers run: cpu, cuda, cuda:N, auto")
     parser.add_argument("--json", type=Path, default=None)
     return parser
 
@@ -323,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
     threads = args.threads or available_cpus()
     torch.set_num_threads(threads)
 
-    planners = [Planner.load(versions[-1]) for versions in find_model_dirs(args.models).values()]
+    planners = [Planner.load(v[-1], device=args.device) for v in find_model_dirs(args.models).values()]
     if not planners:
         raise SystemExit(f"no models under {args.models}/")
     report: dict = {"threads": threads, "repeats": args.repeats, "models": {}}

@@ -119,19 +119,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=15.0)
     parser.add_argument("--clients", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     parser.add_argument("--ceiling-callers", type=int, default=8, help="the batched in-process pass's plans")
+    parser.add_argument("--device", default="cpu", help="where the denoisers run: cpu, cuda, cuda:N, auto")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     plan = PLANS[args.plan]
     torch.set_num_threads(available_cpus())
-    planner = Planner.load(find_model_dirs(args.models)[args.model][-1])
+    planner = Planner.load(find_model_dirs(args.models)[args.model][-1], device=args.device)
     maze = planner.manifest.data.maze
 
     servers = {
         "batching on": ServerProcess(
-            args.models, "--max-batch-requests", "16", "--queue-size", "64", metrics_port=None
+            args.models, "--max-batch-requests", "16", "--queue-size", "64", "--device", args.device, metrics_port=None
         ),
         "batching off": ServerProcess(
-            args.models, "--max-batch-requests", "1", "--queue-size", "64", metrics_port=None
+            args.models, "--max-batch-requests", "1", "--queue-size", "64", "--device", args.device, metrics_port=None
         ),
     }
     for server in servers.values():

@@ -94,24 +94,32 @@ def inference_shortcuts(mish: bool = True, skip_unused_encoders: bool = True) ->
         SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders = previous
 
 
-def matmul_peak(seconds: float = 1.0, size: int = 1024) -> float:
-    """This process's fp32 matmul rate (FLOP/s) on its current torch threads: square ``size`` products for
-    about ``seconds``. Printed beside every latency a user sees, so that figures from two machines compare."""
+def matmul_peak(seconds: float = 1.0, size: int = 1024, device: str = "cpu") -> float:
+    """This process's fp32 matmul rate (FLOP/s) on its current torch threads (or on a GPU ``device``): square
+    ``size`` products for about ``seconds``. Printed beside every latency a user sees, so that figures from
+    two machines compare."""
     import time
 
     import torch
 
-    a, b = torch.randn(size, size), torch.randn(size, size)
+    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
+    sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
     a @ b
+    sync()
     count, began = 0, time.perf_counter()
     while time.perf_counter() - began < seconds:
         a @ b
         count += 1
+    sync()
     return 2 * size**3 * count / (time.perf_counter() - began)
 
 
-def machine_line(peak: float) -> str:
+def machine_line(peak: float, device: str = "cpu") -> str:
     """One line naming the machine's measured compute, for the head of a benchmark's or the demo's table."""
+    if str(device).startswith("cuda"):
+        import torch
+
+        return f"machine: fp32 matmul peak {peak / 1e9:.1f} GFLOP/s on {torch.cuda.get_device_name(device)} ({device})"
     return (
         f"machine: fp32 matmul peak {peak / 1e9:.1f} GFLOP/s on {_torch_threads()} torch threads "
         f"({available_cpus()} CPUs available)"
