@@ -2,6 +2,7 @@
 # The GPU figures of issue 17, as one prepared run of at most 10 minutes (the `device` tool's machine):
 #   bash scripts/gpu_bench.sh OUT_DIR
 # Writes the device tests' result and the two benchmarks' tables and JSON into OUT_DIR; nothing depends on it.
+# It needs a PyTorch built with CUDA there (the pinned CPU wheel has none): PYTHON=/path/to/python points at one.
 set -euo pipefail
 out=${1:?usage: scripts/gpu_bench.sh OUT_DIR}
 mkdir -p "$out"
