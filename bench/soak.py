@@ -184,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, versions in find_model_dirs(repository).items():
         manifest = read_manifest(versions[-1])
         models[name] = (manifest.data.maze, architecture(manifest.architecture), manifest.planning)
-    server = ServerProcess(repository, metrics_port=None).start()
+    server = ServerProcess(repository, "--reload-rpc", metrics_port=None).start()
     duration = args.minutes * 60
     began = time.monotonic()
     samples = [proc_status(server.pid)]

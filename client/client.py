@@ -70,6 +70,14 @@ class Unauthenticated(PlannerError):
     pass
 
 
+class PermissionDenied(PlannerError):
+    pass
+
+
+class Unimplemented(PlannerError):
+    pass
+
+
 _ERRORS = {
     grpc.StatusCode.INVALID_ARGUMENT: InvalidArgument,
     grpc.StatusCode.NOT_FOUND: NotFound,
@@ -77,6 +85,8 @@ _ERRORS = {
     grpc.StatusCode.DEADLINE_EXCEEDED: DeadlineExceeded,
     grpc.StatusCode.UNAVAILABLE: Unavailable,
     grpc.StatusCode.UNAUTHENTICATED: Unauthenticated,
+    grpc.StatusCode.PERMISSION_DENIED: PermissionDenied,
+    grpc.StatusCode.UNIMPLEMENTED: Unimplemented,
 }
 
 
@@ -154,6 +164,10 @@ def service_config(retries: int, backoff: float, max_backoff: float, health_chec
     return json.dumps(config)
 
 
+def _pem(value: Path | bytes | None) -> bytes | None:
+    return value.read_bytes() if isinstance(value, Path) else value
+
+
 class PlannerClient:
     def __init__(
         self,
@@ -166,6 +180,8 @@ class PlannerClient:
         max_backoff: float = 5.0,
         token: str | None = None,
         root_certificates: Path | bytes | None = None,
+        certificate_chain: Path | bytes | None = None,
+        private_key: Path | bytes | None = None,
         max_message_bytes: int = 16 * MIB,
         wait_for_ready: bool = False,
         health_check: bool | None = None,
@@ -196,9 +212,13 @@ class PlannerClient:
                 ("grpc.min_reconnect_backoff_ms", min(milliseconds, 1000)),
                 ("grpc.max_reconnect_backoff_ms", milliseconds),
             ]
+        if (certificate_chain is None) != (private_key is None):
+            raise ValueError("certificate_chain and private_key: expected both (mutual TLS) or neither")
         if root_certificates is not None:
-            pem = root_certificates.read_bytes() if isinstance(root_certificates, Path) else root_certificates
-            self._channel = grpc.secure_channel(self.target, grpc.ssl_channel_credentials(pem), options=options)
+            credentials = grpc.ssl_channel_credentials(
+                _pem(root_certificates), private_key=_pem(private_key), certificate_chain=_pem(certificate_chain)
+            )
+            self._channel = grpc.secure_channel(self.target, credentials, options=options)
         else:
             self._channel = grpc.insecure_channel(self.target, options=options)
         self._stub = planner_pb2_grpc.PlannerStub(self._channel)

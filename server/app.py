@@ -82,8 +82,10 @@ class PlanningServer:
             ("grpc.max_receive_message_length", s.max_message_bytes),
         ]
         interceptors: list[grpc.ServerInterceptor] = [MetricsInterceptor(self.metrics)]  # outermost: counts all
-        if s.auth_token:
-            interceptors.append(BearerTokenInterceptor(s.auth_token, protect_reflection=s.auth_reflection))
+        if s.auth_token or s.admin_token:
+            interceptors.append(
+                BearerTokenInterceptor(s.auth_token, s.admin_token, protect_reflection=s.auth_reflection)
+            )
         self._grpc = grpc.server(
             futures.ThreadPoolExecutor(max_workers=s.handler_threads, thread_name_prefix="rpc"),
             interceptors=interceptors,
@@ -102,7 +104,11 @@ class PlanningServer:
             reflection.enable_server_reflection(names, self._grpc)
         address = f"{s.host}:{s.port}"
         if s.tls_cert is not None:
-            credentials = grpc.ssl_server_credentials([(s.tls_key.read_bytes(), s.tls_cert.read_bytes())])
+            credentials = grpc.ssl_server_credentials(
+                [(s.tls_key.read_bytes(), s.tls_cert.read_bytes())],
+                root_certificates=None if s.tls_client_ca is None else s.tls_client_ca.read_bytes(),
+                require_client_auth=s.tls_client_ca is not None,
+            )
             self.port = self._grpc.add_secure_port(address, credentials)
         else:
             self.port = self._grpc.add_insecure_port(address)
@@ -125,7 +131,9 @@ class PlanningServer:
                 "loaded": loaded,
                 "failed": failed,
                 "tls": s.tls_cert is not None,
+                "mutual_tls": s.tls_client_ca is not None,
                 "auth": bool(s.auth_token),
+                "reload_rpc": s.reload_rpc,
             },
         )
         return self

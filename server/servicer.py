@@ -158,6 +158,12 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
             self._fail(context, error, self._request_id(context), "GetModel")
 
     def ReloadModels(self, request: pb.ReloadModelsRequest, context: grpc.ServicerContext) -> pb.ReloadModelsResponse:
+        if not self.settings.reload_rpc:
+            context.abort(
+                grpc.StatusCode.UNIMPLEMENTED,
+                "ReloadModels is off on this server (start it with --reload-rpc, and --admin-token when tokens are "
+                "on); SIGHUP reloads from the host",
+            )
         try:
             loaded, failed = self.reload()
             return pb.ReloadModelsResponse(loaded=loaded, failed=failed)

@@ -68,6 +68,40 @@ class ServerSettings(BaseSettings):
     tls_key: Path | None = Field(None, description="PEM private key of tls_cert")
     auth_token: str | None = Field(None, description="require 'authorization: Bearer <token>' metadata")
     auth_reflection: bool = Field(True, description="with auth_token, also require it for reflection")
+    tls_client_ca: Path | None = Field(
+        None,
+        description="PEM CA bundle: with TLS on, require a client certificate signed by it (mutual TLS); clients "
+        "without one are refused at the handshake",
+    )
+    reload_rpc: bool = Field(
+        False,
+        description="serve the ReloadModels RPC (off: it answers UNIMPLEMENTED; SIGHUP still reloads); with "
+        "auth_token it needs admin_token",
+    )
+    admin_token: str | None = Field(
+        None,
+        description="the token ReloadModels requires ('authorization: Bearer <admin_token>'); the Plan token "
+        "(auth_token) is refused for it with PERMISSION_DENIED; it is accepted for every other RPC too",
+    )
+    max_request_cost: int = Field(
+        60_000,
+        ge=1,
+        description="the most denoiser rows one request may cost (rows per network call × calls, summed over its "
+        "segments); above it the request is refused at once with INVALID_ARGUMENT naming the settings to lower",
+    )
+    max_request_seconds: float = Field(
+        120.0,
+        gt=0,
+        description="server-side deadline of a Plan call whose caller set none or a later one: the compute "
+        "thread is never held longer by one request",
+    )
+    max_requests_per_caller: int | None = Field(
+        None,
+        ge=1,
+        description="admitted Plan requests (queued + computing) one caller may hold; more get "
+        "RESOURCE_EXHAUSTED (default: a quarter of queue_size, at least 1). A caller is its client certificate's "
+        "subject with mutual TLS, else its connection (peer address)",
+    )
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="log threshold")
     log_format: Literal["json", "text"] = Field("json", description="one JSON object per line, or plain text")
     ports_file: Path | None = Field(
@@ -87,6 +121,17 @@ class ServerSettings(BaseSettings):
     def _consistent(self) -> ServerSettings:
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("tls_cert and tls_key: expected both or neither")
+        if self.tls_client_ca is not None and self.tls_cert is None:
+            raise ValueError("tls_client_ca: needs TLS on (tls_cert and tls_key)")
+        if self.reload_rpc and self.auth_token and not self.admin_token:
+            raise ValueError(
+                "admin_token: expected a token when reload_rpc is on and auth_token is set (the Plan token may not "
+                "reload models)"
+            )
+        if self.admin_token is not None and self.admin_token == self.auth_token:
+            raise ValueError("admin_token: expected a token other than auth_token")
+        if self.max_requests_per_caller is None:
+            self.max_requests_per_caller = max(1, self.queue_size // 4)
         if self.handler_threads is None:
             self.handler_threads = self.queue_size + HEADROOM_RPCS
         elif self.handler_threads < self.queue_size + 2:

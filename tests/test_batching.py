@@ -59,7 +59,9 @@ def test_torch_runs_only_on_the_compute_thread(tmp_path, monkeypatch):
 
     monkeypatch.setattr(Planner, "load", classmethod(recording_load))
     monkeypatch.setattr(Planner, "plan_batch", recording_plan_batch)
-    server = PlanningServer(ServerSettings(models=tmp_path, port=0, metrics=False, grace_seconds=5)).start()
+    server = PlanningServer(
+        ServerSettings(models=tmp_path, port=0, metrics=False, grace_seconds=5, reload_rpc=True)
+    ).start()
     try:
         build_model_dir(tmp_path, name="tiny", version="v2", seed=1)
         with PlannerClient(f"127.0.0.1:{server.port}", model="tiny", timeout=30, retries=0) as client:

@@ -81,3 +81,73 @@ def test_tls_round_trip_and_plaintext_refused(tmp_path):
 def test_tls_needs_both_files(tmp_path):
     with pytest.raises(ValueError, match="tls_cert and tls_key"):
         ServerSettings(tls_cert=tmp_path / "cert.pem")
+
+
+def make_client_certificate(directory, ca_name: str = "ca", name: str = "client"):
+    """A client certificate signed by ``ca_name``.pem (from ``make_certificates``, or another CA made here)."""
+    openssl = shutil.which("openssl")
+    if openssl is None:
+        pytest.skip("openssl is not installed")
+
+    def run(*args):
+        subprocess.run([openssl, *args], check=True, capture_output=True, cwd=directory)
+
+    if not (directory / f"{ca_name}.pem").exists():
+        run(
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            f"{ca_name}.key",
+            "-out",
+            f"{ca_name}.pem",
+            "-days",
+            "1",
+            "-subj",
+            f"/CN={ca_name}",
+        )
+    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={name}")
+    run(
+        "x509",
+        "-req",
+        "-in",
+        f"{name}.csr",
+        "-CA",
+        f"{ca_name}.pem",
+        "-CAkey",
+        f"{ca_name}.key",
+        "-CAcreateserial",
+        "-out",
+        f"{name}.pem",
+        "-days",
+        "1",
+    )
+    return directory / f"{name}.pem", directory / f"{name}.key"
+
+
+def test_mutual_tls_refuses_clients_without_a_certificate_from_the_ca(tmp_path):
+    ca, cert, key = make_certificates(tmp_path)
+    good_cert, good_key = make_client_certificate(tmp_path, "ca", "controller-1")
+    rogue_cert, rogue_key = make_client_certificate(tmp_path, "rogue-ca", "intruder")
+    build_model_dir(tmp_path / "models")
+    with pytest.raises(ValueError, match="tls_client_ca: needs TLS on"):
+        ServerSettings(models=tmp_path / "models", tls_client_ca=ca)
+    server = PlanningServer(
+        ServerSettings(models=tmp_path / "models", port=0, metrics=False, tls_cert=cert, tls_key=key, tls_client_ca=ca)
+    ).start()
+    try:
+        target = f"localhost:{server.port}"
+        with PlannerClient(
+            target, model="tiny", retries=0, root_certificates=ca, certificate_chain=good_cert, private_key=good_key
+        ) as trusted:
+            assert trusted.plan(START, GOAL, denoise_steps=1, seed=0).trajectory.shape == (36, 2)
+        for extra in ({}, {"certificate_chain": rogue_cert, "private_key": rogue_key}):
+            refused = PlannerClient(target, model="tiny", retries=0, timeout=5, root_certificates=ca, **extra)
+            with refused, pytest.raises(Unavailable):  # the handshake fails: no RPC reaches the server
+                refused.health()
+    finally:
+        server.stop(grace=0)
+    with pytest.raises(ValueError, match="certificate_chain and private_key"):
+        PlannerClient("localhost:1", root_certificates=ca, certificate_chain=good_cert)

@@ -23,11 +23,13 @@ from client.client import (
     DeadlineExceeded,
     InvalidArgument,
     NotFound,
+    PermissionDenied,
     PlannerClient,
     PlannerError,
     ResourceExhausted,
     Unauthenticated,
     Unavailable,
+    Unimplemented,
 )
 from client.episodes import run_episode
 from compdiffuser.types import TIMING_KEYS, PlanOptions
@@ -55,7 +57,7 @@ def repo(tmp_path):
 
 @pytest.fixture
 def server(repo):
-    running = start_server(repo)
+    running = start_server(repo, reload_rpc=True)
     yield running
     running.stop(grace=0)
 
@@ -288,6 +290,52 @@ def test_token_auth(repo):
             wrong.list_models()
         with PlannerClient(target, model="tiny", retries=0, token="s3cret") as good:
             assert good.plan(START, GOAL, denoise_steps=1).trajectory.shape == (36, 2)
+    finally:
+        running.stop(grace=0)
+
+
+def test_reload_rpc_is_off_unless_enabled(repo):
+    running = start_server(repo)
+    try:
+        with PlannerClient(f"127.0.0.1:{running.port}", model="tiny", retries=0) as client:
+            with pytest.raises(Unimplemented, match="ReloadModels is off on this server"):
+                client.reload_models()
+            assert client.plan(START, GOAL, denoise_steps=1).version == "v1"
+    finally:
+        running.stop(grace=0)
+
+
+def test_reload_needs_the_admin_token_and_the_plan_token_is_refused(repo):
+    with pytest.raises(ValueError, match="admin_token: expected a token when reload_rpc is on"):
+        ServerSettings(models=repo, reload_rpc=True, auth_token="plan")
+    with pytest.raises(ValueError, match="admin_token: expected a token other than auth_token"):
+        ServerSettings(models=repo, reload_rpc=True, auth_token="same", admin_token="same")
+    running = start_server(repo, reload_rpc=True, auth_token="plan-token", admin_token="admin-token")
+    try:
+        target = f"127.0.0.1:{running.port}"
+        build_model_dir(repo, name="tiny", version="v2", seed=5)
+        with PlannerClient(target, model="tiny", retries=0, token="plan-token") as caller:
+            with pytest.raises(PermissionDenied, match="admin token"):
+                caller.reload_models()
+            assert caller.plan(START, GOAL, denoise_steps=1).version == "v1"  # nothing was reloaded
+        with PlannerClient(target, model="tiny", retries=0) as anonymous:
+            with pytest.raises(Unauthenticated):
+                anonymous.reload_models()
+            assert anonymous.health() == "SERVING"
+        with PlannerClient(target, model="tiny", retries=0, token="admin-token") as admin:
+            assert list(admin.reload_models().loaded) == ["tiny/v2"]
+            assert admin.plan(START, GOAL, denoise_steps=1).version == "v2"  # the admin token opens the rest too
+    finally:
+        running.stop(grace=0)
+
+
+def test_an_admin_token_alone_guards_only_reload(repo):
+    running = start_server(repo, reload_rpc=True, admin_token="admin-token")
+    try:
+        with PlannerClient(f"127.0.0.1:{running.port}", model="tiny", retries=0) as anonymous:
+            assert anonymous.plan(START, GOAL, denoise_steps=1).version == "v1"
+            with pytest.raises(Unauthenticated):
+                anonymous.reload_models()
     finally:
         running.stop(grace=0)
 
