@@ -204,6 +204,9 @@ class PlannerClient:
             ("grpc.max_receive_message_length", max_message_bytes),
             ("grpc.service_config", service_config(retries, backoff, max_backoff, health_check)),
             ("grpc.enable_retries", 1),
+            # Its own connections: gRPC otherwise shares one connection among a process's channels to the same
+            # target, and the server tells callers apart by connection (per-caller shares).
+            ("grpc.use_local_subchannel_pool", 1),
         ]
         if reconnect_backoff is not None:
             milliseconds = max(int(reconnect_backoff * 1000), 100)

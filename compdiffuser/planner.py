@@ -382,6 +382,31 @@ class Planner:
         seed = self._integer("seed", seed, 0, MAX_SEED)
         return Problem(self._state("start", start), self._state("goal", goal), seed)
 
+    # ---------------------------------------------------------------- cost
+    def segments(self, settings: PlanSettings, route: GraphRoute | None) -> int:
+        """Compositions one plan samples: 1 without a route, the route's segments with ``segments``, none
+        with ``direct`` (the route itself, no denoising)."""
+        if settings.route == Route.OFF:
+            return 1
+        if settings.route == Route.DIRECT:
+            return 0
+        if route is None:
+            raise ValueError("segments: a routed plan's cost needs its route")
+        return len(waypoints_along(route, self.limits.route_spacing * settings.num_chunks)) - 1
+
+    def cost(self, settings: PlanSettings, segments: int = 1) -> tuple[int, str]:
+        """What one plan costs the denoiser: rows summed over its network calls (``chunks × candidates ×
+        steps``, twice that where classifier-free guidance runs both halves, i.e. the conditioned modes with
+        more than one chunk; × the segments of a route), and the product spelled out for messages."""
+        n, c, k = settings.num_chunks, settings.num_candidates, settings.denoise_steps
+        guided = self.architecture.guided and settings.mode != Mode.GSC and n > 1
+        factors = [f"{n} chunks", f"{c} candidates", f"{k} steps"]
+        if guided:
+            factors.append("2 (guidance)")
+        if settings.route != Route.OFF:
+            factors.append(f"{segments} segments")
+        return n * c * k * (2 if guided else 1) * segments, " × ".join(factors)
+
     # ---------------------------------------------------------------- planning
     def plan(
         self,

@@ -93,7 +93,12 @@ class PlanningServer:
             maximum_concurrent_rpcs=s.handler_threads,
         )
         self._batcher = Batcher(
-            self.metrics, s.queue_size, s.batch_window_ms / 1000, s.max_batch_requests, s.max_batch_candidates
+            self.metrics,
+            s.queue_size,
+            s.batch_window_ms / 1000,
+            s.max_batch_requests,
+            s.max_batch_candidates,
+            max_per_caller=s.max_requests_per_caller,
         )
         self.repository.runner = self._batcher.run  # one thread runs PyTorch (server/batching.py)
         servicer = PlannerServicer(self.repository, self._batcher, s, reload=self.reload)

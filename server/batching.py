@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from compdiffuser.planner import PlanResult, PlanSettings, Problem
-from server.errors import Cancelled, DeadlineExceeded, QueueFull, Unavailable
+from server.errors import CallerShareExceeded, Cancelled, DeadlineExceeded, QueueFull, Unavailable
 from server.metrics import ServiceMetrics
 from server.repository import ServedModel
 
@@ -54,6 +54,9 @@ class PendingPlan:
     finished: float | None = None
     batch_size: int = 0
     route_search_s: float = 0.0  # the route graph search made at admission (routed plans)
+    cost: int = 0  # denoiser rows (Planner.cost)
+    caller: str = ""  # who asked: the client certificate's subject with mutual TLS, else the peer
+    deadline_message: str = "deadline passed before the plan was finished"
     left: Exception | None = None  # why the caller left, once it has
     future: Future = field(default_factory=Future)  # the PlanResult, or the error that answers the caller
 
@@ -68,7 +71,7 @@ class PendingPlan:
         """The RPC ended on the caller's side (cancelled, or its deadline passed)."""
         if self.left is None:
             self.left = (
-                DeadlineExceeded("deadline passed before the plan was finished")
+                DeadlineExceeded(self.deadline_message)
                 if deadline_passed
                 else Cancelled("the caller cancelled the request")
             )
@@ -78,7 +81,7 @@ class PendingPlan:
         if self.left is not None:
             return self.left
         if self.deadline is not None and time.monotonic() >= self.deadline:
-            return DeadlineExceeded("deadline passed before the plan was finished")
+            return DeadlineExceeded(self.deadline_message)
         return None
 
     def finish(self, result: PlanResult | None = None, error: Exception | None = None) -> None:
@@ -100,9 +103,19 @@ _FINISH_LOCK = threading.Lock()  # finish() runs on the compute thread and on gR
 
 class Batcher:
     def __init__(
-        self, metrics: ServiceMetrics, queue_size: int, window_s: float, max_batch: int, max_batch_candidates: int
+        self,
+        metrics: ServiceMetrics,
+        queue_size: int,
+        window_s: float,
+        max_batch: int,
+        max_batch_candidates: int,
+        max_per_caller: int | None = None,
     ):
         self.metrics = metrics
+        self.max_per_caller = max_per_caller or queue_size  # admitted requests one caller may hold
+        self._held: dict[str, int] = {}  # per caller: requests admitted (queued + computing)
+        self._turn: dict[str, int] = {}  # per caller: when it last had a batch started for it (a counter)
+        self._turns = 0
         self.queue_size, self.window_s = queue_size, window_s
         self.max_batch, self.max_batch_candidates = max_batch, max_batch_candidates
         self._queue: list[PendingPlan] = []
@@ -121,8 +134,15 @@ class Batcher:
                 raise Unavailable("the server is shutting down")
             if self._admitted >= self.queue_size:
                 raise QueueFull(f"server busy: {self._admitted} requests admitted, queue size {self.queue_size}")
+            held = self._held.get(pending.caller, 0)
+            if held >= self.max_per_caller:
+                raise CallerShareExceeded(
+                    f"caller {pending.caller}: {held} requests admitted, which is this caller's share of the queue "
+                    f"({self.max_per_caller} of {self.queue_size}); wait for an answer before sending more"
+                )
             self._queue.append(pending)
             self._admitted += 1
+            self._held[pending.caller] = held + 1
             self._update_gauges()
             self._cond.notify()
 
@@ -156,6 +176,7 @@ class Batcher:
             if pending in self._queue:
                 self._queue.remove(pending)
                 self._admitted -= 1
+                self._drop_held(pending.caller)
                 self._update_gauges()
                 pending.finish(error=pending.left)
 
@@ -163,9 +184,19 @@ class Batcher:
         self.metrics.queue_depth.set(len(self._queue))
         self.metrics.inflight.set(self._admitted)
 
-    def _release(self, count: int) -> None:
+    def _drop_held(self, caller: str) -> None:
+        held = self._held.get(caller, 0) - 1
+        if held > 0:
+            self._held[caller] = held
+        else:  # no entry for a caller with nothing admitted: the dict stays as small as the queue
+            self._held.pop(caller, None)
+            self._turn.pop(caller, None)
+
+    def _release(self, batch: list[PendingPlan]) -> None:
         with self._cond:
-            self._admitted -= count
+            self._admitted -= len(batch)
+            for pending in batch:
+                self._drop_held(pending.caller)
             self._update_gauges()
 
     # ---------------------------------------------------------------- compute
@@ -177,7 +208,12 @@ class Batcher:
                 return []  # other work first
             if not self._queue:
                 return None
-            batch = [self._queue.pop(0)]
+            # Fair between callers: the oldest request of the caller whose last turn is the longest ago goes
+            # first (a caller with many queued requests cannot keep the others waiting behind all of them).
+            first = min(range(len(self._queue)), key=lambda i: (self._turn.get(self._queue[i].caller, -1), i))
+            batch = [self._queue.pop(first)]
+            self._turns += 1
+            self._turn[batch[0].caller] = self._turns
             key = batch[0].key()
             candidates = batch[0].settings.num_candidates
             closes = time.monotonic() + self.window_s
@@ -216,7 +252,7 @@ class Batcher:
                 for pending in batch:
                     pending.finish(error=error)
             finally:
-                self._release(len(batch))
+                self._release(batch)
 
     def _compute(self, batch: list[PendingPlan]) -> None:
         live = []

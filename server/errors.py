@@ -37,6 +37,16 @@ class InvalidArgument(ServiceError):
     code = grpc.StatusCode.INVALID_ARGUMENT
 
 
+class RequestTooCostly(InvalidArgument):
+    """One request above the server's per-request cost: refused at admission, never queued."""
+
+
+class CallerShareExceeded(ServiceError):
+    """A caller holds its whole share of the admission queue."""
+
+    code = grpc.StatusCode.RESOURCE_EXHAUSTED
+
+
 def status_for(error: BaseException, request_id: str) -> tuple[grpc.StatusCode, str]:
     """(code, message) for an exception; unexpected ones get a generic message with the request id."""
     if isinstance(error, ServiceError):

@@ -15,13 +15,12 @@ from compdiffuser_api.convert import NAME_TO_MODE, NAME_TO_ROUTE, plan_options, 
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 from server.batching import Batcher, PendingPlan
-from server.errors import status_for
+from server.errors import RequestTooCostly, status_for
 from server.repository import ModelRepository, ServedModel
 from server.settings import ServerSettings
 
 log = logging.getLogger("compdiffuser.server")
 
-NO_DEADLINE_S = 1e9  # time_remaining() above this means the caller set no deadline
 DEADLINE_SLACK_S = 0.05  # gRPC's clock and ours differ by a little; an RPC ending this close is a timeout
 
 
@@ -61,6 +60,17 @@ def model_info(model: ServedModel, settings: ServerSettings) -> pb.ModelInfo:
     )
 
 
+def caller_identity(context: grpc.ServicerContext) -> str:
+    """Who is calling, for per-caller shares: the client certificate's subject with mutual TLS (the same
+    for every connection of that client), else the peer address (one per connection)."""
+    auth = context.auth_context() or {}
+    for key in ("x509_subject", "x509_common_name"):
+        values = auth.get(key)
+        if values:
+            return "cert:" + values[0].decode(errors="replace")
+    return context.peer() or "unknown"
+
+
 class PlannerServicer(planner_pb2_grpc.PlannerServicer):
     def __init__(self, repository: ModelRepository, batcher: Batcher, settings: ServerSettings, reload):
         self.repository, self.batcher, self.settings = repository, batcher, settings
@@ -97,8 +107,15 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
             began = time.perf_counter()
             problem = dataclasses.replace(problem, route=planner.route(problem.start, problem.goal))
             searched = time.perf_counter() - began
+        cost, spelled = planner.cost(settings, planner.segments(settings, problem.route))
+        if cost > self.settings.max_request_cost:
+            raise RequestTooCostly(
+                f"request cost: {cost:,} denoiser rows ({spelled}) is above this server's limit of "
+                f"{self.settings.max_request_cost:,} per request; lower num_candidates, denoise_steps or num_chunks "
+                f"(or plan with route='direct')"
+            )
         pending = PendingPlan(model, problem, settings, request.return_chunks, request_id, deadline=deadline)
-        pending.route_search_s = searched
+        pending.route_search_s, pending.cost = searched, cost
         return pending
 
     # ---------------------------------------------------------------- RPCs
@@ -106,13 +123,22 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
         request_id = self._request_id(context)
         context.set_trailing_metadata((("x-request-id", request_id),))
         remaining = context.time_remaining()  # about 9e18 when the caller set no deadline
-        deadline = time.monotonic() + remaining if remaining < NO_DEADLINE_S else None
+        # The server's own bound applies when the caller set no deadline or a later one: one request never
+        # holds the compute thread longer than max_request_seconds.
+        bound = self.settings.max_request_seconds
+        deadline = time.monotonic() + min(remaining, bound)
         try:
             pending = self._pending(request, request_id, deadline)
+            pending.caller = caller_identity(context)
+            if remaining > bound:
+                pending.deadline_message = (
+                    f"the server's max_request_seconds ({bound:g} s) passed before the plan was finished; ask for "
+                    f"fewer candidates, steps or chunks"
+                )
 
             def caller_left() -> None:  # gRPC runs this when the RPC ends: done, cancelled or timed out
                 if not pending.done:
-                    passed = deadline is not None and time.monotonic() >= deadline - DEADLINE_SLACK_S
+                    passed = time.monotonic() >= deadline - DEADLINE_SLACK_S
                     self.batcher.withdraw(pending, deadline_passed=passed)
 
             self.batcher.submit(pending)

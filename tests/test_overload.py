@@ -43,7 +43,10 @@ def gauge(metrics_port: int, name: str) -> float:
 def server_process(tmp_path):
     build_model_dir(tmp_path)
     # One compute thread: the other core generates the load.
-    server = ServerProcess(tmp_path, "--queue-size", str(QUEUE_SIZE), compute_threads=1).start()
+    # One caller (one channel) makes all the load here, so its share is the whole queue.
+    server = ServerProcess(
+        tmp_path, "--queue-size", str(QUEUE_SIZE), "--max-requests-per-caller", str(QUEUE_SIZE), compute_threads=1
+    ).start()
     process, port, metrics_port = server.process, server.port, server.metrics_port
     yield process, port, metrics_port
     server.stop(timeout=30)

@@ -44,6 +44,9 @@ START, GOAL = [0.0, 0.0], [20.0, 20.0]
 
 
 def start_server(models: Path, **overrides) -> PlanningServer:
+    # The tests' slow requests (8 chunks × 64 candidates × 512 steps) are above the default cost limit, and
+    # most tests fill the queue from one client; the tests of the cost limit and the shares set their own.
+    overrides = {"max_request_cost": 10**7, "max_requests_per_caller": 64, **overrides}
     settings = ServerSettings(models=models, port=0, metrics_port=0, grace_seconds=5, **overrides)
     return PlanningServer(settings).start()
 
@@ -697,3 +700,87 @@ def test_reflection_cli_lists_describes_and_calls(server, capsys):
     assert response["trajectory"]["shape"] == [36, 2] and response["seed"] == "3"
     assert call.main([*target, "compdiffuser.v1.Planner/Plan", json.dumps({"model": "nope"})]) == 1
     assert "NOT_FOUND" in capsys.readouterr().err
+
+
+# -------------------------------------------------------------------------------- cost, fair shares
+def test_a_request_above_the_cost_limit_is_refused_at_once_with_what_to_lower(repo):
+    running = start_server(repo, max_request_cost=100)
+    try:
+        with PlannerClient(f"127.0.0.1:{running.port}", model="tiny", retries=0) as client:
+            began = time.monotonic()
+            with pytest.raises(InvalidArgument) as refused:
+                client.plan(START, GOAL, num_chunks=2, num_candidates=8, denoise_steps=10, mode="parallel")
+            assert time.monotonic() - began < 2.0
+            message = refused.value.details
+            assert "request cost: 320 denoiser rows (2 chunks × 8 candidates × 10 steps × 2 (guidance))" in message
+            assert "limit of 100" in message and "lower num_candidates, denoise_steps or num_chunks" in message
+            # GSC runs no guidance: the same sizes cost half, and 2 × 5 × 10 fits
+            assert client.plan(START, GOAL, num_chunks=2, num_candidates=5, denoise_steps=10, mode="gsc").seed >= 0
+    finally:
+        running.stop(grace=0)
+
+
+def test_the_largest_allowed_request_cannot_hold_the_service(repo):
+    """A request within the cost limit but long (autoregressive, 8 chunks × 64 candidates × 512 steps, no
+    deadline) is stopped by the server's max_request_seconds, and a default request sent meanwhile by another
+    caller finishes within that bound plus its own time."""
+    running = start_server(repo, max_request_cost=10**7, max_request_seconds=2.0)
+    target = f"127.0.0.1:{running.port}"
+    outcome = {}
+
+    def greedy():
+        with PlannerClient(target, model="tiny", retries=0, timeout=None) as client:
+            began = time.monotonic()
+            try:
+                client.plan(START, GOAL, num_chunks=8, num_candidates=64, denoise_steps=512, mode="autoregressive")
+                outcome["greedy"] = "finished"
+            except DeadlineExceeded as error:
+                outcome["greedy"] = error.details
+            outcome["greedy_s"] = time.monotonic() - began
+
+    try:
+        thread = threading.Thread(target=greedy)
+        thread.start()
+        time.sleep(0.5)
+        with PlannerClient(target, model="tiny", retries=0, timeout=30) as polite:
+            began = time.monotonic()
+            result = polite.plan(START, GOAL, seed=1)
+            polite_s = time.monotonic() - began
+        thread.join(timeout=30)
+        assert "max_request_seconds (2 s) passed" in outcome["greedy"]
+        assert outcome["greedy_s"] < 5.0
+        assert result.trajectory.shape[0] > 0 and polite_s < 2.0 + 3.0
+    finally:
+        running.stop(grace=0)
+
+
+def test_a_flooding_caller_is_held_to_its_share_and_a_polite_one_gets_through(repo):
+    running = start_server(repo, queue_size=8, max_requests_per_caller=2, batch_window_ms=0)
+    target = f"127.0.0.1:{running.port}"
+    codes, lock = [], threading.Lock()
+    try:
+        flooder = PlannerClient(target, model="tiny", retries=0, timeout=60)  # one channel: one caller
+
+        def flood():
+            try:
+                flooder.plan(START, GOAL, num_chunks=4, num_candidates=32, denoise_steps=40, mode="parallel")
+                code = "OK"
+            except ResourceExhausted as error:
+                assert "share of the queue (2 of 8)" in error.details
+                code = "RESOURCE_EXHAUSTED"
+            with lock:
+                codes.append(code)
+
+        threads = [threading.Thread(target=flood) for _ in range(12)]
+        for thread in threads:
+            thread.start()
+        time.sleep(0.3)
+        with PlannerClient(target, model="tiny", retries=0, timeout=60) as polite:
+            results = [polite.plan(START, GOAL, seed=seed, denoise_steps=2) for seed in range(3)]
+        for thread in threads:
+            thread.join(timeout=60)
+        flooder.close()
+        assert len(codes) == 12 and codes.count("RESOURCE_EXHAUSTED") >= 12 - 2 - 2  # a few may finish meanwhile
+        assert all(r.trajectory.shape[0] > 0 for r in results)
+    finally:
+        running.stop(grace=0)
