@@ -239,11 +239,16 @@ def _version_key(version: str) -> tuple:
 
 
 def find_model_dirs(root: str | Path) -> dict[str, list[Path]]:
-    """``{name: [version dirs, oldest first]}`` for every ``<root>/<name>/<version>/manifest.json``."""
+    """``{name: [version dirs, oldest first]}`` for every ``<root>/<name>/<version>/manifest.json``. Names
+    and versions that start with a dot are skipped: that is where a version is staged while it is copied
+    (``<name>/.v3.partial/``, then renamed to ``<name>/v3``; docs/RELIABILITY.md)."""
     root = Path(root)
     found: dict[str, list[Path]] = {}
     for manifest in sorted(root.glob(f"*/*/{MANIFEST}")):
-        found.setdefault(manifest.parent.parent.name, []).append(manifest.parent)
+        version, name = manifest.parent, manifest.parent.parent
+        if version.name.startswith(".") or name.name.startswith("."):
+            continue
+        found.setdefault(name.name, []).append(version)
     return {name: sorted(dirs, key=lambda d: _version_key(d.name)) for name, dirs in sorted(found.items())}
 
 

@@ -400,11 +400,14 @@ class Planner:
         more than one chunk; × the segments of a route), and the product spelled out for messages."""
         n, c, k = settings.num_chunks, settings.num_candidates, settings.denoise_steps
         guided = self.architecture.guided and settings.mode != Mode.GSC and n > 1
-        factors = [f"{n} chunks", f"{c} candidates", f"{k} steps"]
+        def count(value: int, noun: str) -> str:
+            return f"{value} {noun}" if value == 1 else f"{value} {noun}s"
+
+        factors = [count(n, "chunk"), count(c, "candidate"), count(k, "step")]
         if guided:
             factors.append("2 (guidance)")
         if settings.route != Route.OFF:
-            factors.append(f"{segments} segments")
+            factors.append(count(segments, "segment"))
         return n * c * k * (2 if guided else 1) * segments, " × ".join(factors)
 
     # ---------------------------------------------------------------- planning

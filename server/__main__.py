@@ -8,18 +8,39 @@ import signal
 import sys
 import threading
 
+from pydantic import ValidationError
+
 from server.app import PlanningServer
+from server.errors import StartupError
 from server.logs import configure
 from server.settings import parse_settings
 
 
+def _settings_error(error: ValidationError) -> str:
+    """One line for invalid settings: each field, what was wrong, what was given."""
+    parts = []
+    for item in error.errors():
+        field = ".".join(str(part) for part in item["loc"]) or "settings"
+        given = f" (got {item['input']!r})" if "input" in item and not isinstance(item["input"], dict) else ""
+        parts.append(f"{field}: {item['msg']}{given}")
+    return "; ".join(parts)
+
+
 def main(argv: list[str] | None = None) -> int:
-    settings = parse_settings(argv)
+    try:
+        settings = parse_settings(argv)
+    except ValidationError as error:
+        print(f"server: invalid settings: {_settings_error(error)}", file=sys.stderr)
+        return 2
     configure(settings.log_level, settings.log_format)
     server = PlanningServer(settings)
 
     # Until start() returns nothing is in flight, so a signal may end the process the default way.
-    server.start()
+    try:
+        server.start()
+    except StartupError as error:
+        print(f"server: cannot start: {error}", file=sys.stderr)
+        return 2
     stopping = threading.Event()
 
     def stop(signum, frame) -> None:

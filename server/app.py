@@ -75,7 +75,9 @@ class PlanningServer:
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> PlanningServer:
+        """Raises ``StartupError`` (before binding any port) for a models directory or pin no reload can fix."""
         s = self.settings
+        self.repository.check()
         torch.set_num_threads(s.compute_threads or available_cpus())
         options = [
             ("grpc.max_send_message_length", s.max_message_bytes),

@@ -37,6 +37,10 @@ class InvalidArgument(ServiceError):
     code = grpc.StatusCode.INVALID_ARGUMENT
 
 
+class StartupError(Exception):
+    """A setting the server cannot start with (its message is the one line the process prints)."""
+
+
 class RequestTooCostly(InvalidArgument):
     """One request above the server's per-request cost: refused at admission, never queued."""
 

@@ -17,7 +17,7 @@ from typing import Any
 
 from compdiffuser.checkpoint import ModelLoadError, find_model_dirs
 from compdiffuser.planner import Planner
-from server.errors import ModelNotFound, Unavailable
+from server.errors import ModelNotFound, StartupError, Unavailable
 
 log = logging.getLogger("compdiffuser.server.repository")
 
@@ -67,6 +67,29 @@ class ModelRepository:
         self._lock = threading.Lock()  # serializes loads; reads of _served need no lock (atomic swap)
 
     # ---------------------------------------------------------------- loading
+    def check(self) -> None:
+        """Fail fast on what no reload can fix: a models directory that is missing, not a directory or
+        unreadable, and a pin to a version that is not there. An empty but readable directory is not an error:
+        the server stays NOT_SERVING until a reload finds a model (a volume filled after the server starts)."""
+        root = self.root
+        if not root.exists():
+            raise StartupError(f"models: {root} does not exist")
+        if not root.is_dir():
+            raise StartupError(f"models: {root} is not a directory")
+        try:
+            names = [entry.name for entry in root.iterdir()]
+            for name in names:
+                if (root / name).is_dir() and not name.startswith("."):
+                    list((root / name).iterdir())
+        except PermissionError as error:
+            raise StartupError(f"models: {error.filename or root} cannot be read (permission denied)") from None
+        found = find_model_dirs(root)
+        for name, version in self.pins.items():
+            versions = [d.name for d in found.get(name, [])]
+            if version not in versions:
+                where = f"found {', '.join(versions)}" if versions else "no versions of that model"
+                raise StartupError(f"pins: {name}={version}: no such version under {root / name} ({where})")
+
     def _load(self, directory: Path) -> ServedModel:
         planner = Planner.load(directory, compute_dtype=self.compute_dtype, device=self.device)
         if planner.name != directory.parent.name or planner.version != directory.name:

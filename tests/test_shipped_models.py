@@ -83,3 +83,36 @@ def test_a_shipped_route_graph_never_links_through_a_wall(directory: Path):
     assert depth[~links].max() < 0.1
     size = (directory / "routes.safetensors").stat().st_size
     assert size < 8e6, f"routes.safetensors is {size / 1e6:.1f} MB; keep the graph a few MB"
+
+
+@pytest.mark.parametrize("directory", SHIPPED)
+def test_the_default_cost_limit_admits_every_documented_setting(directory: Path):
+    """The server's default max_request_cost refuses none of what the README and RESULTS document: every mode
+    at the model's chunks, the candidates × steps grid {1, 5, 10, 40} × {10, 20, 50}, and with a route the
+    segments of every task (one and two chunks per segment)."""
+    from server.settings import ServerSettings
+
+    limit = ServerSettings().max_request_cost
+    planner = Planner.load(directory)
+    maze = get_maze(planner.manifest.data.maze)
+    routes = (
+        [None]
+        if planner.routes is None
+        else [planner.route(*map(np.asarray, maze.task_xy(t))) for t in (1, 2, 3, 4, 5)]
+    )
+    worst = (0, "")
+    for mode in planner.modes:
+        for candidates in (c for c in (1, 5, 10, 40) if c <= planner.candidate_limits[1]):
+            for steps in (10, 20, 50):
+                settings = [planner.settings(route="off", mode=mode, num_candidates=candidates, denoise_steps=steps)]
+                if planner.routes is not None:
+                    settings += [
+                        planner.settings(
+                            route="segments", mode=mode, num_chunks=n, num_candidates=candidates, denoise_steps=steps
+                        )
+                        for n in (1, 2)
+                    ]
+                for s in settings:
+                    for route in routes if s.route != "off" else [None]:
+                        worst = max(worst, planner.cost(s, planner.segments(s, route)))
+    assert 0 < worst[0] <= limit, worst
