@@ -189,3 +189,16 @@ def test_scaling_runs_replicas_behind_the_real_proxy(tmp_path, capsys):
     assert all(r["requests"] > 0 and r["errors"] == 0 for r in rows)
     assert min(rows[1]["per_replica"]) > 0  # both replicas served through the proxy
     assert "headline: 2 replicas over 1" in capsys.readouterr().out
+
+
+def test_fairness_runs_both_scenes(tmp_path):
+    from bench import fairness
+
+    build_model_dir(tmp_path / "models")
+    out = tmp_path / "fairness.json"
+    args = ["--models", str(tmp_path / "models"), "--model", "tiny", "--seconds", "3", "--max-request-seconds", "5"]
+    args += ["--max-request-cost", "1000000"]  # the greedy request: 8 chunks × 64 candidates × 512 steps
+    assert fairness.main([*args, "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["flood"]["flooder"]["shed"] > 0 and not report["flood"]["polite_errors"]
+    assert report["greedy"]["greedy"].startswith("DEADLINE_EXCEEDED") and not report["greedy"]["polite_errors"]
