@@ -56,7 +56,7 @@ class PendingPlan:
     route_search_s: float = 0.0  # the route graph search made at admission (routed plans)
     cost: int = 0  # denoiser rows (Planner.cost)
     caller: str = ""  # who asked: the client certificate's subject with mutual TLS, else the peer
-    deadline_message: str = "deadline passed before the plan was finished"
+    compute_limit_s: float | None = None  # the server's bound on this request's compute time
     left: Exception | None = None  # why the caller left, once it has
     future: Future = field(default_factory=Future)  # the PlanResult, or the error that answers the caller
 
@@ -71,7 +71,7 @@ class PendingPlan:
         """The RPC ended on the caller's side (cancelled, or its deadline passed)."""
         if self.left is None:
             self.left = (
-                DeadlineExceeded(self.deadline_message)
+                DeadlineExceeded("deadline passed before the plan was finished")
                 if deadline_passed
                 else Cancelled("the caller cancelled the request")
             )
@@ -80,8 +80,14 @@ class PendingPlan:
         """Why the caller no longer wants this plan, if it does not."""
         if self.left is not None:
             return self.left
-        if self.deadline is not None and time.monotonic() >= self.deadline:
-            return DeadlineExceeded(self.deadline_message)
+        now = time.monotonic()
+        if self.deadline is not None and now >= self.deadline:
+            return DeadlineExceeded("deadline passed before the plan was finished")
+        if self.compute_limit_s is not None and self.started is not None and now - self.started >= self.compute_limit_s:
+            return DeadlineExceeded(
+                f"the server's max_request_seconds ({self.compute_limit_s:g} s of computing) passed before the plan "
+                f"was finished; ask for fewer candidates, steps or chunks"
+            )
         return None
 
     def finish(self, result: PlanResult | None = None, error: Exception | None = None) -> None:

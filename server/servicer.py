@@ -21,6 +21,7 @@ from server.settings import ServerSettings
 
 log = logging.getLogger("compdiffuser.server")
 
+NO_DEADLINE_S = 1e9  # time_remaining() above this means the caller set no deadline
 DEADLINE_SLACK_S = 0.05  # gRPC's clock and ours differ by a little; an RPC ending this close is a timeout
 
 
@@ -123,22 +124,18 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
         request_id = self._request_id(context)
         context.set_trailing_metadata((("x-request-id", request_id),))
         remaining = context.time_remaining()  # about 9e18 when the caller set no deadline
-        # The server's own bound applies when the caller set no deadline or a later one: one request never
-        # holds the compute thread longer than max_request_seconds.
-        bound = self.settings.max_request_seconds
-        deadline = time.monotonic() + min(remaining, bound)
+        deadline = time.monotonic() + remaining if remaining < NO_DEADLINE_S else None
         try:
             pending = self._pending(request, request_id, deadline)
             pending.caller = caller_identity(context)
-            if remaining > bound:
-                pending.deadline_message = (
-                    f"the server's max_request_seconds ({bound:g} s) passed before the plan was finished; ask for "
-                    f"fewer candidates, steps or chunks"
-                )
+            # The server's own bound on computing: one request (or the batch it is in) never holds the compute
+            # thread longer than max_request_seconds, whatever deadline its caller set. Waiting in the queue is
+            # bounded by the caller's deadline and by that bound on the requests ahead.
+            pending.compute_limit_s = self.settings.max_request_seconds
 
             def caller_left() -> None:  # gRPC runs this when the RPC ends: done, cancelled or timed out
                 if not pending.done:
-                    passed = time.monotonic() >= deadline - DEADLINE_SLACK_S
+                    passed = deadline is not None and time.monotonic() >= deadline - DEADLINE_SLACK_S
                     self.batcher.withdraw(pending, deadline_passed=passed)
 
             self.batcher.submit(pending)

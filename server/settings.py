@@ -92,8 +92,8 @@ class ServerSettings(BaseSettings):
     max_request_seconds: float = Field(
         120.0,
         gt=0,
-        description="server-side deadline of a Plan call whose caller set none or a later one: the compute "
-        "thread is never held longer by one request",
+        description="the most seconds one request (or the batch it is in) may compute, whatever deadline its "
+        "caller set; then it ends with DEADLINE_EXCEEDED, so the compute thread is never held longer by one request",
     )
     max_requests_per_caller: int | None = Field(
         None,

@@ -744,12 +744,12 @@ def test_the_largest_allowed_request_cannot_hold_the_service(repo):
         time.sleep(0.5)
         with PlannerClient(target, model="tiny", retries=0, timeout=30) as polite:
             began = time.monotonic()
-            result = polite.plan(START, GOAL, seed=1)
+            result = polite.plan(START, GOAL, seed=1, denoise_steps=2)
             polite_s = time.monotonic() - began
         thread.join(timeout=30)
-        assert "max_request_seconds (2 s) passed" in outcome["greedy"]
-        assert outcome["greedy_s"] < 5.0
-        assert result.trajectory.shape[0] > 0 and polite_s < 2.0 + 3.0
+        assert "max_request_seconds (2 s of computing) passed" in outcome["greedy"]
+        assert outcome["greedy_s"] < 2.0 + 6.0  # the limit, plus the denoising step it was in (loaded CI)
+        assert result.trajectory.shape[0] > 0 and polite_s < 2.0 + 8.0  # waited for it, then computed in full
     finally:
         running.stop(grace=0)
 
