@@ -64,15 +64,19 @@ def flood_scene(target: str, model: str, start, goal, seconds: float, in_flight:
     polite: list[float] = []
     errors: list[str] = []
     counts = {"admitted": 0, "shed": 0, "other": 0}
+    admitted: list[float] = []  # the flooder's answered calls
     lock = threading.Lock()
     flooder = PlannerClient(target, model=model, retries=0, timeout=600)  # one connection: one caller
 
     def flood(index: int) -> None:
         seed = 1_000_000 * (index + 1)
         while not stop.is_set():
+            began = time.perf_counter()
             try:
                 flooder.plan(start, goal, seed=seed, return_chunks=False, **COMPOSED)
                 key = "admitted"
+                with lock:
+                    admitted.append(time.perf_counter() - began)
             except ResourceExhausted:
                 key = "shed"
                 time.sleep(RETRY_S)
@@ -91,7 +95,13 @@ def flood_scene(target: str, model: str, start, goal, seconds: float, in_flight:
     for thread in threads:
         thread.join()
     flooder.close()
-    return {"polite": summary(polite), "polite_errors": errors, "flooder": counts, "flooder_in_flight": in_flight}
+    return {
+        "polite": summary(polite),
+        "polite_errors": errors,
+        "flooder": counts,
+        "flooder_admitted": summary(admitted),
+        "flooder_in_flight": in_flight,
+    }
 
 
 def greedy_scene(target: str, model: str, info, start, goal, seconds: float, cost_limit: int) -> dict:
@@ -173,7 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"caller B alone:                      p50 {alone['p50_s']:.3f} s  p99 {alone['p99_s']:.3f} s")
     print(
         f"B beside A flooding ({flood['flooder_in_flight']} in flight): p50 {flood['polite']['p50_s']:.3f} s  p99 "
-        f"{flood['polite']['p99_s']:.3f} s; A admitted {flood['flooder']['admitted']}, shed {flood['flooder']['shed']}"
+        f"{flood['polite']['p99_s']:.3f} s; A admitted {flood['flooder']['admitted']} (p50 "
+        f"{flood['flooder_admitted']['p50_s']:.3f} s, p99 {flood['flooder_admitted']['p99_s']:.3f} s), shed "
+        f"{flood['flooder']['shed']}"
     )
     print(
         f"B beside A's largest request ({greedy['settings']}): p50 {greedy['polite']['p50_s']:.3f} s  max "
