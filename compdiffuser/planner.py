@@ -400,6 +400,7 @@ class Planner:
         more than one chunk; × the segments of a route), and the product spelled out for messages."""
         n, c, k = settings.num_chunks, settings.num_candidates, settings.denoise_steps
         guided = self.architecture.guided and settings.mode != Mode.GSC and n > 1
+
         def count(value: int, noun: str) -> str:
             return f"{value} {noun}" if value == 1 else f"{value} {noun}s"
 
