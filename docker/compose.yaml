@@ -17,6 +17,7 @@ services:
     environment:
       COMPDIFFUSER_LOG_FORMAT: json
       COMPDIFFUSER_GRACE_SECONDS: "20"
+      COMPDIFFUSER_CALLER_METADATA: x-compdiffuser-caller  # set by the proxy (docker/haproxy.cfg)
     # volumes:
     #   - ../models:/app/models:ro        # serve models from the host instead of the baked-in ones
     # No host ports: replicas are reached through the proxy (gRPC) and Prometheus (metrics) on the

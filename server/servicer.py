@@ -61,9 +61,14 @@ def model_info(model: ServedModel, settings: ServerSettings) -> pb.ModelInfo:
     )
 
 
-def caller_identity(context: grpc.ServicerContext) -> str:
-    """Who is calling, for per-caller shares: the client certificate's subject with mutual TLS (the same
-    for every connection of that client), else the peer address (one per connection)."""
+def caller_identity(context: grpc.ServicerContext, metadata_key: str | None = None) -> str:
+    """Who is calling, for per-caller shares: the value of ``metadata_key`` when the server runs behind a
+    proxy that sets it, else the client certificate's subject with mutual TLS (the same for every connection
+    of that client), else the peer address (one per connection)."""
+    if metadata_key:
+        for key, value in context.invocation_metadata() or ():
+            if key == metadata_key and value:
+                return "via-proxy:" + str(value)[:128]
     auth = context.auth_context() or {}
     for key in ("x509_subject", "x509_common_name"):
         values = auth.get(key)
@@ -127,7 +132,7 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
         deadline = time.monotonic() + remaining if remaining < NO_DEADLINE_S else None
         try:
             pending = self._pending(request, request_id, deadline)
-            pending.caller = caller_identity(context)
+            pending.caller = caller_identity(context, self.settings.caller_metadata)
             # The server's own bound on computing: one request (or the batch it is in) never holds the compute
             # thread longer than max_request_seconds, whatever deadline its caller set. Waiting in the queue is
             # bounded by the caller's deadline and by that bound on the requests ahead.

@@ -95,6 +95,12 @@ class ServerSettings(BaseSettings):
         description="the most seconds one request (or the batch it is in) may compute, whatever deadline its "
         "caller set; then it ends with DEADLINE_EXCEEDED, so the compute thread is never held longer by one request",
     )
+    caller_metadata: str | None = Field(
+        None,
+        description="behind a proxy: take the caller's identity (for per-caller shares) from this request "
+        "metadata key, which the proxy must set and overwrite (docker/haproxy.cfg sets x-compdiffuser-caller); "
+        "unset, a caller is its client certificate or its connection",
+    )
     max_requests_per_caller: int | None = Field(
         None,
         ge=1,

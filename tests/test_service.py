@@ -784,3 +784,33 @@ def test_a_flooding_caller_is_held_to_its_share_and_a_polite_one_gets_through(re
         assert all(r.trajectory.shape[0] > 0 for r in results)
     finally:
         running.stop(grace=0)
+
+
+def test_behind_a_proxy_the_caller_comes_from_the_proxy_header(repo):
+    """With --caller-metadata, two callers multiplexed over one proxy connection keep separate shares (the
+    test plays the proxy: one channel, the header set per call)."""
+    running = start_server(repo, queue_size=8, max_requests_per_caller=1, caller_metadata="x-compdiffuser-caller")
+    try:
+        channel = grpc.insecure_channel(f"127.0.0.1:{running.port}")
+        stub = planner_pb2_grpc.PlannerStub(channel)
+        slow = pb.PlanRequest(model="tiny", start=START, goal=GOAL, num_chunks=8, num_candidates=64, denoise_steps=512)
+        first = stub.Plan.future(slow, timeout=30, metadata=(("x-compdiffuser-caller", "10.0.0.1:4000"),))
+        time.sleep(0.3)
+        with pytest.raises(grpc.RpcError) as same:  # the same caller again: over its share
+            stub.Plan(slow, timeout=30, metadata=(("x-compdiffuser-caller", "10.0.0.1:4000"),))
+        assert (
+            same.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            and "via-proxy:10.0.0.1:4000" in same.value.details()
+        )
+        other = stub.Plan.future(
+            pb.PlanRequest(model="tiny", start=START, goal=GOAL, denoise_steps=1),
+            timeout=30,
+            metadata=(("x-compdiffuser-caller", "10.0.0.2:4001"),),
+        )
+        first.cancel()
+        from compdiffuser_api.convert import plan_result
+
+        assert plan_result(other.result()).trajectory.shape[0] > 0  # another caller on the same connection
+        channel.close()
+    finally:
+        running.stop(grace=0)
