@@ -15,14 +15,21 @@ from server.settings import ServerSettings
 START, GOAL = [0.0, 0.0], [20.0, 20.0]
 
 
-def make_certificates(directory):
-    """A throwaway CA and a server certificate for 127.0.0.1 / localhost, signed by it."""
+def openssl_runner(directory):
+    """``run(*args)``: the openssl command line in ``directory`` (the test is skipped without openssl)."""
     openssl = shutil.which("openssl")
     if openssl is None:
         pytest.skip("openssl is not installed")
 
     def run(*args):
         subprocess.run([openssl, *args], check=True, capture_output=True, cwd=directory)
+
+    return run
+
+
+def make_certificates(directory):
+    """A throwaway CA and a server certificate for 127.0.0.1 / localhost, signed by it."""
+    run = openssl_runner(directory)
 
     run(
         "req",
@@ -85,12 +92,7 @@ def test_tls_needs_both_files(tmp_path):
 
 def make_client_certificate(directory, ca_name: str = "ca", name: str = "client"):
     """A client certificate signed by ``ca_name``.pem (from ``make_certificates``, or another CA made here)."""
-    openssl = shutil.which("openssl")
-    if openssl is None:
-        pytest.skip("openssl is not installed")
-
-    def run(*args):
-        subprocess.run([openssl, *args], check=True, capture_output=True, cwd=directory)
+    run = openssl_runner(directory)
 
     if not (directory / f"{ca_name}.pem").exists():
         run(
