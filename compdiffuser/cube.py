@@ -1,0 +1,236 @@
+"""OGBench's cube-single manipulation environment: its state layout, its tasks, and its play dataset.
+
+The play data is regenerated with OGBench's own procedure (its ``generate_manipspace.py`` with
+``dataset_type=play``): the env ``cube-single-v0`` in ``data_collection`` mode, episodes of 1,001 steps,
+OGBench's scripted pick-and-place oracle (``CubePlanOracle``, action noise 0.1, noise smoothing 0.5)
+following a keyframe plan to a random target, a new random target (never a stack: one cube) whenever the
+oracle finishes, actions clipped to ``[-1, 1]``; 1,000 training episodes and 100 validation episodes.
+Files have OGBench's keys (``observations``, ``actions``, ``terminals``, ``qpos``, ``qvel``).
+
+OGBench leaves NumPy's global RNG and the env's RNG unseeded; we seed both per episode from
+``(seed, episode)``, so every episode is reproducible on its own. That makes the generation resumable
+and parallel: episodes are written in shards of ``SHARD_EPISODES`` under ``OUT.parts/`` and a rerun keeps
+the finished shards.
+
+Usage::
+
+    python -m compdiffuser.cube generate --seed 0 --workers 2 --out data/cube-single-play-seed0.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import multiprocessing
+import os
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from compdiffuser.data import DATASET_KEYS, save, split_episodes
+
+ENV_ID = "cube-single-v0"
+EPISODES = 1000
+EPISODE_STEPS = 1001
+ORACLE_NOISE = 0.1
+ORACLE_NOISE_SMOOTHING = 0.5
+SHARD_EPISODES = 50
+
+# OGBench's 28-dimensional state observation for one cube (``CubeEnv.compute_observation``): positions
+# are (xyz - (0.425, 0, 0)) * 10, the gripper opening is scaled by 3.
+OBSERVATION_DIM = 28
+OBSERVATION_LAYOUT: dict[str, slice] = {
+    "joint_pos": slice(0, 6),
+    "joint_vel": slice(6, 12),
+    "effector_pos": slice(12, 15),
+    "effector_yaw_cos_sin": slice(15, 17),
+    "gripper_opening": slice(17, 18),
+    "gripper_contact": slice(18, 19),
+    "cube_pos": slice(19, 22),
+    "cube_quat": slice(22, 26),
+    "cube_yaw_cos_sin": slice(26, 28),
+}
+XYZ_CENTER = np.array([0.425, 0.0, 0.0])
+XYZ_SCALE = 10.0
+SUCCESS_RADIUS = 0.04  # metres: the cube's centre within this of its target (OGBench's success)
+TASK_NAMES = ("horizontal", "vertical1", "vertical2", "diagonal1", "diagonal2")
+
+
+@dataclass(frozen=True)
+class PlayRecipe:
+    """The flags of OGBench's play-data generation for cube-single."""
+
+    episodes: int = EPISODES
+    episode_steps: int = EPISODE_STEPS
+    noise: float = ORACLE_NOISE
+    noise_smoothing: float = ORACLE_NOISE_SMOOTHING
+
+
+def make_env(*, mode: str = "task", max_episode_steps: int | None = None, **kwargs):
+    """Build OGBench's ``cube-single-v0`` (``mode='data_collection'`` for play data, ``'task'`` for its
+    five evaluation tasks)."""
+    import gymnasium
+
+    with warnings.catch_warnings():  # glfw complains that there is no display; states need none
+        warnings.simplefilter("ignore")
+        import ogbench.manipspace  # noqa: F401  (registers the cube ids with gymnasium)
+
+    options = {"terminate_at_goal": False, "mode": mode, **kwargs}
+    if max_episode_steps is not None:
+        options["max_episode_steps"] = max_episode_steps
+    with warnings.catch_warnings():  # gymnasium warns that the float64 action bounds become float32
+        warnings.simplefilter("ignore")
+        return gymnasium.make(ENV_ID, **options)
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The reset seed of one play episode: a fixed function of the dataset seed and the episode index."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
+@contextlib.contextmanager
+def _seeded_global_numpy(seed: int):
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(saved)
+
+
+def play_episode(env, oracle, seed: int, steps: int) -> dict[str, np.ndarray]:
+    """One play episode of ``steps`` rows with OGBench's keys (the last row is the terminal)."""
+    rows: dict[str, list] = {key: [] for key in DATASET_KEYS}
+    with _seeded_global_numpy(seed):  # the oracle's plan noise is drawn from NumPy's global RNG
+        env.action_space.seed(seed)  # the env's settling steps at reset draw random actions
+        ob, info = env.reset(seed=seed)
+        oracle.reset(ob, info)
+        for step in range(steps):
+            action = np.clip(np.asarray(oracle.select_action(ob, info), dtype=np.float64), -1.0, 1.0)
+            next_ob, _, _, _, info = env.step(action)
+            if oracle.done:  # the oracle placed the cube: a new random target (OGBench: p_stack = 0 for one cube)
+                target_ob, target_info = env.unwrapped.set_new_target(p_stack=0.0)
+                oracle.reset(target_ob, target_info)
+            rows["observations"].append(ob)
+            rows["actions"].append(action)
+            rows["terminals"].append(step == steps - 1)
+            rows["qpos"].append(info["prev_qpos"])
+            rows["qvel"].append(info["prev_qvel"])
+            ob = next_ob
+    return {k: np.asarray(v, dtype=bool if k == "terminals" else np.float32) for k, v in rows.items()}
+
+
+def generate_episodes(seed: int, episodes: range, recipe: PlayRecipe = PlayRecipe()) -> dict[str, np.ndarray]:
+    """Play episodes ``episodes`` (indices) of the dataset with seed ``seed``, concatenated."""
+    from ogbench.manipspace.oracles.plan.cube_plan import CubePlanOracle
+
+    env = make_env(mode="data_collection", max_episode_steps=recipe.episode_steps)
+    oracle = CubePlanOracle(env=env, noise=recipe.noise, noise_smoothing=recipe.noise_smoothing)
+    parts = [play_episode(env, oracle, episode_seed(seed, e), recipe.episode_steps) for e in episodes]
+    env.close()
+    return {k: np.concatenate([p[k] for p in parts]) for k in DATASET_KEYS}
+
+
+def _shard_path(parts: Path, first: int, last: int) -> Path:
+    return parts / f"episodes-{first:05d}-{last:05d}.npz"
+
+
+def _write_shard(job: tuple[int, int, int, str, PlayRecipe]) -> tuple[int, float]:
+    seed, first, last, parts, recipe = job
+    start = time.perf_counter()
+    arrays = generate_episodes(seed, range(first, last), recipe)
+    path = _shard_path(Path(parts), first, last)
+    scratch = path.with_name("." + path.name)
+    np.savez(scratch, **arrays)
+    os.replace(scratch, path)  # a shard exists only once it is complete
+    return last - first, time.perf_counter() - start
+
+
+def generate(
+    seed: int,
+    out: Path,
+    recipe: PlayRecipe = PlayRecipe(),
+    with_validation: bool = True,
+    workers: int = 1,
+    log=sys.stderr,
+) -> dict[str, np.ndarray]:
+    """Generate (or finish generating) the play dataset into ``out`` (and ``out``-val.npz), resumably."""
+    total = recipe.episodes + (recipe.episodes // 10 if with_validation else 0)
+    parts = out.with_name(out.name + ".parts")
+    parts.mkdir(parents=True, exist_ok=True)
+    settings = json.dumps({"env": ENV_ID, "seed": seed, **dataclasses.asdict(recipe)}, sort_keys=True)
+    stamp = parts / "settings.json"
+    if stamp.exists() and stamp.read_text() != settings:
+        raise ValueError(f"{parts}: written with other settings ({stamp.read_text()}, now {settings}); remove it")
+    stamp.write_text(settings)
+    bounds = [(first, min(first + SHARD_EPISODES, total)) for first in range(0, total, SHARD_EPISODES)]
+    todo = [(seed, a, b, str(parts), recipe) for a, b in bounds if not _shard_path(parts, a, b).exists()]
+    done = total - sum(b - a for _, a, b, _, _ in todo)
+    print(f"{ENV_ID} play, seed {seed}: {total} episodes, {done} already in {parts}", file=log, flush=True)
+    start = time.perf_counter()
+    if todo:
+        context = multiprocessing.get_context("spawn")
+        with context.Pool(max(1, min(workers, len(todo)))) as pool:
+            for count, _ in pool.imap_unordered(_write_shard, todo):
+                done += count
+                elapsed = time.perf_counter() - start
+                rate = (done - (total - sum(b - a for _, a, b, _, _ in todo))) * recipe.episode_steps / elapsed
+                print(f"  {done}/{total} episodes, {rate:.0f} steps/s", file=log, flush=True)
+    shards = [np.load(_shard_path(parts, a, b)) for a, b in bounds]
+    arrays = {k: np.concatenate([s[k] for s in shards]) for k in DATASET_KEYS}
+    train_rows = recipe.episodes * recipe.episode_steps
+    result = {k: v[:train_rows] for k, v in arrays.items()}
+    if with_validation:
+        result.update({f"val_{k}": v[train_rows:] for k, v in arrays.items()})
+    save(out, result)
+    return result
+
+
+def cube_xyz(observations: np.ndarray) -> np.ndarray:
+    """The cube's world position (metres) from OGBench observations."""
+    return observations[..., OBSERVATION_LAYOUT["cube_pos"]] / XYZ_SCALE + XYZ_CENTER
+
+
+def describe(arrays: dict[str, np.ndarray]) -> str:
+    """A line of facts about a play dataset: episodes, rows, how far the cube moved."""
+    episodes = split_episodes(arrays)
+    moved = np.array([np.linalg.norm(cube_xyz(e[-1]) - cube_xyz(e[0])) for e in episodes])
+    return (
+        f"{len(episodes)} episodes, {len(arrays['observations'])} rows, cube moved {np.median(moved):.3f} m "
+        f"start to end (median)"
+    )
+
+
+def default_dataset_path(seed: int, root: str | Path = "data") -> Path:
+    return Path(root) / f"cube-single-play-seed{seed}.npz"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m compdiffuser.cube", description=__doc__.split("\n\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    gen = commands.add_parser("generate", help="roll out OGBench's play oracle and write an .npz (resumable)")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--episodes", type=int, default=EPISODES, help="training episodes (OGBench: 1000)")
+    gen.add_argument("--episode-steps", type=int, default=EPISODE_STEPS, help="rows per episode (OGBench: 1001)")
+    gen.add_argument("--no-val", action="store_true", help="skip OGBench's validation split (episodes // 10)")
+    gen.add_argument("--workers", type=int, default=1, help="processes (episodes are independent)")
+    gen.add_argument("--out", type=Path, default=None, help="default: data/cube-single-play-seed<seed>.npz")
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.episode_steps < 2:
+        parser.error(f"--episodes and --episode-steps: expected >= 1 and >= 2, got {args.episodes} and {args.episode_steps}")
+    out = args.out or default_dataset_path(args.seed)
+    recipe = PlayRecipe(episodes=args.episodes, episode_steps=args.episode_steps)
+    start = time.perf_counter()
+    arrays = generate(args.seed, out, recipe, with_validation=not args.no_val, workers=args.workers)
+    print(f"wrote {out}: {describe(arrays)} ({time.perf_counter() - start:.0f} s)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
