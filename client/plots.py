@@ -62,3 +62,55 @@ def plot_plan(
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def plot_cube_episode(
+    fields,
+    plan: np.ndarray,
+    executed: np.ndarray,
+    goal: np.ndarray,
+    path: Path,
+    title: str = "",
+    plan_step: int = 0,
+) -> Path:
+    """Write a PNG of a cube-single episode: the gripper's and the cube's paths seen from above (planned:
+    solid, executed: dashed) and, against time, their heights and the gripper's opening. ``fields`` names
+    the planned state's parts (``manifest.data.state_fields``); ``plan``, ``executed`` and ``goal`` are
+    planned states."""
+    from compdiffuser.cube import SUCCESS_RADIUS, state_columns, world_xyz
+
+    columns = state_columns(fields)
+    if "effector_pos" not in columns or "cube_pos" not in columns:
+        raise ValueError(f"fields: expected effector_pos and cube_pos among them, got {list(fields)}")
+    effector, cube_col = columns["effector_pos"], columns["cube_pos"]
+    fig, (top, side) = plt.subplots(1, 2, figsize=(10, 4.2), gridspec_kw={"width_ratios": [1, 1.4]})
+    for states, style, label in ((plan, "-", "plan"), (executed, "--", "executed")):
+        gripper, block = world_xyz(states[:, effector]), world_xyz(states[:, cube_col])
+        top.plot(gripper[:, 0], gripper[:, 1], style, color="tab:blue", linewidth=1.4, label=f"gripper ({label})")
+        top.plot(block[:, 0], block[:, 1], style, color="tab:orange", linewidth=1.8, label=f"cube ({label})")
+        t = np.arange(len(states)) + (plan_step if label == "plan" else 0)
+        side.plot(t, gripper[:, 2], style, color="tab:blue", linewidth=1.2, label=f"gripper z ({label})")
+        side.plot(t, block[:, 2], style, color="tab:orange", linewidth=1.5, label=f"cube z ({label})")
+        if "gripper_opening" in columns:
+            opening = states[:, columns["gripper_opening"]][:, 0] / 3.0  # OGBench scales the opening by 3
+            side.plot(t, 0.1 * opening, style, color="tab:gray", linewidth=1.0, label=f"opening × 0.1 ({label})")
+    start_cube, goal_cube = world_xyz(executed[0, cube_col]), world_xyz(goal[cube_col])
+    top.scatter(*start_cube[:2], s=60, color="tab:green", zorder=5, label="cube start")
+    top.add_patch(plt.Circle(goal_cube[:2], SUCCESS_RADIUS, color="tab:red", alpha=0.25, label="goal (4 cm)"))
+    top.scatter(*goal_cube[:2], s=90, marker="*", color="tab:red", zorder=5)
+    top.set_aspect("equal")
+    top.set_xlabel("x (m)")
+    top.set_ylabel("y (m)")
+    top.set_title("from above", fontsize=8)
+    side.set_xlabel("env step")
+    side.set_ylabel("height (m)")
+    side.set_title("heights and gripper opening", fontsize=8)
+    side.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=6, frameon=False)
+    top.legend(loc="lower left", fontsize=6, frameon=False)
+    if title:
+        fig.suptitle(title, fontsize=8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

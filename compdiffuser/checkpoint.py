@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
@@ -93,12 +93,43 @@ class PlanningDefaults(BaseModel):
 
 
 class DataInfo(BaseModel):
+    """The dataset a model was trained on, and how its planned state is read from an observation."""
+
     model_config = ConfigDict(extra="forbid")
 
-    maze: str
+    env: Literal["pointmaze", "cube-single"] = "pointmaze"
+    maze: str | None = None
     kind: str
     seed: int
     episodes: int
+    observation_dim: int | None = Field(None, ge=1, description="None: the state is the whole observation")
+    state_fields: list[str] | None = None
+    state_indices: list[int] | None = Field(None, description="observation indices of the planned state, in order")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> DataInfo:
+        if self.env == "pointmaze" and self.maze is None:
+            raise ValueError("data.maze: a point-maze model names its maze")
+        if (self.state_indices is None) != (self.observation_dim is None):
+            raise ValueError("data: state_indices and observation_dim go together")
+        if self.state_indices is not None and not all(0 <= i < self.observation_dim for i in self.state_indices):
+            raise ValueError(
+                f"data.state_indices: expected indices below {self.observation_dim}, got {self.state_indices}"
+            )
+        return self
+
+    def state_of(self, observation):
+        """The planned state from an observation of the env (the observation itself for a point maze)."""
+        import numpy as np
+
+        observation = np.asarray(observation, dtype=np.float64)
+        if self.state_indices is None:
+            return observation
+        if observation.shape[-1] != self.observation_dim:
+            raise ValueError(
+                f"observation: expected {self.observation_dim} values ({self.env}), got shape {observation.shape}"
+            )
+        return observation[..., self.state_indices]
 
 
 class Manifest(BaseModel):
@@ -124,6 +155,18 @@ class Manifest(BaseModel):
     training_steps: dict[str, int]
     code_commit: str
     files: dict[str, str] = Field(description="sha256 of every other file in the directory")
+
+    @model_validator(mode="after")
+    def _state_dims_agree(self) -> Manifest:
+        if len(self.normalizer.low) != self.state_dim or len(self.normalizer.high) != self.state_dim:
+            raise ValueError(
+                f"normalizer: expected {self.state_dim} bounds per side (state_dim), got {len(self.normalizer.low)}"
+            )
+        if self.data.state_indices is not None and len(self.data.state_indices) != self.state_dim:
+            raise ValueError(
+                f"data.state_indices: expected {self.state_dim} indices (state_dim), got {len(self.data.state_indices)}"
+            )
+        return self
 
     def denoiser_config(self) -> DenoiserConfig | MonolithicConfig:
         from compdiffuser.architectures import architecture  # networks -> compose -> ... imports this module

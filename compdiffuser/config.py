@@ -18,11 +18,44 @@ class _Strict(BaseModel):
 
 
 class DataConfig(_Strict):
-    maze: Literal["medium", "large", "giant"]
-    kind: Literal["stitch", "navigate"] = "stitch"
+    """Which OGBench dataset, and (for manipulation) which observation fields make up the planned state."""
+
+    env: Literal["pointmaze", "cube-single"] = "pointmaze"
+    maze: Literal["medium", "large", "giant"] | None = Field(None, description="pointmaze only")
+    kind: Literal["stitch", "navigate", "play"] = "stitch"
     seed: int = 0
     episodes: int | None = Field(None, ge=1, description="default: OGBench's count for the kind")
     path: Path | None = Field(None, description="dataset .npz; generated there when missing")
+    state: list[str] | None = Field(
+        None,
+        description="cube-single: the observation fields planned, in order (compdiffuser.cube.OBSERVATION_LAYOUT); "
+        "a point maze plans its whole 2-D observation",
+    )
+
+    @model_validator(mode="after")
+    def _fits_the_env(self) -> DataConfig:
+        if self.env == "pointmaze":
+            if self.maze is None:
+                raise ValueError("data.maze: expected one of medium, large, giant for env 'pointmaze', got nothing")
+            if self.kind == "play" or self.state is not None:
+                raise ValueError("data: kind 'play' and data.state belong to env 'cube-single', not 'pointmaze'")
+        else:
+            from compdiffuser.cube import state_indices
+
+            if self.maze is not None or self.kind != "play":
+                raise ValueError(f"data: env {self.env!r} takes kind = 'play' and no maze, got kind {self.kind!r}")
+            if not self.state:
+                raise ValueError(f"data.state: expected the observation fields env {self.env!r} plans, got nothing")
+            state_indices(self.state)  # names every unknown field
+        return self
+
+    def state_indices(self) -> list[int] | None:
+        """Observation indices of the planned state; None where the state is the whole observation."""
+        if self.state is None:
+            return None
+        from compdiffuser.cube import state_indices
+
+        return state_indices(self.state)
 
 
 class GeometryConfig(_Strict):

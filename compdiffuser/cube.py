@@ -56,6 +56,9 @@ OBSERVATION_LAYOUT: dict[str, slice] = {
     "cube_quat": slice(22, 26),
     "cube_yaw_cos_sin": slice(26, 28),
 }
+# The planned state of the shipped cube model: what the inverse dynamics needs to act (the effector's pose
+# and the gripper, which the 5-d action moves) and what the goal is about (the cube's pose).
+DEFAULT_STATE = ("effector_pos", "effector_yaw_cos_sin", "gripper_opening", "cube_pos", "cube_yaw_cos_sin")
 XYZ_CENTER = np.array([0.425, 0.0, 0.0])
 XYZ_SCALE = 10.0
 SUCCESS_RADIUS = 0.04  # metres: the cube's centre within this of its target (OGBench's success)
@@ -192,6 +195,31 @@ def generate(
     return result
 
 
+def state_indices(fields) -> list[int]:
+    """The observation indices of ``fields`` (names of ``OBSERVATION_LAYOUT``), in the order given."""
+    unknown = [f for f in fields if f not in OBSERVATION_LAYOUT]
+    if unknown:
+        raise ValueError(f"state fields: expected names from {list(OBSERVATION_LAYOUT)}, got unknown {unknown}")
+    if len(set(fields)) != len(fields):
+        raise ValueError(f"state fields: expected each field once, got {list(fields)}")
+    return [i for f in fields for i in range(OBSERVATION_LAYOUT[f].start, OBSERVATION_LAYOUT[f].stop)]
+
+
+def state_columns(fields) -> dict[str, slice]:
+    """Where each field sits in a planned state made of ``fields`` (in that order)."""
+    columns, start = {}, 0
+    for name in fields:
+        width = OBSERVATION_LAYOUT[name].stop - OBSERVATION_LAYOUT[name].start
+        columns[name] = slice(start, start + width)
+        start += width
+    return columns
+
+
+def world_xyz(scaled: np.ndarray) -> np.ndarray:
+    """Metres from OGBench's scaled positions ((xyz - centre) * 10)."""
+    return np.asarray(scaled) / XYZ_SCALE + XYZ_CENTER
+
+
 def cube_xyz(observations: np.ndarray) -> np.ndarray:
     """The cube's world position (metres) from OGBench observations."""
     return observations[..., OBSERVATION_LAYOUT["cube_pos"]] / XYZ_SCALE + XYZ_CENTER
@@ -223,7 +251,9 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--out", type=Path, default=None, help="default: data/cube-single-play-seed<seed>.npz")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.episode_steps < 2:
-        parser.error(f"--episodes and --episode-steps: expected >= 1 and >= 2, got {args.episodes} and {args.episode_steps}")
+        parser.error(
+            f"--episodes and --episode-steps: expected >= 1 and >= 2, got {args.episodes} and {args.episode_steps}"
+        )
     out = args.out or default_dataset_path(args.seed)
     recipe = PlayRecipe(episodes=args.episodes, episode_steps=args.episode_steps)
     start = time.perf_counter()

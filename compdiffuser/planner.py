@@ -219,6 +219,11 @@ class Planner:
                 f"{directory / 'manifest.json'}: planning.route is {manifest.planning.route!r}, which needs a chunk "
                 f"model with {ROUTES_FILE}; this one has none"
             )
+        if manifest.planning.obstacle_guidance > 0 and manifest.data.env != "pointmaze":
+            raise ModelLoadError(
+                f"{directory / 'manifest.json'}: planning.obstacle_guidance: expected 0 for env "
+                f"{manifest.data.env!r} (no walls), got {manifest.planning.obstacle_guidance}"
+            )
         modes = planner.architecture.modes
         if planner.architecture.composes and manifest.planning.default_mode not in modes:
             raise ModelLoadError(
@@ -334,6 +339,12 @@ class Planner:
             "obstacle_guidance",
             limits.default_obstacle_guidance if options.obstacle_guidance is None else options.obstacle_guidance,
         )
+        if obstacle_guidance > 0 and self.manifest.data.env != "pointmaze":
+            raise PlanArgumentError(
+                "obstacle_guidance",
+                f"0 (walls are a point-maze notion; this model plans {self.manifest.data.env})",
+                obstacle_guidance,
+            )
         if limits.default_guidance_weight is None:
             if options.guidance_weight is not None:
                 raise PlanArgumentError(

@@ -78,6 +78,27 @@ def _unprefixed(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torc
     return {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
 
 
+def _dataset_name(config: TrainConfig) -> str:
+    d = config.data
+    return "cube-single-play" if d.env == "cube-single" else f"pointmaze-{d.maze}-{d.kind}"
+
+
+def _default_dataset_path(config: TrainConfig) -> Path:
+    d = config.data
+    if d.env == "cube-single":
+        from compdiffuser import cube
+
+        return cube.default_dataset_path(d.seed)
+    return datasets.default_dataset_path(d.maze, d.kind, d.seed)
+
+
+def _generate_command(config: TrainConfig) -> str:
+    d = config.data
+    if d.env == "cube-single":
+        return f"python -m compdiffuser.cube generate --seed {d.seed}"
+    return f"python -m compdiffuser.data generate --maze {d.maze} --kind {d.kind} --seed {d.seed}"
+
+
 class Trainer:
     """Both training phases, the resumable checkpoint and the export."""
 
@@ -94,11 +115,18 @@ class Trainer:
         self.config_text = config_text  # the TOML as written, exported beside the model
         # Processes on one machine share its CPUs: each takes its part unless the config says otherwise.
         torch.set_num_threads(config.threads or max(1, available_cpus() // self.parallel.local_world_size))
-        self.dataset_path = config.data.path or datasets.default_dataset_path(
-            config.data.maze, config.data.kind, config.data.seed
-        )
+        self.dataset_path = config.data.path or _default_dataset_path(config)
         arrays = self._dataset()
         observations = datasets.split_episodes(arrays, "observations")
+        self.observation_dim = arrays["observations"].shape[1]
+        self.state_indices = config.data.state_indices()
+        if self.state_indices is not None:  # manipulation: the planned state is a few fields of the observation
+            if max(self.state_indices) >= self.observation_dim:
+                raise ValueError(
+                    f"data.state: expected fields of a {self.observation_dim}-d observation, got indices "
+                    f"{self.state_indices} ({self.dataset_path})"
+                )
+            observations = [episode[:, self.state_indices] for episode in observations]
         actions = datasets.split_episodes(arrays, "actions")
         self.normalizer = Normalizer.fit(np.concatenate(observations))  # terminal rows dropped (method.md §1.2)
         self.episodes = len(observations)
@@ -106,7 +134,7 @@ class Trainer:
         self.geometry = WindowGeometry(g.horizon, g.overlap, g.stride, g.pad)
         self.windows = TrajectoryWindows(observations, self.geometry, self.normalizer)
         self.pairs = InverseDynamicsPairs(observations, actions, g.stride, self.normalizer)
-        self.state_dim = arrays["observations"].shape[1]
+        self.state_dim = observations[0].shape[1]
         self.action_dim = arrays["actions"].shape[1]
         self.schedule = NoiseSchedule()
 
@@ -138,11 +166,17 @@ class Trainer:
         if not path.exists():
             d = self.config.data
             print(
-                f"dataset {path} missing; generating it (maze {d.maze}, {d.kind}, seed {d.seed})",
-                file=sys.stderr,
+                f"dataset {path} missing; generating it ({_dataset_name(self.config)}, seed {d.seed})", file=sys.stderr
             )
-            arrays = datasets.generate(d.maze, d.kind, seed=d.seed, episodes=d.episodes, progress=self.progress)
-            datasets.save(path, arrays)
+            if d.env == "cube-single":
+                from compdiffuser import cube
+
+                cube.generate(
+                    d.seed, path, cube.PlayRecipe(episodes=d.episodes or cube.EPISODES), with_validation=False
+                )
+            else:
+                arrays = datasets.generate(d.maze, d.kind, seed=d.seed, episodes=d.episodes, progress=self.progress)
+                datasets.save(path, arrays)
         return datasets.load(path)
 
     # ------------------------------------------------------------------ checkpoint
@@ -329,10 +363,20 @@ class Trainer:
             "normalizer": {"low": list(self.normalizer.low), "high": list(self.normalizer.high)},
             "planning": cfg.planning.model_dump(mode="json"),
             "data": {
+                "env": cfg.data.env,
                 "maze": cfg.data.maze,
                 "kind": cfg.data.kind,
                 "seed": cfg.data.seed,
                 "episodes": self.episodes,
+                **(
+                    {
+                        "observation_dim": self.observation_dim,
+                        "state_fields": cfg.data.state,
+                        "state_indices": self.state_indices,
+                    }
+                    if self.state_indices is not None
+                    else {}
+                ),
             },
             "parameters": {"planner": count_parameters(self.ema), "invdyn": count_parameters(self.invdyn)},
             "training": cfg.model_dump(mode="json"),
@@ -356,11 +400,16 @@ class Trainer:
             f"# {cfg.name} {version or cfg.version}\n\n"
             + unfinished
             + self.architecture.description
-            + f" for OGBench pointmaze-{cfg.data.maze}-{cfg.data.kind}, with an inverse-dynamics head.\n\n"
+            + f" for OGBench {_dataset_name(cfg)}, with an inverse-dynamics head.\n\n"
             "## Training\n\n"
-            f"- data: {self.episodes} episodes regenerated with `python -m compdiffuser.data generate "
-            f"--maze {cfg.data.maze} --kind {cfg.data.kind} --seed {cfg.data.seed}`\n"
-            f"- geometry: chunk {cfg.geometry.horizon} frames, overlap {cfg.geometry.overlap}, "
+            f"- data: {self.episodes} episodes regenerated with `{_generate_command(cfg)}`\n"
+            + (
+                f"- planned state: {self.state_dim} of the {self.observation_dim} observation dimensions "
+                f"({', '.join(cfg.data.state)}; observation indices {self.state_indices})\n"
+                if self.state_indices is not None
+                else ""
+            )
+            + f"- geometry: chunk {cfg.geometry.horizon} frames, overlap {cfg.geometry.overlap}, "
             f"stride {cfg.geometry.stride} env steps per frame\n"
             f"- planner: {count_parameters(self.ema):,} parameters, {self.planner_step:,} steps × batch "
             f"{cfg.planner.batch_size}, {self.seconds['planner'] / 60:.1f} min\n"

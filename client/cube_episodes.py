@@ -1,0 +1,143 @@
+"""MuJoCo episodes on OGBench's cube-single tasks, driven by the planner's inverse-dynamics actions.
+
+OGBench's evaluation for cube-single: five tasks (move the cube horizontally, vertically both ways, along
+both diagonals), each reset with OGBench's noise, 200 steps, success once the cube's centre is within 4 cm
+of the target (the episode ends there, as with OGBench's ``terminate_at_goal``). The goal handed to the
+planner is the planned part of OGBench's goal observation (the cube at its target, the arm in its goal
+pose); the start is the planned part of the current observation, read with the model's state indices
+(``ModelInfo.state_indices``, ``manifest.data.state_of``).
+
+The action is an effector command, not a position, so the only control is ``actions``: the plan's
+inverse-dynamics actions, one per env step (stride 1), open loop between plans. Plans are redone from the
+observed state every ``CubeReplan.every`` steps (closed loop through replanning) and whenever the plan runs
+out.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from client.episodes import EpisodeResult, PlannerLike
+from compdiffuser import cube
+from compdiffuser.types import PlanOptions
+
+CUBE_MAX_STEPS = 200  # OGBench registers cube-single-v0 with 200 steps
+
+
+@dataclass(frozen=True)
+class CubeReplan:
+    """Replan from the observed state every ``every`` env steps, at most ``max_replans`` times."""
+
+    every: int = 16
+    max_replans: int = 20
+
+    def __post_init__(self):
+        if self.every < 1 or self.max_replans < 0:
+            raise ValueError(f"replan: expected every >= 1 and max_replans >= 0, got {self.every}, {self.max_replans}")
+
+
+@dataclass
+class CubeEpisodeResult(EpisodeResult):
+    """``EpisodeResult`` with the full observations kept: ``path`` holds planned states (``state_dim``)."""
+
+    observations: np.ndarray | None = None
+    goal_observation: np.ndarray | None = None
+
+
+def run_cube_episode(
+    planner: PlannerLike,
+    state_indices,
+    task_id: int,
+    seed: int,
+    options: PlanOptions | None = None,
+    *,
+    control: str = "actions",
+    replan: CubeReplan | None = None,
+    max_steps: int = CUBE_MAX_STEPS,
+    env=None,
+    **overrides,
+) -> CubeEpisodeResult:
+    """Reset cube-single task ``task_id`` under ``seed``, plan with ``options`` from the planned part of the
+    observation to that of the goal observation, and act with the plan's actions for up to ``max_steps``."""
+    if control != "actions":
+        raise ValueError(
+            f"control: expected 'actions' for cube-single (its action is an effector command, not a position "
+            f"a controller could track), got {control!r}"
+        )
+    if not 1 <= task_id <= len(cube.TASK_NAMES):
+        raise ValueError(f"task_id: expected 1..{len(cube.TASK_NAMES)}, got {task_id}")
+    indices = np.asarray(list(state_indices), dtype=np.int64)
+    options = PlanOptions.of(options, **overrides)
+    replan = replan or CubeReplan()
+    own_env = env is None
+    env = cube.make_env(mode="task") if own_env else env
+    try:
+        env.action_space.seed(seed)
+        saved = np.random.get_state()
+        np.random.seed(seed % 2**32)
+        try:
+            observation, info = env.reset(seed=seed, options={"task_id": task_id})
+        finally:
+            np.random.set_state(saved)
+        unwrapped = env.unwrapped
+        goal_observation = np.asarray(info["goal"], dtype=np.float64)
+        goal = goal_observation[indices]
+        observations = [np.asarray(observation, dtype=np.float64)]
+        plans: list[tuple[int, np.ndarray]] = []
+        seconds: list[float] = []
+        settings: dict = {}
+        actions, plan_step = np.zeros((0, 5)), 0
+        success_step: int | None = None
+        steps = 0
+        for step in range(max_steps):
+            due = not plans or (step - plan_step >= replan.every and len(plans) - 1 < replan.max_replans)
+            if due or step - plan_step >= len(actions):
+                began = time.perf_counter()
+                result = planner.plan(observations[-1][indices], goal, options, seed=seed + len(plans))
+                seconds.append(time.perf_counter() - began)
+                if not plans:
+                    settings.update(
+                        mode=result.mode,
+                        num_chunks=result.num_chunks,
+                        num_candidates=result.num_candidates,
+                        denoise_steps=result.denoise_steps,
+                        replan_every=replan.every,
+                        max_replans=replan.max_replans,
+                    )
+                if result.stride != 1:
+                    raise ValueError(
+                        f"plan: expected a stride-1 cube plan (one action per env step), got {result.stride}"
+                    )
+                plans.append((step, result.trajectory))
+                actions, plan_step = np.asarray(result.actions, dtype=np.float64), step
+            action = np.clip(actions[step - plan_step], -1.0, 1.0)
+            observation, _, _, _, info = unwrapped.step(action)
+            observations.append(np.asarray(observation, dtype=np.float64))
+            steps = step + 1
+            if info["success"]:
+                success_step = steps
+                break
+        states = np.stack(observations)[:, indices]
+        return CubeEpisodeResult(
+            maze="cube-single",
+            task_id=task_id,
+            seed=seed,
+            success=success_step is not None,
+            success_step=success_step,
+            steps=steps,
+            start=states[0],
+            goal=goal,
+            path=states,
+            plans=plans,
+            plan_seconds=seconds,
+            plan_waypoints=[None] * len(plans),
+            settings=settings,
+            observations=np.stack(observations),
+            goal_observation=goal_observation,
+        )
+    finally:
+        if own_env:
+            env.close()
