@@ -30,8 +30,10 @@ import numpy as np
 from tqdm import tqdm
 
 from client.client import PlannerClient
+from client.cube_episodes import CubeReplan, run_cube_episode
 from client.episodes import CONTROLS, REPLAN_POLICIES, PlannerLike, ReplanPolicy, episode_seed, run_episode
-from client.plots import plot_plan
+from client.plots import plot_cube_episode, plot_plan
+from compdiffuser import cube
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.mazes import get_maze, make_env
 from compdiffuser.runtime import available_cpus
@@ -56,11 +58,46 @@ class ModelFacts:
 
     name: str
     version: str
-    maze: str
+    maze: str | None
+    env: str = "pointmaze"
+    state_indices: tuple[int, ...] = ()  # observation indices of the planned state (empty: all of it)
+    state_fields: tuple[str, ...] = ()
 
     @classmethod
     def of(cls, planner) -> ModelFacts:
-        return cls(planner.name, planner.version, planner.manifest.data.maze)
+        data = planner.manifest.data
+        return cls(
+            planner.name,
+            planner.version,
+            data.maze,
+            data.env,
+            tuple(data.state_indices or ()),
+            tuple(data.state_fields or ()),
+        )
+
+    @classmethod
+    def of_info(cls, info) -> ModelFacts:
+        """From the server's ``ModelInfo`` (servers older than the ``env`` field serve point mazes)."""
+        return cls(
+            info.name,
+            info.version,
+            info.maze or None,
+            info.env or "pointmaze",
+            tuple(info.state_indices),
+            tuple(info.state_fields),
+        )
+
+    @property
+    def is_cube(self) -> bool:
+        return self.env == "cube-single"
+
+    @property
+    def dataset(self) -> str:
+        return "cube-single-play" if self.is_cube else f"pointmaze-{self.maze}-stitch"
+
+    @property
+    def task_count(self) -> int:
+        return len(cube.TASK_NAMES) if self.is_cube else len(get_maze(self.maze).tasks)
 
 
 class Journal:
@@ -114,15 +151,15 @@ def evaluate(
 ) -> dict:
     """Run ``episodes_per_task`` episodes of every task under every seed, planning with ``options``;
     returns the report (``print_report`` shows it). Episodes already in ``journal`` are kept, not run."""
-    maze = get_maze(facts.maze)
-    tasks = list(tasks or range(1, len(maze.tasks) + 1))
-    if not set(tasks) <= set(range(1, len(maze.tasks) + 1)):
-        raise SystemExit(f"--tasks: expected task ids 1..{len(maze.tasks)}, got {tasks}")
+    maze = None if facts.is_cube else get_maze(facts.maze)
+    tasks = list(tasks or range(1, facts.task_count + 1))
+    if not set(tasks) <= set(range(1, facts.task_count + 1)):
+        raise SystemExit(f"--tasks: expected task ids 1..{facts.task_count}, got {tasks}")
     options = options or PlanOptions()
     entries = journal.entries if journal is not None else []
     done = {(e["record"]["seed"], e["record"]["task"], e["record"]["episode"]): e for e in entries}
     runs = _Runs(facts, maze, figures, control, seeds[0])
-    env = make_env(facts.maze)
+    env = cube.make_env(mode="task") if facts.is_cube else make_env(facts.maze)
     total = len(seeds) * len(tasks) * episodes_per_task
     desc = f"{facts.name} {options.mode or 'default mode'}"
     try:
@@ -133,15 +170,8 @@ def evaluate(
                         if (seed, task, episode) in done:  # resumed from the journal: kept, not run again
                             runs.keep(done[(seed, task, episode)])
                         else:
-                            result = run_episode(
-                                planner,
-                                facts.maze,
-                                task,
-                                episode_seed(seed, task, episode),
-                                options,
-                                control=control,
-                                replan=replan,
-                                env=env,
+                            result = _episode(
+                                planner, facts, task, episode_seed(seed, task, episode), options, control, replan, env
                             )
                             entry = runs.add(seed, task, episode, result)
                             if journal is not None:
@@ -151,6 +181,15 @@ def evaluate(
     finally:
         env.close()
     return _report(facts, runs, seeds, tasks, episodes_per_task, control)
+
+
+def _episode(planner, facts: ModelFacts, task: int, seed: int, options, control, replan, env=None):
+    """One episode on the model's env: the maze runner or the cube runner."""
+    if facts.is_cube:
+        return run_cube_episode(
+            planner, facts.state_indices, task, seed, options, control=control, replan=replan, env=env
+        )
+    return run_episode(planner, facts.maze, task, seed, options, control=control, replan=replan, env=env)
 
 
 class _Runs:
@@ -191,6 +230,15 @@ class _Runs:
 
     def _draw(self, task: int, result, suffix: str) -> None:
         outcome = "success" if result.success else "failure"
+        title = (
+            f"{self.facts.name} {self.facts.version} task {task}: {outcome} ({self.control}, seed "
+            f"{result.seed}, {result.replans} replans; first plan shown)"
+        )
+        if self.facts.is_cube:
+            name = f"{self.facts.name}-task{task}{suffix}.png"
+            plan = result.plans[0][1]
+            plot_cube_episode(self.facts.state_fields, plan, result.path, result.goal, self.figures / name, title)
+            return
         plot_plan(
             self.maze,
             result.plans[0][1],
@@ -215,6 +263,7 @@ def _report(facts: ModelFacts, runs: _Runs, seeds: list[int], tasks: list[int], 
         "model": facts.name,
         "version": facts.version,
         "maze": facts.maze,
+        **({"env": facts.env, "dataset": facts.dataset} if facts.is_cube else {}),
         "mode": str(settings["mode"]),
         "control": control,
         "num_chunks": settings["num_chunks"],  # of each episode's first plan; replans may use fewer
@@ -243,8 +292,9 @@ def _mean_or_none(values: list) -> float | None:
 
 
 def print_report(report: dict) -> None:
+    dataset = report.get("dataset") or f"pointmaze-{report['maze']}-stitch"
     print(
-        f"{report['model']} {report['version']} on pointmaze-{report['maze']}-stitch: mode {report['mode']}, "
+        f"{report['model']} {report['version']} on {dataset}: mode {report['mode']}, "
         f"route {report.get('route', 'off')}, "
         f"{report['control']} control, n={report['num_chunks']}, {report['num_candidates']} candidates, "
         f"{report['denoise_steps']} denoising steps; seeds {report['seeds']}, "
@@ -277,11 +327,21 @@ def replay(
 ) -> int:
     """Run one episode of a report again (``options`` and ``run_settings``: ``run_episode``'s, as the
     report used them) and draw each plan it made over the executed path."""
-    result = run_episode(planner, facts.maze, task, episode_seed(seed, task, episode), options, **run_settings)
+    result = _episode(planner, facts, task, episode_seed(seed, task, episode), options, **run_settings)
     outcome = f"success at step {result.success_step}" if result.success else "failure"
     print(f"seed {seed} task {task} episode {episode} (reset seed {result.seed}): {outcome}, {result.replans} replans")
-    maze = get_maze(facts.maze)
     for index, (step, trajectory) in enumerate(result.plans):
+        name = f"{facts.name}-seed{seed}-task{task}-episode{episode}-plan{index}.png"
+        title = (
+            f"{facts.name} {facts.version} seed {seed} task {task} episode {episode}: {outcome}; "
+            f"plan {index} made at step {step}"
+        )
+        if facts.is_cube:
+            fields = facts.state_fields
+            path = plot_cube_episode(fields, trajectory, result.path, result.goal, figures / name, title, step)
+            print(f"wrote {path}")
+            continue
+        maze = get_maze(facts.maze)
         path = plot_plan(
             maze,
             trajectory,
@@ -306,11 +366,19 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--episodes-per-task", type=int, default=20)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--mode", default=None, help="composition mode (default: the model's)")
-    parser.add_argument("--control", default="waypoints", choices=CONTROLS)
+    parser.add_argument(
+        "--control", default=None, choices=CONTROLS, help="default: waypoints on a maze, actions on cube-single"
+    )
     parser.add_argument("--num-chunks", type=int, default=None)
     parser.add_argument("--num-candidates", type=int, default=None)
     parser.add_argument("--denoise-steps", type=int, default=None)
     parser.add_argument("--max-replans", type=int, default=None, help="default: the maze's reference setting")
+    parser.add_argument(
+        "--replan-every",
+        type=int,
+        default=None,
+        help=f"cube-single: replan from the observed state every N env steps (default {CubeReplan.every})",
+    )
     parser.add_argument("--tasks", type=int, nargs="+", default=None, help="task ids (default: all five)")
     parser.add_argument(
         "--guidance-weight", type=float, default=None, help="override the model's CFG weight (in-process only)"
@@ -359,7 +427,7 @@ def _planner(args: argparse.Namespace, options: PlanOptions):
     if args.target:
         planner = PlannerClient(args.target, model=args.model, timeout=300)
         info = planner.get_model()
-        facts = ModelFacts(info.name, info.version, info.maze)
+        facts = ModelFacts.of_info(info)
         if args.compute_dtype != "float32":
             raise SystemExit("--compute-dtype: only for an in-process model (without --target)")
     else:
@@ -418,9 +486,25 @@ def main(argv: list[str] | None = None) -> int:
     )
     planner, facts, resolved = _planner(args, options)
     replan = None
-    if args.max_replans is not None:
-        base = REPLAN_POLICIES[facts.maze]
-        replan = ReplanPolicy(args.max_replans, base.distance_threshold, base.waypoint_discount, base.overtime)
+    if facts.is_cube:
+        args.control = args.control or "actions"
+        if args.control != "actions":
+            parser.error(
+                f"--control: expected 'actions' for a cube-single model (no position to track), got {args.control!r}"
+            )
+        if args.max_replans is not None or args.replan_every is not None:
+            base = CubeReplan()
+            replan = CubeReplan(
+                every=base.every if args.replan_every is None else args.replan_every,
+                max_replans=base.max_replans if args.max_replans is None else args.max_replans,
+            )
+    else:
+        args.control = args.control or "waypoints"
+        if args.replan_every is not None:
+            parser.error("--replan-every: only for cube-single models (a maze replans on drift)")
+        if args.max_replans is not None:
+            base = REPLAN_POLICIES[facts.maze]
+            replan = ReplanPolicy(args.max_replans, base.distance_threshold, base.waypoint_discount, base.overtime)
     episode = {"control": args.control, "replan": replan}
     if args.replay is not None:
         if args.figures is None:

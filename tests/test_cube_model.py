@@ -66,7 +66,7 @@ denoise_steps = 3
 def cube_model(tmp_path_factory):
     root = tmp_path_factory.mktemp("cube")
     dataset = root / "play.npz"
-    cube.generate(0, dataset, cube.PlayRecipe(episodes=3, episode_steps=101), with_validation=False)
+    cube.generate(0, dataset, cube.PlayRecipe(episodes=8, episode_steps=151), with_validation=False)
     config = root / "config.toml"
     config.write_text(CONFIG.format(path=dataset))
     argv = ["--config", str(config), "--run-dir", str(root / "run"), "--models-dir", str(root / "models")]
@@ -164,3 +164,21 @@ def test_shipped_recipe_plans_the_documented_state():
     assert config.data.state_indices() == [12, 13, 14, 15, 16, 17, 19, 20, 21, 26, 27]
     assert (config.geometry.horizon, config.geometry.overlap, config.geometry.stride) == (48, 16, 1)
     assert 3 * config.geometry.horizon - 2 * config.geometry.overlap == 112  # the authors' three-chunk plan
+
+
+def test_client_evaluate_drives_cube_episodes_with_the_model(cube_model, tmp_path, capsys):
+    from client import evaluate
+
+    directory, _ = cube_model
+    out = tmp_path / "report.json"
+    argv = ["--model", str(directory), "--episodes-per-task", "1", "--seeds", "0", "--tasks", "1", "2"]
+    argv += ["--replan-every", "50", "--json", str(out), "--figures", str(tmp_path / "figures"), "--no-progress"]
+    assert evaluate.main(argv) == 0
+    report = json.loads(out.read_text())
+    assert (report["env"], report["dataset"], report["control"]) == ("cube-single", "cube-single-play", "actions")
+    assert len(report["episodes"]) == 2 and all(e["steps"] <= 200 for e in report["episodes"])
+    assert all(e["replans"] >= 3 for e in report["episodes"] if not e["success"])  # every 50 steps over 200
+    assert sorted(p.name for p in (tmp_path / "figures").iterdir())[0] == "tiny-cube-task1.png"
+    assert "on cube-single-play: mode" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        evaluate.main(["--model", str(directory), "--control", "waypoints", "--episodes-per-task", "1"])
