@@ -9,7 +9,8 @@ with no pause. The same loop runs with an in-process ``Planner`` and with a ``Pl
 server process on loopback (``python -m server``, as in production), in alternating blocks of four cycles
 so that both see the same machine state. ``composed`` plans with the route off (the model's composition
 mode, candidates and steps: what the diffusion model costs); ``default`` is the model's own default (the
-route where the model has a graph).
+route where the model has a graph). Point-maze models only: without ``--model`` the others are skipped with
+a note, and naming one is an error.
 
 Each row gives the plan call's p50 in process and served and their ratio (target ≤ 1.05), the served
 call's parts from the server's own timings (queue, compute) and what is left for the transport and the
@@ -30,7 +31,7 @@ import torch
 from bench import write_report
 from client.client import PlannerClient
 from client.episodes import P_GAIN, densify
-from compdiffuser.checkpoint import find_model_dirs
+from compdiffuser.checkpoint import find_model_dirs, read_manifest
 from compdiffuser.mazes import get_maze, make_env
 from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
@@ -131,10 +132,25 @@ def measure(planner: Planner, client: PlannerClient, plan: dict, cycles: int, st
     }
 
 
+def point_maze_models(found: dict[str, list[Path]], named: list[str] | None) -> list[str]:
+    """The models to drive: ``named`` (each must be a point-maze model), or every point-maze model found; the
+    controller is a point maze's, so other envs' models are left out with a note."""
+    envs = {name: read_manifest(versions[-1]).data.env for name, versions in found.items()}
+    if named:
+        others = [f"{name} ({envs[name]})" for name in named if envs.get(name, "pointmaze") != "pointmaze"]
+        if others:
+            raise SystemExit(f"--model: this loop drives the point-maze controller; not a point-maze model: {others}")
+        return named
+    for name in sorted(found):
+        if envs[name] != "pointmaze":
+            print(f"skipping {name}: env {envs[name]}, and this loop drives the point-maze controller")
+    return [name for name in sorted(found) if envs[name] == "pointmaze"]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.controller_loop", description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", type=Path, default=Path("models"))
-    parser.add_argument("--model", nargs="+", default=None, help="model names (default: every model)")
+    parser.add_argument("--model", nargs="+", default=None, help="model names (default: every point-maze model)")
     parser.add_argument("--cycles", type=int, default=24, help="plans per side and row")
     parser.add_argument("--steps", type=int, default=300, help="env steps between two plans")
     parser.add_argument("--block", type=int, default=BLOCK, help="cycles per side before switching")
@@ -145,7 +161,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(available_cpus())
 
     found = find_model_dirs(args.models)
-    names = args.model or sorted(found)
+    names = point_maze_models(found, args.model)
+    if not names:
+        raise SystemExit(f"no point-maze models under {args.models}/")
     planners = [Planner.load(found[name][-1], device=args.device) for name in names]
     peak = matmul_peak()
     print(machine_line(peak))

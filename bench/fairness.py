@@ -25,7 +25,8 @@ import numpy as np
 
 from bench import write_report
 from client.client import DeadlineExceeded, PlannerClient, PlannerError, ResourceExhausted
-from compdiffuser.mazes import get_maze
+from compdiffuser.checkpoint import find_model_dirs, read_manifest
+from compdiffuser.tasks import task_problem
 from server.launch import ServerProcess
 from server.settings import ServerSettings
 
@@ -46,6 +47,14 @@ def polite_loop(target: str, model: str, start, goal, stop: threading.Event, out
             finally:
                 seed += 1
             out.append(time.perf_counter() - began)
+
+
+def served_task(models: Path, info) -> tuple[np.ndarray, np.ndarray]:
+    """Task 1 of the served model's env (``info``: its ModelInfo), from the manifest of the served version in
+    the server's model repository ``models`` (the newest version's if none there is the served one)."""
+    manifests = [read_manifest(directory) for directory in find_model_dirs(models)[info.name]]
+    manifest = next((m for m in manifests if m.version == info.version), manifests[-1])
+    return task_problem(manifest.data, 1)
 
 
 def summary(latencies: list[float]) -> dict:
@@ -159,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with PlannerClient(server.target, model=args.model, retries=0) as probe:
             info = probe.get_model()
-        start, goal = get_maze(info.maze).task_xy(1)
+        start, goal = served_task(args.models, info)
         alone: list[float] = []
         stop = threading.Event()
         thread = threading.Thread(

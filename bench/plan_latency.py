@@ -34,10 +34,10 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from bench import write_report
 from compdiffuser.checkpoint import find_model_dirs
-from compdiffuser.mazes import get_maze
 from compdiffuser.networks import ChunkDenoiser, DenoiserConfig
 from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus, inference_shortcuts, machine_line, matmul_peak
+from compdiffuser.tasks import task_problem
 
 CHUNKS = (1, 2, 4, 8, 12, 16)
 CANDIDATES = (1, 5, 10, 40)
@@ -46,8 +46,8 @@ SECTIONS = ("sweeps", "flops", "bfloat16", "map-aware", "shortcuts", "routes", "
 
 
 def problem(planner: Planner) -> tuple[np.ndarray, np.ndarray]:
-    """Task 1 of the model's maze: the longest-standing benchmark problem."""
-    return get_maze(planner.manifest.data.maze).task_xy(1)
+    """Task 1 of the model's env (a maze's, or cube-single's): the longest-standing benchmark problem."""
+    return task_problem(planner.manifest.data, 1)
 
 
 def time_plan(planner: Planner, batch: int = 0, **settings) -> float:
@@ -169,6 +169,9 @@ def bfloat16_section(planners: list[Planner], report: dict, repeats: int) -> Non
 def map_aware_section(planners: list[Planner], report: dict, repeats: int) -> None:
     print("\ncomposed plan (route off) p50 without vs with map-aware planning (obstacle_guidance 1, interleaved)")
     for planner in planners:
+        if planner.manifest.data.env != "pointmaze":
+            print(f"{planner.name:<28} skipped: no walls to plan around (env {planner.manifest.data.env})")
+            continue
         pair = [
             (planner, {"obstacle_guidance": 0.0, "route": "off"}),
             (planner, {"obstacle_guidance": 1.0, "route": "off"}),
@@ -265,8 +268,13 @@ def sweeps_section(planner: Planner, entry: dict, args: argparse.Namespace) -> N
 
 
 def reference_section(planners: list[Planner], report: dict, args: argparse.Namespace) -> None:
-    """The headline: the giant default plan, and the same plain plan with the reference-size network."""
-    giant = next((p for p in planners if p.manifest.data.maze == "giant"), planners[-1])
+    """The headline: the giant default plan, and the same plain plan with the reference-size network (the
+    last point-maze model where there is no giant one; none without a point-maze model)."""
+    mazes = [p for p in planners if p.manifest.data.env == "pointmaze"]
+    giant = next((p for p in mazes if p.manifest.data.maze == "giant"), mazes[-1] if mazes else None)
+    if giant is None:
+        print("headline skipped: no point-maze model")
+        return
     p50 = report["models"][giant.name].get("default_plan_p50_s")
     if args.no_reference or "reference" not in args.sections:
         if p50 is not None:

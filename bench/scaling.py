@@ -25,6 +25,7 @@ from bench import write_report
 from bench.replicas import HAProxy, Replica, render_haproxy_config
 from bench.throughput import closed_loop
 from client.client import MAX_RETRIES, PlannerClient
+from compdiffuser.checkpoint import find_model_dirs, read_manifest
 from compdiffuser.runtime import available_cpus
 
 WORKLOADS = {"default": {}, "gsc": {"route": "off", "mode": "gsc"}}
@@ -54,12 +55,14 @@ def measure_replicas(haproxy: str, scratch: Path, count: int, threads: int, args
         proxy = HAProxy(haproxy, config)
         proxy.wait_for_states({f"r{i}": "UP" for i in range(count)})
         with PlannerClient(proxy.target, model=args.model) as probe:
-            maze = probe.get_model().maze
+            info = probe.get_model()
+        served = find_model_dirs(scratch / "models")[info.name]
+        data = next((read_manifest(d) for d in served if d.name == info.version), read_manifest(served[-1])).data
         for workload in args.plans:
             time.sleep(1.0)  # let the last row's threads settle
             before = [r.plans() for r in replicas]
             plan = WORKLOADS[workload]  # through the proxy, with the client's retries as a controller has them
-            result = closed_loop(proxy.target, args.model, maze, args.callers, args.seconds, plan, retries=MAX_RETRIES)
+            result = closed_loop(proxy.target, args.model, data, args.callers, args.seconds, plan, retries=MAX_RETRIES)
             share = [r.plans() - b for r, b in zip(replicas, before, strict=True)]
             rows.append({"replicas": count, "threads": threads, "plan": workload, **result, "per_replica": share})
             print(

@@ -20,9 +20,9 @@ import torch
 from bench import write_report
 from client.client import PlannerClient
 from compdiffuser.checkpoint import find_model_dirs
-from compdiffuser.mazes import get_maze
 from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus
+from compdiffuser.tasks import task_problem
 from server.launch import ServerProcess
 
 PAUSE_S = 0.3
@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     try:
         for planner in planners:
-            start, goal = get_maze(planner.manifest.data.maze).task_xy(1)
+            start, goal = task_problem(planner.manifest.data, 1)
             with PlannerClient(f"127.0.0.1:{port}", model=planner.name, timeout=120, retries=0) as client:
                 local_times, remote_times = [], []
                 for call in (planner.plan, client.plan):  # warm-up both paths

@@ -39,7 +39,7 @@ from bench import write_report
 from client.client import PlannerClient, PlannerError
 from compdiffuser.architectures import architecture
 from compdiffuser.checkpoint import find_model_dirs, read_manifest
-from compdiffuser.mazes import get_maze
+from compdiffuser.tasks import task_count, task_problem
 from compdiffuser.types import PlanOptions
 from server.launch import ServerProcess
 
@@ -66,8 +66,8 @@ def add_version(repository: Path, name: str) -> str:
 def one_call(client: PlannerClient, rng: random.Random, models: dict) -> tuple[str, str, float | None]:
     """One random call of the mix: 70 % plans, 10 % malformed plans, 10 % model queries, 10 % health."""
     name = rng.choice(sorted(models))
-    maze, arch, planning = models[name]
-    start, goal = get_maze(maze).task_xy(rng.randint(1, 5))
+    tasks, arch, planning = models[name]
+    start, goal = tasks[rng.randint(1, len(tasks)) - 1]
     roll = rng.random()
     kind = "plan" if roll < 0.7 else "bad_plan" if roll < 0.8 else "query" if roll < 0.9 else "health"
     latency = None
@@ -180,10 +180,11 @@ def main(argv: list[str] | None = None) -> int:
     scratch = Path(tempfile.mkdtemp(prefix="compdiffuser-soak-"))
     repository = scratch / "models"
     shutil.copytree(args.models, repository)
-    models = {}
+    models = {}  # name -> (its env's task problems, 1 first; its architecture; its planning defaults)
     for name, versions in find_model_dirs(repository).items():
         manifest = read_manifest(versions[-1])
-        models[name] = (manifest.data.maze, architecture(manifest.architecture), manifest.planning)
+        tasks = [task_problem(manifest.data, t) for t in range(1, task_count(manifest.data) + 1)]
+        models[name] = (tasks, architecture(manifest.architecture), manifest.planning)
     server = ServerProcess(repository, "--reload-rpc", metrics_port=None).start()
     duration = args.minutes * 60
     began = time.monotonic()

@@ -26,21 +26,29 @@ import torch
 
 from bench import write_report
 from client.client import PlannerClient
-from compdiffuser.checkpoint import find_model_dirs
+from compdiffuser.checkpoint import DataInfo, find_model_dirs
 from compdiffuser.mazes import get_maze
 from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
+from compdiffuser.tasks import task_problem
 from compdiffuser.types import PlanOptions
 from server.launch import ServerProcess
 
 
 def closed_loop(
-    target: str, model: str, maze: str, clients: int, seconds: float, plan: dict | None = None, retries: int = 0
+    target: str,
+    model: str,
+    data: DataInfo | str,
+    clients: int,
+    seconds: float,
+    plan: dict | None = None,
+    retries: int = 0,
 ) -> dict:
     """``clients`` threads, each its own ``PlannerClient`` (its own connection), planning task 1 back to back
-    for ``seconds`` (``plan``: options of every request; ``retries``: the client's gRPC retries, 0 so that
-    every failure is counted). Seeds are fixed: caller i plans with seeds i·100000, i·100000 + 1, ..."""
-    start, goal = get_maze(maze).task_xy(1)
+    for ``seconds`` (``data``: the model's manifest's DataInfo, or a point maze's name; ``plan``: options of
+    every request; ``retries``: the client's gRPC retries, 0 so that every failure is counted). Seeds are
+    fixed: caller i plans with seeds i·100000, i·100000 + 1, ..."""
+    start, goal = get_maze(data).task_xy(1) if isinstance(data, str) else task_problem(data, 1)
     latencies: list[float] = []
     errors: list[str] = []
     lock = threading.Lock()
@@ -81,11 +89,11 @@ def closed_loop(
 PLANS = {"composed": {"route": "off"}, "default": {}}
 
 
-def in_process_rate(planner: Planner, maze: str, plan: dict, problems: int, seconds: float) -> dict:
+def in_process_rate(planner: Planner, plan: dict, problems: int, seconds: float) -> dict:
     """What the network itself allows, in this process on the same threads: back-to-back passes of
     ``problems`` plans in one batch (1: one plan alone; 8: what a perfect batching server computes for 8
-    callers) for ``seconds``; plans per second and the pass's p50."""
-    start, goal = get_maze(maze).task_xy(1)
+    callers) for ``seconds``; plans per second and the pass's p50. The problem is task 1 of the model's env."""
+    start, goal = task_problem(planner.manifest.data, 1)
     settings = planner.settings(PlanOptions.of(**plan))
     seed, passes = 0, []
     planner.plan_batch([planner.problem(start, goal, seed=0)] * problems, settings, return_chunks=False)  # warm
@@ -125,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     plan = PLANS[args.plan]
     torch.set_num_threads(available_cpus())
     planner = Planner.load(find_model_dirs(args.models)[args.model][-1], device=args.device)
-    maze = planner.manifest.data.maze
+    data = planner.manifest.data
 
     servers = {
         "batching on": ServerProcess(
@@ -144,14 +152,14 @@ def main(argv: list[str] | None = None) -> int:
         for clients in args.clients:
             if clients in (1, k):  # the in-process reference, measured in turn with the servers
                 time.sleep(0.5)
-                in_process[clients] = in_process_rate(planner, maze, plan, clients, args.seconds)
+                in_process[clients] = in_process_rate(planner, plan, clients, args.seconds)
             for name, server in servers.items():
                 time.sleep(0.5)  # let the other server's idle threads settle
-                results[name].append(closed_loop(server.target, args.model, maze, clients, args.seconds, plan))
+                results[name].append(closed_loop(server.target, args.model, data, clients, args.seconds, plan))
         if 1 not in in_process:
-            in_process[1] = in_process_rate(planner, maze, plan, 1, args.seconds)
+            in_process[1] = in_process_rate(planner, plan, 1, args.seconds)
         if k not in in_process:
-            in_process[k] = in_process_rate(planner, maze, plan, k, args.seconds)
+            in_process[k] = in_process_rate(planner, plan, k, args.seconds)
     finally:
         for server in servers.values():
             server.stop()

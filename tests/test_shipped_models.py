@@ -1,7 +1,7 @@
 """The models the repository ships (models/) and its Decision-Diffuser baselines (baselines/): each one loads
 with its hashes verified, its card states the parameter count the weights really have and the config that
-reproduces it, and it plans an OGBench task of its maze (short settings: this checks the weights are wired
-up, not how good the plan is)."""
+reproduces it, and it plans an OGBench task of its env (short settings: this checks the weights are wired
+up, not how good the plan is). What only a point maze has (walls) is checked on the point-maze models only."""
 
 from __future__ import annotations
 
@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from compdiffuser.checkpoint import find_model_dirs
+from compdiffuser.checkpoint import find_model_dirs, read_manifest
 from compdiffuser.mazes import get_maze
 from compdiffuser.networks import count_parameters
 from compdiffuser.planner import Planner
+from compdiffuser.tasks import task_count, task_problem
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = [
@@ -23,6 +24,7 @@ SHIPPED = [
     for repo in ("models", "baselines")
     for name, versions in find_model_dirs(ROOT / repo).items()
 ]
+POINT_MAZES = [param for param in SHIPPED if read_manifest(param.values[0]).data.env == "pointmaze"]
 
 
 def test_the_default_model_of_the_quick_start_is_shipped():
@@ -39,7 +41,7 @@ def test_a_shipped_model_loads_and_its_card_matches_its_weights(directory: Path)
     assert int(stated.group(1).replace(",", "")) == count_parameters(planner.denoiser)
     recipe = tomllib.loads((directory / "config.toml").read_text())
     assert recipe["name"] == planner.name
-    assert recipe["data"]["maze"] == planner.manifest.data.maze
+    assert recipe["data"].get("maze") == planner.manifest.data.maze
     steps = re.search(r"planner: [\d,]+ parameters, ([\d,]+) steps", card)
     assert steps and int(steps.group(1).replace(",", "")) == recipe["planner"]["steps"], "a shipped run is finished"
     # The recipe in configs/ is the one the model was trained with (comments aside).
@@ -49,9 +51,9 @@ def test_a_shipped_model_loads_and_its_card_matches_its_weights(directory: Path)
 
 
 @pytest.mark.parametrize("directory", SHIPPED)
-def test_a_shipped_model_plans_a_task_of_its_maze(directory: Path):
+def test_a_shipped_model_plans_a_task_of_its_env(directory: Path):
     planner = Planner.load(directory)
-    start, goal = get_maze(planner.manifest.data.maze).task_xy(1)
+    start, goal = task_problem(planner.manifest.data, 1)
     result = planner.plan(start, goal, num_chunks=2, num_candidates=1, denoise_steps=4, seed=0, route="off")
     assert result.trajectory.shape == (planner.plan_length(2), planner.state_dim)
     assert np.isfinite(result.trajectory).all() and np.isfinite(result.actions).all()
@@ -61,13 +63,14 @@ def test_a_shipped_model_plans_a_task_of_its_maze(directory: Path):
 
 
 ROUTED = [param for param in SHIPPED if (param.values[0] / "routes.safetensors").exists()]
+ROUTED_MAZES = [param for param in ROUTED if param in POINT_MAZES]  # where a wall map exists to check against
 
 
 def test_the_giant_model_ships_with_a_route_graph():
     assert any(param.values[0].parent.name == "pointmaze-giant-stitch" for param in ROUTED), ROUTED
 
 
-@pytest.mark.parametrize("directory", ROUTED)
+@pytest.mark.parametrize("directory", ROUTED_MAZES)
 def test_a_shipped_route_graph_never_links_through_a_wall(directory: Path):
     """Built without the wall map; measured against it here. Links between episodes (fractional costs) never
     enter a wall block; chords between nodes of one episode may shave a corner, by less than 0.1."""
@@ -89,16 +92,16 @@ def test_a_shipped_route_graph_never_links_through_a_wall(directory: Path):
 def test_the_default_cost_limit_admits_every_documented_setting(directory: Path):
     """The server's default max_request_cost refuses none of what the README and RESULTS document: every mode
     at the model's chunks, the candidates × steps grid {1, 5, 10, 40} × {10, 20, 50}, and with a route the
-    segments of every task (one and two chunks per segment)."""
+    segments of every task of its env (one and two chunks per segment)."""
     from server.settings import ServerSettings
 
     limit = ServerSettings().max_request_cost
     planner = Planner.load(directory)
-    maze = get_maze(planner.manifest.data.maze)
+    data = planner.manifest.data
     routes = (
         [None]
         if planner.routes is None
-        else [planner.route(*map(np.asarray, maze.task_xy(t))) for t in (1, 2, 3, 4, 5)]
+        else [planner.route(*task_problem(data, t)) for t in range(1, task_count(data) + 1)]
     )
     worst = (0, "")
     for mode in planner.modes:
