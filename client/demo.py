@@ -4,8 +4,8 @@
 
 The server runs as its own process (``python -m server``) on a free loopback port; the episode runner
 talks to it only through ``PlannerClient`` over gRPC, exactly as a robot controller would. For every
-served model it runs OGBench's five tasks of that model's maze, prints success and plan latency, writes
-one PNG per task (plan and executed path), then stops the server with SIGTERM.
+served model it runs OGBench's five tasks of that model's env (its maze, or cube-single), prints success
+and plan latency, writes one PNG per task (plan and executed path), then stops the server with SIGTERM.
 """
 
 from __future__ import annotations
@@ -19,19 +19,24 @@ import numpy as np
 from tqdm import tqdm
 
 from client.client import PlannerClient
+from client.cube_episodes import run_cube_episode
 from client.episodes import episode_seed, run_episode
-from client.plots import plot_plan
+from client.plots import plot_cube_episode, plot_plan
+from compdiffuser import cube
 from compdiffuser.mazes import get_maze, make_env
 from server.launch import ServerProcess
+
+MAZES = ("medium", "large", "giant")
 
 
 def drive_model(target: str, info, episodes_per_task: int, seed: int, out: Path) -> tuple:
     """One model's episodes through the server: one figure per task (its first episode), and the table row
     (name, version, episodes, success %, plan p50 and p95 as the client measured them)."""
-    maze = get_maze(info.maze)
-    env = make_env(info.maze)
+    cube_model = info.env == "cube-single"
+    maze = None if cube_model else get_maze(info.maze)
+    env = cube.make_env(mode="task") if cube_model else make_env(info.maze)
     successes, latencies = [], []
-    tasks = range(1, len(maze.tasks) + 1)
+    tasks = range(1, (len(cube.TASK_NAMES) if cube_model else len(maze.tasks)) + 1)
     try:
         with (
             PlannerClient(target, model=info.name, timeout=120) as remote,
@@ -39,7 +44,11 @@ def drive_model(target: str, info, episodes_per_task: int, seed: int, out: Path)
         ):
             for task in tasks:
                 for episode in range(episodes_per_task):
-                    result = run_episode(remote, info.maze, task, episode_seed(seed, task, episode), env=env)
+                    reset_seed = episode_seed(seed, task, episode)
+                    if cube_model:
+                        result = run_cube_episode(remote, info.state_indices, task, reset_seed, env=env)
+                    else:
+                        result = run_episode(remote, info.maze, task, reset_seed, env=env)
                     successes.append(result.success)
                     latencies.extend(result.plan_seconds)
                     if episode == 0:
@@ -53,6 +62,10 @@ def drive_model(target: str, info, episodes_per_task: int, seed: int, out: Path)
 
 def draw(maze, info, task: int, result, path: Path) -> None:
     outcome = "success" if result.success else "failure"
+    if maze is None:  # cube-single: the gripper's and the cube's paths
+        title = f"{info.name} {info.version} task {task}: {outcome} (over gRPC, seed {result.seed}, actions)"
+        plot_cube_episode(info.state_fields, result.plans[0][1], result.path, result.goal, path, title)
+        return
     plot_plan(
         maze,
         result.plans[0][1],
@@ -92,9 +105,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"server up on {server.target} after {time.monotonic() - began:.1f} s", file=sys.stderr)
     try:
         with PlannerClient(server.target, timeout=120) as client:
-            models = [info for info in client.list_models() if info.maze in ("medium", "large", "giant")]
+            models = [info for info in client.list_models() if info.maze in MAZES or info.env == "cube-single"]
         if not models:
-            raise SystemExit(f"the server found no maze models under {args.models}/")
+            raise SystemExit(f"the server found no maze or cube models under {args.models}/")
         rows = [drive_model(server.target, info, args.episodes_per_task, args.seed, args.out) for info in models]
     finally:
         server.stop()  # SIGTERM: the server finishes what is in flight and exits

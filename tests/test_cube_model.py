@@ -182,3 +182,16 @@ def test_client_evaluate_drives_cube_episodes_with_the_model(cube_model, tmp_pat
     assert "on cube-single-play: mode" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         evaluate.main(["--model", str(directory), "--control", "waypoints", "--episodes-per-task", "1"])
+
+
+def test_make_demo_drives_the_cube_model_over_grpc(cube_model, tmp_path, capsys):
+    from client import demo
+
+    directory, _ = cube_model
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "tiny-cube").symlink_to(directory.parent)
+    assert demo.main(["--models", str(models), "--out", str(tmp_path / "demo")]) == 0
+    assert sorted(p.name for p in (tmp_path / "demo").glob("*.png")) == [f"tiny-cube-task{t}.png" for t in range(1, 6)]
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("tiny-cube"))
+    assert row.split()[1:3] == ["v0", "5"]  # version, episodes
