@@ -41,14 +41,18 @@ class Workload:
         self.name, self.config = name, config
         g = config.geometry
         self.architecture = architecture(config.architecture)
-        self.model = self.architecture.build(2, g.horizon, g.overlap, self.architecture.config_of(config))
+        # the planned state and action sizes of the config's env: a point (2, 2), or cube-single's fields and 5
+        indices = config.data.state_indices()
+        state_dim, action_dim = (2, 2) if indices is None else (len(indices), 5)
+        self.state_dim = state_dim
+        self.model = self.architecture.build(state_dim, g.horizon, g.overlap, self.architecture.config_of(config))
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.planner.learning_rate)
-        self.invdyn = InverseDynamics(2, 2, config.invdyn.network)
+        self.invdyn = InverseDynamics(state_dim, action_dim, config.invdyn.network)
         self.invdyn_optimizer = torch.optim.Adam(self.invdyn.parameters(), lr=config.invdyn.learning_rate)
         self.generator = torch.Generator().manual_seed(0)
-        self.batch = torch.rand(config.planner.batch_size, g.horizon, 2, generator=self.generator) * 2 - 1
-        self.pairs = torch.rand(config.invdyn.batch_size, 4, generator=self.generator) * 2 - 1
-        self.actions = torch.rand(config.invdyn.batch_size, 2, generator=self.generator) * 2 - 1
+        self.batch = torch.rand(config.planner.batch_size, g.horizon, state_dim, generator=self.generator) * 2 - 1
+        self.pairs = torch.rand(config.invdyn.batch_size, 2 * state_dim, generator=self.generator) * 2 - 1
+        self.actions = torch.rand(config.invdyn.batch_size, action_dim, generator=self.generator) * 2 - 1
         self.schedule = NoiseSchedule()
         self.planner_rates: list[float] = []
         self.invdyn_rates: list[float] = []
@@ -61,7 +65,8 @@ class Workload:
         self.optimizer.step()
 
     def invdyn_step(self) -> None:
-        loss = torch.nn.functional.mse_loss(self.invdyn(self.pairs[:, :2], self.pairs[:, 2:]), self.actions)
+        d = self.state_dim
+        loss = torch.nn.functional.mse_loss(self.invdyn(self.pairs[:, :d], self.pairs[:, d:]), self.actions)
         self.invdyn_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.invdyn_optimizer.step()
