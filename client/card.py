@@ -18,16 +18,28 @@ HEADING = "## Evaluation"
 
 
 def evaluation_section(reports: list[dict]) -> str:
+    if any(r.get("env") == "cube-single" for r in reports):
+        intro = [
+            "OGBench cube-single tasks 1–5 (— where a run left a task out), success = the cube's centre within 4 cm "
+            "of its target within 200 steps, the plan's inverse-dynamics actions played one per step, a new plan "
+            "from the observed state every N steps (control column); success is the mean over seeds of each "
+            "seed's rate over its tasks × N episodes, ± the std over seeds.",
+            "",
+        ]
+    else:
+        intro = [
+            "OGBench tasks 1–5 of the maze (— where a run left a task out), success = within 1.0 of the goal "
+            "within 1000 steps; success is the mean over seeds of each seed's rate over its tasks × N episodes, "
+            "± the std over seeds.",
+            "",
+            "Obstacle guidance > 0 is map-aware planning (`compdiffuser.obstacles`): the maze's wall map steers "
+            "every denoising step and ranks the candidates; 0 is the method as published.",
+            "",
+        ]
     lines = [
         HEADING,
         "",
-        "OGBench tasks 1–5 of the maze (— where a run left a task out), success = within 1.0 of the goal within "
-        "1000 steps; success is the mean over seeds of each seed's rate over its tasks × N episodes, ± the std "
-        "over seeds.",
-        "",
-        "Obstacle guidance > 0 is map-aware planning (`compdiffuser.obstacles`): the maze's wall map steers "
-        "every denoising step and ranks the candidates; 0 is the method as published.",
-        "",
+        *intro,
         "Route (`compdiffuser.routes`): off = plain composition from start to goal (the method as published); "
         "segments = waypoints along the shortest route of the model's dataset graph, n chunks per segment; "
         "direct = the route itself, no diffusion (mode, candidates and steps do not apply). Mean steps: of the "
@@ -53,6 +65,8 @@ def evaluation_section(reports: list[dict]) -> str:
         steps = r.get("success_steps_mean")
         replans = r.get("max_replans")  # absent in reports from before the field
         control = r["control"] + ("" if replans is None else f", ≤ {replans} replans" if replans else ", one plan")
+        if r.get("replan_every"):
+            control += f", a plan every {r['replan_every']} steps"
         lines.append(
             f"| {sampling[0]} | {route} | {control} | {sampling[1]} | {sampling[2]} | {sampling[3]} | "
             f"{sampling[4]} | {r.get('obstacle_guidance', 0.0):g} | "
