@@ -7,10 +7,16 @@ planner is the planned part of OGBench's goal observation (the cube at its targe
 pose); the start is the planned part of the current observation, read with the model's state indices
 (``ModelInfo.state_indices``, ``manifest.data.state_of``).
 
+The cube looks the same after a quarter turn and success ignores its yaw, so the goal's cube yaw is taken
+as the quarter-turn equivalent nearest the cube's current yaw at every plan (``cube.symmetric_goal``): the
+same goal, without regrasps to turn the cube to one particular face (OGBench's oracle places the cube the
+same way).
+
 The action is an effector command, not a position, so the only control is ``actions``: the plan's
 inverse-dynamics actions, one per env step (stride 1), open loop between plans. Plans are redone from the
-observed state every ``CubeReplan.every`` steps (closed loop through replanning) and whenever the plan runs
-out.
+observed state every ``CubeReplan.every`` steps (closed loop through replanning) and when a plan runs out,
+at most ``CubeReplan.max_replans`` times; with the replans spent, an arm whose plan has run out gets the
+zero command (action 0 in every dimension).
 """
 
 from __future__ import annotations
@@ -29,7 +35,8 @@ CUBE_MAX_STEPS = 200  # OGBench registers cube-single-v0 with 200 steps
 
 @dataclass(frozen=True)
 class CubeReplan:
-    """Replan from the observed state every ``every`` env steps, at most ``max_replans`` times."""
+    """Replan from the observed state every ``every`` env steps or when the plan runs out, at most
+    ``max_replans`` times in all (0: one open-loop plan)."""
 
     every: int = 16
     max_replans: int = 20
@@ -47,6 +54,21 @@ class CubeEpisodeResult(EpisodeResult):
     goal_observation: np.ndarray | None = None
 
 
+def plan_seed(seed: int, plan: int) -> int:
+    """The sampling seed of an episode's ``plan``-th plan: distinct across episodes and plans (consecutive
+    episode seeds would otherwise share noise between plan k of one and plan 0 of the next)."""
+    return int(np.random.SeedSequence([seed, plan]).generate_state(1)[0] % 2**31)
+
+
+def check_fields(state_indices, state_fields) -> None:
+    """A cube model the runner and its figures can drive: its state names the effector and the cube."""
+    if len(state_indices) == 0:
+        raise ValueError("state_indices: expected the observation indices of the planned state, got none")
+    missing = {"effector_pos", "cube_pos"} - set(state_fields)
+    if state_fields and missing:
+        raise ValueError(f"state_fields: expected effector_pos and cube_pos among them, got {list(state_fields)}")
+
+
 def run_cube_episode(
     planner: PlannerLike,
     state_indices,
@@ -58,10 +80,12 @@ def run_cube_episode(
     replan: CubeReplan | None = None,
     max_steps: int = CUBE_MAX_STEPS,
     env=None,
+    fields=cube.DEFAULT_STATE,
     **overrides,
 ) -> CubeEpisodeResult:
     """Reset cube-single task ``task_id`` under ``seed``, plan with ``options`` from the planned part of the
-    observation to that of the goal observation, and act with the plan's actions for up to ``max_steps``."""
+    observation to that of the goal observation, and act with the plan's actions for up to ``max_steps``.
+    ``fields``: the planned state's field names (the model's ``state_fields``), for the goal's cube yaw."""
     if control != "actions":
         raise ValueError(
             f"control: expected 'actions' for cube-single (its action is an effector command, not a position "
@@ -70,6 +94,7 @@ def run_cube_episode(
     if not 1 <= task_id <= len(cube.TASK_NAMES):
         raise ValueError(f"task_id: expected 1..{len(cube.TASK_NAMES)}, got {task_id}")
     indices = np.asarray(list(state_indices), dtype=np.int64)
+    check_fields(indices, fields)
     options = PlanOptions.of(options, **overrides)
     replan = replan or CubeReplan()
     own_env = env is None
@@ -93,10 +118,13 @@ def run_cube_episode(
         success_step: int | None = None
         steps = 0
         for step in range(max_steps):
-            due = not plans or (step - plan_step >= replan.every and len(plans) - 1 < replan.max_replans)
-            if due or step - plan_step >= len(actions):
+            replans_left = len(plans) - 1 < replan.max_replans
+            due = step - plan_step >= replan.every or step - plan_step >= len(actions)
+            if not plans or (due and replans_left):
                 began = time.perf_counter()
-                result = planner.plan(observations[-1][indices], goal, options, seed=seed + len(plans))
+                current = observations[-1][indices]
+                target = cube.symmetric_goal(goal, current, fields)
+                result = planner.plan(current, target, options, seed=plan_seed(seed, len(plans)))
                 seconds.append(time.perf_counter() - began)
                 if not plans:
                     settings.update(
@@ -113,7 +141,10 @@ def run_cube_episode(
                     )
                 plans.append((step, result.trajectory))
                 actions, plan_step = np.asarray(result.actions, dtype=np.float64), step
-            action = np.clip(actions[step - plan_step], -1.0, 1.0)
+            if step - plan_step < len(actions):
+                action = np.clip(actions[step - plan_step], -1.0, 1.0)
+            else:  # the last plan ran out and no replans are left: the zero command
+                action = np.zeros(actions.shape[1])
             observation, _, _, _, info = unwrapped.step(action)
             observations.append(np.asarray(observation, dtype=np.float64))
             steps = step + 1

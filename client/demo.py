@@ -46,7 +46,9 @@ def drive_model(target: str, info, episodes_per_task: int, seed: int, out: Path)
                 for episode in range(episodes_per_task):
                     reset_seed = episode_seed(seed, task, episode)
                     if cube_model:
-                        result = run_cube_episode(remote, info.state_indices, task, reset_seed, env=env)
+                        result = run_cube_episode(
+                            remote, info.state_indices, task, reset_seed, env=env, fields=info.state_fields
+                        )
                     else:
                         result = run_episode(remote, info.maze, task, reset_seed, env=env)
                     successes.append(result.success)

@@ -30,7 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from client.client import PlannerClient
-from client.cube_episodes import CubeReplan, run_cube_episode
+from client.cube_episodes import CubeReplan, check_fields, run_cube_episode
 from client.episodes import CONTROLS, REPLAN_POLICIES, PlannerLike, ReplanPolicy, episode_seed, run_episode
 from client.plots import plot_cube_episode, plot_plan
 from compdiffuser import cube
@@ -186,8 +186,9 @@ def evaluate(
 def _episode(planner, facts: ModelFacts, task: int, seed: int, options, control, replan, env=None):
     """One episode on the model's env: the maze runner or the cube runner."""
     if facts.is_cube:
+        indices, fields = facts.state_indices, facts.state_fields
         return run_cube_episode(
-            planner, facts.state_indices, task, seed, options, control=control, replan=replan, env=env
+            planner, indices, task, seed, options, control=control, replan=replan, env=env, fields=fields
         )
     return run_episode(planner, facts.maze, task, seed, options, control=control, replan=replan, env=env)
 
@@ -488,6 +489,10 @@ def main(argv: list[str] | None = None) -> int:
     planner, facts, resolved = _planner(args, options)
     replan = None
     if facts.is_cube:
+        try:
+            check_fields(facts.state_indices, facts.state_fields)
+        except ValueError as error:
+            raise SystemExit(f"--model {args.model}: {error}") from None
         args.control = args.control or "actions"
         if args.control != "actions":
             parser.error(

@@ -142,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("nothing to check: give --cell-distances D:N ... and/or --tasks")
 
     planner = Planner.load(resolve_model_dir(args.model))
+    if planner.manifest.data.env != "pointmaze":
+        parser.error(f"--model: expected a point-maze model (walls to cross), got env {planner.manifest.data.env!r}")
     maze = get_maze(planner.manifest.data.maze)
     modes = args.modes or [planner.settings().mode]
     settings = {

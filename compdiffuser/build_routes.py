@@ -27,6 +27,10 @@ def build_for_model(model_dir: Path, version: str, spec: GraphSpec, dataset: Pat
     manifest = read_manifest(model_dir)
     verify_files(model_dir, manifest)
     d = manifest.data
+    if d.env != "pointmaze":
+        raise SystemExit(
+            f"--model: expected a point-maze model (route graphs are built and timed for a point), got env {d.env!r}"
+        )
     path = dataset or datasets.default_dataset_path(d.maze, d.kind, d.seed)
     if not Path(path).exists():
         print(f"dataset {path} missing; generating it (maze {d.maze}, {d.kind}, seed {d.seed})", file=sys.stderr)

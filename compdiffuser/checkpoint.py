@@ -108,14 +108,27 @@ class DataInfo(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self) -> DataInfo:
-        if self.env == "pointmaze" and self.maze is None:
-            raise ValueError("data.maze: a point-maze model names its maze")
-        if (self.state_indices is None) != (self.observation_dim is None):
-            raise ValueError("data: state_indices and observation_dim go together")
-        if self.state_indices is not None and not all(0 <= i < self.observation_dim for i in self.state_indices):
+        if self.env == "pointmaze":
+            if self.maze is None:
+                raise ValueError("data.maze: expected the maze of a point-maze model (medium, large, giant), got none")
+            return self
+        given = {"state_indices": self.state_indices, "state_fields": self.state_fields}
+        given["observation_dim"] = self.observation_dim
+        if any(value is None for value in given.values()):
             raise ValueError(
-                f"data.state_indices: expected indices below {self.observation_dim}, got {self.state_indices}"
+                f"data: expected state_indices, state_fields and observation_dim for env {self.env!r} (its state is "
+                f"part of the observation), got {given}"
             )
+        from compdiffuser.cube import state_indices
+
+        if state_indices(self.state_fields) != self.state_indices:
+            raise ValueError(
+                f"data.state_indices: expected {state_indices(self.state_fields)} (the indices of state_fields "
+                f"{self.state_fields}), got {self.state_indices}"
+            )
+        if not all(0 <= i < self.observation_dim for i in self.state_indices):
+            below = self.observation_dim
+            raise ValueError(f"data.state_indices: expected indices below {below}, got {self.state_indices}")
         return self
 
     def state_of(self, observation):
@@ -160,7 +173,8 @@ class Manifest(BaseModel):
     def _state_dims_agree(self) -> Manifest:
         if len(self.normalizer.low) != self.state_dim or len(self.normalizer.high) != self.state_dim:
             raise ValueError(
-                f"normalizer: expected {self.state_dim} bounds per side (state_dim), got {len(self.normalizer.low)}"
+                f"normalizer: expected {self.state_dim} bounds per side (state_dim), got {len(self.normalizer.low)} "
+                f"low and {len(self.normalizer.high)} high"
             )
         if self.data.state_indices is not None and len(self.data.state_indices) != self.state_dim:
             raise ValueError(

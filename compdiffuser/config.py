@@ -22,7 +22,7 @@ class DataConfig(_Strict):
 
     env: Literal["pointmaze", "cube-single"] = "pointmaze"
     maze: Literal["medium", "large", "giant"] | None = Field(None, description="pointmaze only")
-    kind: Literal["stitch", "navigate", "play"] = "stitch"
+    kind: Literal["stitch", "navigate", "play"] | None = Field(None, description="default: stitch for a maze, play")
     seed: int = 0
     episodes: int | None = Field(None, ge=1, description="default: OGBench's count for the kind")
     path: Path | None = Field(None, description="dataset .npz; generated there when missing")
@@ -35,15 +35,21 @@ class DataConfig(_Strict):
     @model_validator(mode="after")
     def _fits_the_env(self) -> DataConfig:
         if self.env == "pointmaze":
+            self.kind = self.kind or "stitch"
             if self.maze is None:
                 raise ValueError("data.maze: expected one of medium, large, giant for env 'pointmaze', got nothing")
-            if self.kind == "play" or self.state is not None:
-                raise ValueError("data: kind 'play' and data.state belong to env 'cube-single', not 'pointmaze'")
+            if self.kind == "play":
+                raise ValueError("data.kind: expected 'stitch' or 'navigate' for env 'pointmaze', got 'play'")
+            if self.state is not None:
+                raise ValueError(f"data.state: expected none for env 'pointmaze' (it plans its xy), got {self.state}")
         else:
             from compdiffuser.cube import state_indices
 
-            if self.maze is not None or self.kind != "play":
-                raise ValueError(f"data: env {self.env!r} takes kind = 'play' and no maze, got kind {self.kind!r}")
+            self.kind = self.kind or "play"
+            if self.maze is not None:
+                raise ValueError(f"data.maze: expected none for env {self.env!r}, got {self.maze!r}")
+            if self.kind != "play":
+                raise ValueError(f"data.kind: expected 'play' for env {self.env!r}, got {self.kind!r}")
             if not self.state:
                 raise ValueError(f"data.state: expected the observation fields env {self.env!r} plans, got nothing")
             state_indices(self.state)  # names every unknown field

@@ -75,21 +75,57 @@ class PlayRecipe:
     noise_smoothing: float = ORACLE_NOISE_SMOOTHING
 
 
+SEEDED_ENV_ID = "compdiffuser/cube-single-v0"
+
+
+def _register_seeded_env() -> None:
+    """Register OGBench's cube-single env with one fix: a single, seedable action space.
+
+    OGBench's ``ManipSpaceEnv.action_space`` builds a new ``Box`` on every access, so
+    ``env.action_space.seed(s)`` is lost, and the two random settling actions of a task reset (which move
+    the arm of the goal observation) come from OS entropy: the same reset seed gave different goals. The
+    subclass keeps one ``Box`` per env; everything else is OGBench's ``CubeEnv`` with its registered
+    settings (``env_type='single'``, 200 steps)."""
+    import gymnasium
+
+    if SEEDED_ENV_ID in gymnasium.registry:
+        return
+    gymnasium.register(id=SEEDED_ENV_ID, entry_point=_seeded_cube_env, max_episode_steps=200)
+
+
+def _seeded_cube_env(**kwargs):
+    import gymnasium
+    from ogbench.manipspace.envs.cube_env import CubeEnv
+
+    class SeededCubeEnv(CubeEnv):
+        @property
+        def action_space(self):
+            space = self.__dict__.get("_one_action_space")
+            if space is None:
+                with warnings.catch_warnings():  # the float64 bounds become float32, as OGBench's do
+                    warnings.simplefilter("ignore")
+                    space = gymnasium.spaces.Box(low=-np.ones(5), high=np.ones(5), shape=(5,), dtype=np.float32)
+                self.__dict__["_one_action_space"] = space
+            return space
+
+    return SeededCubeEnv(env_type="single", **kwargs)
+
+
 def make_env(*, mode: str = "task", max_episode_steps: int | None = None, **kwargs):
-    """Build OGBench's ``cube-single-v0`` (``mode='data_collection'`` for play data, ``'task'`` for its
-    five evaluation tasks)."""
+    """Build OGBench's cube-single env (``cube-single-v0``; ``mode='data_collection'`` for play data,
+    ``'task'`` for its five evaluation tasks) with a seedable action space (``_register_seeded_env``)."""
     import gymnasium
 
     with warnings.catch_warnings():  # glfw complains that there is no display; states need none
         warnings.simplefilter("ignore")
-        import ogbench.manipspace  # noqa: F401  (registers the cube ids with gymnasium)
-
+        import ogbench.manipspace  # noqa: F401  (the env's module and its assets)
+    _register_seeded_env()
     options = {"terminate_at_goal": False, "mode": mode, **kwargs}
     if max_episode_steps is not None:
         options["max_episode_steps"] = max_episode_steps
-    with warnings.catch_warnings():  # gymnasium warns that the float64 action bounds become float32
+    with warnings.catch_warnings():  # gymnasium's passive checker warns about float32 bounds
         warnings.simplefilter("ignore")
-        return gymnasium.make(ENV_ID, **options)
+        return gymnasium.make(SEEDED_ENV_ID, **options)
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -111,7 +147,7 @@ def play_episode(env, oracle, seed: int, steps: int) -> dict[str, np.ndarray]:
     """One play episode of ``steps`` rows with OGBench's keys (the last row is the terminal)."""
     rows: dict[str, list] = {key: [] for key in DATASET_KEYS}
     with _seeded_global_numpy(seed):  # the oracle's plan noise is drawn from NumPy's global RNG
-        env.action_space.seed(seed)  # the env's settling steps at reset draw random actions
+        env.action_space.seed(seed)  # random actions, where a reset draws them (task resets do; see make_env)
         ob, info = env.reset(seed=seed)
         oracle.reset(ob, info)
         for step in range(steps):
@@ -149,7 +185,7 @@ def _write_shard(job: tuple[int, int, int, str, PlayRecipe]) -> tuple[int, float
     start = time.perf_counter()
     arrays = generate_episodes(seed, range(first, last), recipe)
     path = _shard_path(Path(parts), first, last)
-    scratch = path.with_name("." + path.name)
+    scratch = path.with_name(f".{os.getpid()}-{path.name}")  # one writer per scratch file
     np.savez(scratch, **arrays)
     os.replace(scratch, path)  # a shard exists only once it is complete
     return last - first, time.perf_counter() - start
@@ -218,6 +254,22 @@ def state_columns(fields) -> dict[str, slice]:
 def world_xyz(scaled: np.ndarray) -> np.ndarray:
     """Metres from OGBench's scaled positions ((xyz - centre) * 10)."""
     return np.asarray(scaled) / XYZ_SCALE + XYZ_CENTER
+
+
+def symmetric_goal(goal: np.ndarray, current: np.ndarray, fields) -> np.ndarray:
+    """``goal`` with the cube's yaw turned by the multiple of 90° that brings it nearest the ``current``
+    state's: the cube looks the same after a quarter turn and OGBench's success ignores its yaw, so this is
+    the same goal, and the one a pick-and-place reaches without regrasping (OGBench's oracle places the cube
+    the same way, at the target yaw modulo 90°). States are planned states made of ``fields``."""
+    columns = state_columns(fields)
+    if "cube_yaw_cos_sin" not in columns:
+        return np.asarray(goal, dtype=np.float64)
+    yaw = columns["cube_yaw_cos_sin"]
+    goal = np.array(goal, dtype=np.float64)
+    target, now = np.arctan2(goal[yaw][1], goal[yaw][0]), np.arctan2(current[yaw][1], current[yaw][0])
+    turned = target + np.round((now - target) / (np.pi / 2)) * (np.pi / 2)
+    goal[yaw] = np.cos(turned), np.sin(turned)
+    return goal
 
 
 def cube_xyz(observations: np.ndarray) -> np.ndarray:

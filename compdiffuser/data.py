@@ -14,6 +14,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -133,9 +134,16 @@ def save(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     train = {k: v for k, v in arrays.items() if not k.startswith("val_")}
     val = {k[len("val_") :]: v for k, v in arrays.items() if k.startswith("val_")}
-    np.savez_compressed(path, **train)
     if val:
-        np.savez_compressed(path.with_name(path.stem + "-val.npz"), **val)
+        _save_atomically(path.with_name(path.stem + "-val.npz"), val)
+    _save_atomically(path, train)  # last: a training file exists only once both are complete
+
+
+def _save_atomically(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """A stopped write leaves no half file behind (the trainer takes an existing file as complete)."""
+    scratch = path.with_name(f".{os.getpid()}-{path.stem}.npz")
+    np.savez_compressed(scratch, **arrays)
+    os.replace(scratch, path)
 
 
 def load(path: str | Path) -> dict[str, np.ndarray]:

@@ -82,29 +82,60 @@ def test_the_oracle_through_the_runner_solves_the_task(env, task, tmp_path):
     assert result.success and result.success_step < 112
     assert result.path.shape == (result.steps + 1, 11) and result.observations.shape == (result.steps + 1, 28)
     assert planner.calls == len(result.plans) == 1
+    # the runner plays the plan's actions in order, one per step: the real arm follows the twin's path
+    np.testing.assert_allclose(result.path[:40], result.plans[0][1][:40], atol=2e-3)
     moved = np.linalg.norm(cube.cube_xyz(result.observations[-1]) - cube.cube_xyz(result.goal_observation))
     assert moved <= cube.SUCCESS_RADIUS
     figure = plot_cube_episode(FIELDS, result.plans[0][1], result.path, result.goal, tmp_path / "episode.png")
     assert figure.stat().st_size > 10_000
 
 
-def test_a_plan_that_does_nothing_fails_and_replans(env):
-    class Still:
-        def plan(self, start, goal, options=None, *, seed=None):
-            return SimpleNamespace(
-                trajectory=np.repeat(np.asarray(start)[None], 30, 0),
-                actions=np.zeros((29, 5)),
-                num_chunks=1,
-                stride=1,
-                mode="still",
-                num_candidates=1,
-                denoise_steps=0,
-            )
+class Still:
+    """A plan that stays where it is: 30 frames, 29 zero actions."""
 
+    def plan(self, start, goal, options=None, *, seed=None):
+        return SimpleNamespace(
+            trajectory=np.repeat(np.asarray(start)[None], 30, 0),
+            actions=np.zeros((29, 5)),
+            num_chunks=1,
+            stride=1,
+            mode="still",
+            num_candidates=1,
+            denoise_steps=0,
+        )
+
+
+def test_a_plan_that_does_nothing_fails_and_replans(env):
     result = run_cube_episode(Still(), INDICES, 2, seed=1, env=env, replan=CubeReplan(every=16, max_replans=5))
     assert not result.success and result.steps == 200
-    # 6 plans on schedule (16 steps apart), then one whenever a 29-action plan runs out
-    assert [s for s, _ in result.plans][:7] == [0, 16, 32, 48, 64, 80, 109]
+    # 5 replans on schedule (16 steps apart); the last plan runs out at step 109, then zero commands
+    assert [s for s, _ in result.plans] == [0, 16, 32, 48, 64, 80]
+    runs_out = run_cube_episode(Still(), INDICES, 2, seed=1, env=env, replan=CubeReplan(every=100, max_replans=2))
+    assert [s for s, _ in runs_out.plans] == [0, 29, 58]  # a plan that runs out is renewed, within the limit
+
+
+def test_same_seed_same_episode_start_and_goal(env):
+    """OGBench's env draws a task reset's settling actions unseeded; ours is seeded (cube.make_env)."""
+    other = cube.make_env(mode="task")
+    try:
+        for task in (1, 3):
+            first = run_cube_episode(Still(), INDICES, task, seed=11, env=env, max_steps=3)
+            second = run_cube_episode(Still(), INDICES, task, seed=11, env=other, max_steps=3)
+            np.testing.assert_array_equal(first.goal_observation, second.goal_observation)
+            np.testing.assert_array_equal(first.observations, second.observations)
+    finally:
+        other.close()
+
+
+def test_the_goal_yaw_is_the_quarter_turn_nearest_the_cube():
+    yaw = cube.state_columns(FIELDS)["cube_yaw_cos_sin"]
+    goal, now = np.zeros(11), np.zeros(11)
+    goal[yaw] = 1.0, 0.0  # the task's target yaw 0
+    for current, expected in ((0.2, 0.0), (1.2, np.pi / 2), (-2.0, -np.pi / 2), (3.0, np.pi)):
+        now[yaw] = np.cos(current), np.sin(current)
+        turned = cube.symmetric_goal(goal, now, FIELDS)
+        np.testing.assert_allclose(turned[yaw], [np.cos(expected), np.sin(expected)], atol=1e-12)
+        np.testing.assert_array_equal(np.delete(turned, np.r_[yaw]), np.delete(goal, np.r_[yaw]))
 
 
 def test_bad_arguments_are_named(env):

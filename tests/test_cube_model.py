@@ -145,7 +145,7 @@ def test_served_next_to_a_maze_model_with_its_env_in_model_info(cube_model, tmp_
     ("edit", "message"),
     [
         ('state = ["effector_pos", "elbow"]', r"unknown \['elbow'\]"),
-        ('maze = "medium"\nstate = ["cube_pos"]', "takes kind = 'play' and no maze"),
+        ('maze = "medium"\nstate = ["cube_pos"]', "data.maze: expected none for env 'cube-single'"),
         ('state = ["cube_pos", "cube_pos"]', "each field once"),
     ],
 )
