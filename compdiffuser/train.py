@@ -94,9 +94,11 @@ def _default_dataset_path(config: TrainConfig) -> Path:
 
 def _generate_command(config: TrainConfig) -> str:
     d = config.data
+    episodes = f" --episodes {d.episodes}" if d.episodes is not None else ""
+    out = f" --out {d.path}" if d.path is not None else ""
     if d.env == "cube-single":
-        return f"python -m compdiffuser.cube generate --seed {d.seed}"
-    return f"python -m compdiffuser.data generate --maze {d.maze} --kind {d.kind} --seed {d.seed}"
+        return f"python -m compdiffuser.cube generate --seed {d.seed}{episodes}{out}"
+    return f"python -m compdiffuser.data generate --maze {d.maze} --kind {d.kind} --seed {d.seed}{episodes}{out}"
 
 
 class Trainer:
