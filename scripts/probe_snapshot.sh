@@ -20,8 +20,11 @@ out=results/$name/snapshots/$snapshot
 mkdir -p "$out"
 $py -m compdiffuser.train --config "$config" --run-dir "$run_dir" --snapshot "$snapshot" --models-dir out/snapshots
 model=out/snapshots/$name/$snapshot
-$py -m client.wallcheck --model "$model" --modes "${modes[@]}" --cell-distances ${CELLS:-6:3 10:4 14:6} \
-  --tasks --problems "${PROBLEMS:-30}" --json "$out/wallcheck.json"
+env=$($py -c "import json, sys; print(json.load(open(sys.argv[1]))['data'].get('env', 'pointmaze'))" "$model/manifest.json")
+if [ "$env" = pointmaze ]; then  # the wall probe is a maze's; other envs go straight to episodes
+  $py -m client.wallcheck --model "$model" --modes "${modes[@]}" --cell-distances ${CELLS:-6:3 10:4 14:6} \
+    --tasks --problems "${PROBLEMS:-30}" --json "$out/wallcheck.json"
+fi
 if [ "${EPISODES:-0}" -gt 0 ]; then
   for mode in "${modes[@]}"; do
     $py -m client.evaluate --model "$model" --episodes-per-task "$EPISODES" --seeds 0 --mode "$mode" \
