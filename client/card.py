@@ -43,7 +43,10 @@ def evaluation_section(reports: list[dict]) -> str:
         "Route (`compdiffuser.routes`): off = plain composition from start to goal (the method as published); "
         "segments = waypoints along the shortest route of the model's dataset graph, n chunks per segment; "
         "direct = the route itself, no diffusion (mode, candidates and steps do not apply). Mean steps: of the "
-        "successful episodes, to success.",
+        "successful episodes, to success."
+        if not any(r.get("env") == "cube-single" for r in reports)
+        else "Route: off, plain composition from start to goal (a cube-single model has no route graph). Mean "
+        "steps: of the successful episodes, to success.",
         "",
         "| mode | route | control | n | candidates | denoising steps | guidance | obstacle guidance | "
         "seeds × episodes/task | success % | task 1 | task 2 | task 3 | task 4 | task 5 | mean steps | "
