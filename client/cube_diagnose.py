@@ -60,6 +60,7 @@ def diagnose_actions(planner, validation: dict, episodes: int = 2, steps: int = 
     predicted = _invdyn(planner, observations[:-1, indices], observations[1:, indices])
     rmse = np.sqrt(((predicted - actions[:-1])[keep] ** 2).mean(axis=0))
     length = int(np.flatnonzero(terminal)[0]) + 1
+    episodes = min(episodes, len(observations) // length)
     env = cube.make_env(mode="data_collection", max_episode_steps=length)
     follow = []
     try:
@@ -87,13 +88,13 @@ def diagnose_plans(planner, modes: list[str], episodes: int, validation: dict) -
     fields = planner.manifest.data.state_fields
     states = validation["observations"][:, indices]
     horizon = len(planner.plan(states[0], states[1], seed=0).trajectory)
-    windows = [lift_offset(states[s : s + horizon], fields) for s in range(0, len(states) - horizon, 150)]
+    windows = [lift_offset(states[s : s + horizon], fields) for s in range(0, len(states) - horizon, 50)]
     windows = [w for w in windows if w]
     report = {
         "data": {
-            "windows": len(windows),
-            "xy_offset_m": float(np.median([w[0] for w in windows])),
-            "z_offset_m": float(np.median([w[1] for w in windows])),
+            "windows": len(windows),  # plan-long windows in which the cube leaves the table
+            "xy_offset_m": float(np.median([w[0] for w in windows])) if windows else None,
+            "z_offset_m": float(np.median([w[1] for w in windows])) if windows else None,
         }
     }
     env = cube.make_env(mode="task")
@@ -160,10 +161,14 @@ def main(argv: list[str] | None = None) -> int:
             f"{f['cube_error_m'] * 1000:.1f} mm from the recording "
             f"(which moved it {f['recorded_cube_moved_m'] * 1000:.0f} mm)"
         )
-    print(
-        f"play data ({plans['data']['windows']} windows): gripper–cube offset when the cube leaves the table, "
-        f"xy {plans['data']['xy_offset_m'] * 1000:.1f} mm, z {plans['data']['z_offset_m'] * 1000:.1f} mm (median)"
-    )
+    play = plans["data"]
+    if play["windows"]:
+        print(
+            f"play data ({play['windows']} windows): gripper–cube offset when the cube leaves the table, "
+            f"xy {play['xy_offset_m'] * 1000:.1f} mm, z {play['z_offset_m'] * 1000:.1f} mm (median)"
+        )
+    else:
+        print("play data: the cube leaves the table in no plan-long window of the validation split")
     for mode in args.modes:
         m = plans[mode]
         if m["lift_the_cube"]:

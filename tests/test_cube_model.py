@@ -66,7 +66,7 @@ denoise_steps = 3
 def cube_model(tmp_path_factory):
     root = tmp_path_factory.mktemp("cube")
     dataset = root / "play.npz"
-    cube.generate(0, dataset, cube.PlayRecipe(episodes=8, episode_steps=151), with_validation=False)
+    cube.generate(0, dataset, cube.PlayRecipe(episodes=10, episode_steps=151), with_validation=True)
     config = root / "config.toml"
     config.write_text(CONFIG.format(path=dataset))
     argv = ["--config", str(config), "--run-dir", str(root / "run"), "--models-dir", str(root / "models")]
@@ -195,3 +195,19 @@ def test_make_demo_drives_the_cube_model_over_grpc(cube_model, tmp_path, capsys)
     assert sorted(p.name for p in (tmp_path / "demo").glob("*.png")) == [f"tiny-cube-task{t}.png" for t in range(1, 6)]
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("tiny-cube"))
     assert row.split()[1:3] == ["v0", "5"]  # version, episodes
+
+
+def test_cube_diagnose_measures_actions_and_plans(cube_model, tmp_path, capsys):
+    from client import cube_diagnose
+
+    directory, dataset = cube_model
+    out = tmp_path / "diagnose.json"
+    validation = dataset.with_name("play-val.npz")
+    argv = ["--model", str(directory), "--validation", str(validation), "--episodes", "1", "--modes", "gsc"]
+    assert cube_diagnose.main([*argv, "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert len(report["actions"]["invdyn_rmse"]) == 5 and report["actions"]["follow"][0]["steps"] == 150
+    # in the play data the gripper holds the cube when it rises: offsets of millimetres, not centimetres
+    assert report["plans"]["data"]["xy_offset_m"] < 0.01 and report["plans"]["data"]["z_offset_m"] < 0.01
+    assert report["plans"]["gsc"]["plans"] == 5
+    assert "first plans lift the cube" in capsys.readouterr().out
