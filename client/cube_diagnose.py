@@ -2,12 +2,14 @@
 
     python -m client.cube_diagnose --model models/cube-single-play/v1 [--modes autoregressive gsc]
 
-Two measurements, each against the play data's own validation split (``-val.npz``):
+Three measurements, each against the play data's own validation split (``-val.npz``):
 
 - actions: the inverse dynamics' error on validation pairs (RMSE per action dimension, beside the actions'
   spread), and whether it can *follow* a recorded episode: from the episode's own reset, act with
   ``invdyn(observed state, recorded next state)`` for 300 steps and report how far the cube ends from where
   the recording has it. Small errors here mean the actions are not what fails.
+- chunks: one chunk planned between two recorded states one chunk apart around a recorded lift (problems
+  from the training distribution: the model's own precision, without composition);
 - plans: for the first plan of each of OGBench's five tasks (``--episodes`` resets each), where the gripper
   is when the planned cube leaves the table (the cube rises above 3 cm): its horizontal and vertical offset
   from the cube. In the play data that offset is a few millimetres (a grasp); a plan whose cube rises with
@@ -83,11 +85,11 @@ def diagnose_actions(planner, validation: dict, episodes: int = 2, steps: int = 
     return {"invdyn_rmse": rmse.tolist(), "action_std": actions.std(axis=0).tolist(), "follow": follow}
 
 
-def diagnose_plans(planner, modes: list[str], episodes: int, validation: dict) -> dict:
+def diagnose_plans(planner, modes: list[str], episodes: int, validation: dict, num_chunks: int | None = None) -> dict:
     indices = np.asarray(planner.manifest.data.state_indices)
     fields = planner.manifest.data.state_fields
     states = validation["observations"][:, indices]
-    horizon = len(planner.plan(states[0], states[1], seed=0).trajectory)
+    horizon = len(planner.plan(states[0], states[1], PlanOptions(num_chunks=num_chunks), seed=0).trajectory)
     windows = [lift_offset(states[s : s + horizon], fields) for s in range(0, len(states) - horizon, 50)]
     windows = [w for w in windows if w]
     report = {
@@ -108,7 +110,8 @@ def diagnose_plans(planner, modes: list[str], episodes: int, validation: dict) -
                     observation, info = env.reset(seed=seed, options={"task_id": task})
                     start = observation[indices]
                     goal = cube.symmetric_goal(info["goal"][indices], start, fields)
-                    plan = planner.plan(start, goal, PlanOptions(mode=mode), seed=plan_seed(seed, 0))
+                    options = PlanOptions(mode=mode, num_chunks=num_chunks)
+                    plan = planner.plan(start, goal, options, seed=plan_seed(seed, 0))
                     offsets.append(lift_offset(plan.trajectory, fields))
             lifted = [o for o in offsets if o]
             report[mode] = {
@@ -122,12 +125,43 @@ def diagnose_plans(planner, modes: list[str], episodes: int, validation: dict) -
     return report
 
 
+def diagnose_chunks(planner, validation: dict, problems: int = 20) -> dict:
+    """One chunk between two recorded states one chunk apart, around a recorded lift: the model's own
+    precision on problems from its training distribution (no composition, no long horizon)."""
+    indices = np.asarray(planner.manifest.data.state_indices)
+    fields = planner.manifest.data.state_fields
+    states = validation["observations"][:, indices]
+    horizon = planner.geometry.horizon
+    found, offsets = 0, []
+    for s in range(0, len(states) - horizon, 37):
+        window = states[s : s + horizon]
+        recorded = lift_offset(window, fields)
+        if recorded is None or not 8 <= recorded[2] <= horizon - 8:  # a lift well inside the window
+            continue
+        found += 1
+        plan = planner.plan(window[0], window[-1], PlanOptions(num_chunks=1), seed=found)
+        offsets.append((recorded, lift_offset(plan.trajectory, fields)))
+        if found == problems:
+            break
+    planned = [p for _, p in offsets if p]
+    return {
+        "problems": found,
+        "plans_that_lift": len(planned),
+        "recorded_xy_offset_m": float(np.median([r[0] for r, _ in offsets])) if offsets else None,
+        "recorded_z_offset_m": float(np.median([r[1] for r, _ in offsets])) if offsets else None,
+        "xy_offset_m": float(np.median([p[0] for p in planned])) if planned else None,
+        "z_offset_m": float(np.median([p[1] for p in planned])) if planned else None,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m client.cube_diagnose", description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", type=Path, required=True, help="a cube-single model version directory")
     parser.add_argument("--validation", type=Path, default=None, help="default: data/cube-single-play-seed<S>-val.npz")
     parser.add_argument("--modes", nargs="+", default=["autoregressive", "gsc"])
     parser.add_argument("--episodes", type=int, default=2, help="resets per task for the plan check")
+    parser.add_argument("--num-chunks", type=int, default=None, help="chunks per plan (default: the model's)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: the CPUs available)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
 
@@ -136,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     from compdiffuser.planner import Planner
     from compdiffuser.runtime import available_cpus
 
-    torch.set_num_threads(available_cpus())
+    torch.set_num_threads(args.threads or available_cpus())
     planner = Planner.load(args.model)
     data = planner.manifest.data
     if data.env != "cube-single":
@@ -149,7 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "model": f"{planner.name} {planner.version}",
         "actions": diagnose_actions(planner, validation),
-        "plans": diagnose_plans(planner, args.modes, args.episodes, validation),
+        "num_chunks": args.num_chunks,
+        "plans": diagnose_plans(planner, args.modes, args.episodes, validation, args.num_chunks),
+        "chunks": diagnose_chunks(planner, validation),
     }
     actions, plans = report["actions"], report["plans"]
     print(f"{report['model']}")
@@ -176,6 +212,16 @@ def main(argv: list[str] | None = None) -> int:
         else:
             offsets = "no plan lifts the cube"
         print(f"{mode}: {m['lift_the_cube']}/{m['plans']} first plans lift the cube; gripper–cube offset {offsets}")
+    chunks = report["chunks"]
+    if chunks["plans_that_lift"]:
+        print(
+            f"one chunk between recorded states around a lift ({chunks['problems']} problems): "
+            f"{chunks['plans_that_lift']} plans lift the cube, gripper–cube offset xy "
+            f"{chunks['xy_offset_m'] * 1000:.1f} mm, z {chunks['z_offset_m'] * 1000:.1f} mm (median; recorded "
+            f"{chunks['recorded_xy_offset_m'] * 1000:.1f} and {chunks['recorded_z_offset_m'] * 1000:.1f} mm)"
+        )
+    else:
+        print(f"one chunk between recorded states around a lift: {chunks['problems']} problems, no plan lifts the cube")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n")
