@@ -145,3 +145,29 @@ def test_bad_arguments_are_named(env):
         run_cube_episode(None, INDICES, 6, seed=0, env=env)
     with pytest.raises(ValueError, match="replan: expected every >= 1"):
         CubeReplan(every=0)
+
+
+def test_task_problems_are_the_same_every_time():
+    from compdiffuser.checkpoint import DataInfo
+    from compdiffuser.tasks import _cube_task_observations, task_count, task_problem
+
+    data = DataInfo(
+        env="cube-single",
+        kind="play",
+        seed=0,
+        episodes=1,
+        observation_dim=28,
+        state_fields=FIELDS,
+        state_indices=INDICES,
+    )
+    assert task_count(data) == 5
+    first = task_problem(data, 2)
+    _cube_task_observations.cache_clear()  # a fresh env
+    second = task_problem(data, 2)
+    for a, b in zip(first, second, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert first[0].shape == (11,)
+    np.testing.assert_allclose(cube.world_xyz(first[0][6:9])[:2], [0.35, 0.0], atol=0.02)  # task 2: from here
+    np.testing.assert_allclose(cube.world_xyz(first[1][6:9])[:2], [0.50, 0.0], atol=1e-6)  # to its target
+    with pytest.raises(ValueError, match=r"task_id: expected 1..5, got 9"):
+        task_problem(data, 9)
