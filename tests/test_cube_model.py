@@ -66,7 +66,7 @@ denoise_steps = 3
 def cube_model(tmp_path_factory):
     root = tmp_path_factory.mktemp("cube")
     dataset = root / "play.npz"
-    cube.generate(0, dataset, cube.PlayRecipe(episodes=10, episode_steps=151), with_validation=True)
+    cube.generate(0, dataset, cube.PlayRecipe(episodes=20, episode_steps=151), with_validation=True)
     config = root / "config.toml"
     config.write_text(CONFIG.format(path=dataset))
     argv = ["--config", str(config), "--run-dir", str(root / "run"), "--models-dir", str(root / "models")]

@@ -93,7 +93,16 @@ def test_exported_model_plans_from_start_to_goal(trained):
     model_dir = root / "models" / "e2e-medium" / "v0"
     manifest = json.loads((model_dir / "manifest.json").read_text())
     assert manifest["training_steps"] == {"planner": 300, "invdyn": 200}
-    assert manifest["data"] == {"env": "pointmaze", "maze": "medium", "kind": "stitch", "seed": 0, "episodes": 300}
+    assert manifest["data"] == {
+        "env": "pointmaze",
+        "maze": "medium",
+        "kind": "stitch",
+        "seed": 0,
+        "episodes": 300,
+        "observation_dim": None,  # a point maze plans its whole observation
+        "state_fields": None,
+        "state_indices": None,
+    }
     assert manifest["training"]["planner"]["steps"] == 300
     assert (model_dir / "config.toml").read_text().startswith('\nname = "e2e-medium"')
     assert "config.toml" in manifest["files"]
