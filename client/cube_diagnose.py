@@ -27,6 +27,7 @@ import numpy as np
 from client.cube_episodes import plan_seed
 from client.episodes import episode_seed
 from compdiffuser import cube
+from compdiffuser.mazes import seeded_global_numpy
 from compdiffuser.types import PlanOptions
 
 LIFT_HEIGHT = 0.03  # metres: the cube rests at 0.02
@@ -44,22 +45,12 @@ def lift_offset(states: np.ndarray, fields) -> tuple[float, float, int] | None:
     return float(np.linalg.norm(gripper[t, :2] - block[t, :2])), float(abs(gripper[t, 2] - block[t, 2])), t
 
 
-def _invdyn(planner, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
-    import torch
-
-    def normalized(x):
-        return planner.normalizer.normalize(torch.as_tensor(np.asarray(x), dtype=torch.float32))
-
-    with torch.no_grad():
-        return planner.invdyn(normalized(states), normalized(next_states)).clamp(-1.0, 1.0).numpy()
-
-
 def diagnose_actions(planner, validation: dict, episodes: int = 2, steps: int = 300) -> dict:
     indices = np.asarray(planner.manifest.data.state_indices)
     observations, actions = validation["observations"], validation["actions"]
     terminal = np.asarray(validation["terminals"], dtype=bool)
     keep = ~terminal[:-1]  # no pair across two episodes
-    predicted = _invdyn(planner, observations[:-1, indices], observations[1:, indices])
+    predicted = planner.inverse_dynamics(observations[:-1, indices], observations[1:, indices])
     rmse = np.sqrt(((predicted - actions[:-1])[keep] ** 2).mean(axis=0))
     length = int(np.flatnonzero(terminal)[0]) + 1
     episodes = min(episodes, len(observations) // length)
@@ -69,13 +60,13 @@ def diagnose_actions(planner, validation: dict, episodes: int = 2, steps: int = 
         for episode in range(episodes):
             seed = cube.episode_seed(validation["seed"], validation["first_episode"] + episode)
             env.action_space.seed(seed)
-            with cube._seeded_global_numpy(seed):
+            with seeded_global_numpy(seed):
                 observation, _ = env.reset(seed=seed)
             recorded = observations[episode * length : (episode + 1) * length]
             if not np.allclose(observation, recorded[0], atol=1e-5):
                 raise SystemExit("the validation file does not match this dataset seed's resets (--seed)")
             for t in range(min(steps, length - 1)):
-                action = _invdyn(planner, observation[indices][None], recorded[t + 1][indices][None])[0]
+                action = planner.inverse_dynamics(observation[indices][None], recorded[t + 1][indices][None])[0]
                 observation, *_ = env.unwrapped.step(action.astype(np.float64))
             moved = float(np.linalg.norm(cube.cube_xyz(recorded[t + 1]) - cube.cube_xyz(recorded[0])))
             error = float(np.linalg.norm(cube.cube_xyz(observation) - cube.cube_xyz(recorded[t + 1])))

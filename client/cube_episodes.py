@@ -28,6 +28,7 @@ import numpy as np
 
 from client.episodes import EpisodeResult, PlannerLike
 from compdiffuser import cube
+from compdiffuser.mazes import seeded_global_numpy
 from compdiffuser.types import PlanOptions
 
 CUBE_MAX_STEPS = 200  # OGBench registers cube-single-v0 with 200 steps
@@ -101,12 +102,8 @@ def run_cube_episode(
     env = cube.make_env(mode="task") if own_env else env
     try:
         env.action_space.seed(seed)
-        saved = np.random.get_state()
-        np.random.seed(seed % 2**32)
-        try:
+        with seeded_global_numpy(seed % 2**32):
             observation, info = env.reset(seed=seed, options={"task_id": task_id})
-        finally:
-            np.random.set_state(saved)
         unwrapped = env.unwrapped
         goal_observation = np.asarray(info["goal"], dtype=np.float64)
         goal = goal_observation[indices]

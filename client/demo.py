@@ -19,11 +19,8 @@ import numpy as np
 from tqdm import tqdm
 
 from client.client import PlannerClient
-from client.cube_episodes import run_cube_episode
-from client.episodes import episode_seed, run_episode
-from client.plots import plot_cube_episode, plot_plan
-from compdiffuser import cube
-from compdiffuser.mazes import get_maze, make_env
+from client.episodes import episode_seed
+from client.evaluate import ModelFacts, draw_episode, run_model_episode
 from server.launch import ServerProcess
 
 MAZES = ("medium", "large", "giant")
@@ -32,11 +29,10 @@ MAZES = ("medium", "large", "giant")
 def drive_model(target: str, info, episodes_per_task: int, seed: int, out: Path) -> tuple:
     """One model's episodes through the server: one figure per task (its first episode), and the table row
     (name, version, episodes, success %, plan p50 and p95 as the client measured them)."""
-    cube_model = info.env == "cube-single"
-    maze = None if cube_model else get_maze(info.maze)
-    env = cube.make_env(mode="task") if cube_model else make_env(info.maze)
+    facts = ModelFacts.of_info(info)
+    env = facts.make_env()
     successes, latencies = [], []
-    tasks = range(1, (len(cube.TASK_NAMES) if cube_model else len(maze.tasks)) + 1)
+    tasks = range(1, facts.task_count + 1)
     try:
         with (
             PlannerClient(target, model=info.name, timeout=120) as remote,
@@ -44,17 +40,11 @@ def drive_model(target: str, info, episodes_per_task: int, seed: int, out: Path)
         ):
             for task in tasks:
                 for episode in range(episodes_per_task):
-                    reset_seed = episode_seed(seed, task, episode)
-                    if cube_model:
-                        result = run_cube_episode(
-                            remote, info.state_indices, task, reset_seed, env=env, fields=info.state_fields
-                        )
-                    else:
-                        result = run_episode(remote, info.maze, task, reset_seed, env=env)
+                    result = run_model_episode(remote, facts, task, episode_seed(seed, task, episode), env=env)
                     successes.append(result.success)
                     latencies.extend(result.plan_seconds)
                     if episode == 0:
-                        draw(maze, info, task, result, out / f"{info.name}-task{task}.png")
+                        draw_episode(facts, result, out / f"{info.name}-task{task}.png", title(info, task, result))
                     bar.update(1)
     finally:
         env.close()
@@ -62,23 +52,10 @@ def drive_model(target: str, info, episodes_per_task: int, seed: int, out: Path)
     return info.name, info.version, len(successes), 100 * np.mean(successes), p50, p95
 
 
-def draw(maze, info, task: int, result, path: Path) -> None:
+def title(info, task: int, result) -> str:
     outcome = "success" if result.success else "failure"
-    if maze is None:  # cube-single: the gripper's and the cube's paths
-        title = f"{info.name} {info.version} task {task}: {outcome} (over gRPC, seed {result.seed}, actions)"
-        plot_cube_episode(info.state_fields, result.plans[0][1], result.path, result.goal, path, title)
-        return
-    plot_plan(
-        maze,
-        result.plans[0][1],
-        result.start,
-        result.goal,
-        path,
-        executed=result.path,
-        waypoints=result.plan_waypoints[0],
-        title=f"{info.name} {info.version} task {task}: {outcome} (over gRPC, seed {result.seed}, "
-        f"route {result.settings.get('route', 'off')})",
-    )
+    how = "actions" if info.env == "cube-single" else f"route {result.settings.get('route', 'off')}"
+    return f"{info.name} {info.version} task {task}: {outcome} (over gRPC, seed {result.seed}, {how})"
 
 
 def _machine() -> str:

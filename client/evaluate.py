@@ -99,6 +99,10 @@ class ModelFacts:
     def task_count(self) -> int:
         return len(cube.TASK_NAMES) if self.is_cube else len(get_maze(self.maze).tasks)
 
+    def make_env(self):
+        """The OGBench env the model's episodes run in (cube-single's task mode, or its point maze)."""
+        return cube.make_env(mode="task") if self.is_cube else make_env(self.maze)
+
 
 class Journal:
     """Finished episodes of one evaluation, one JSON line each, so that a stopped run can resume.
@@ -151,15 +155,14 @@ def evaluate(
 ) -> dict:
     """Run ``episodes_per_task`` episodes of every task under every seed, planning with ``options``;
     returns the report (``print_report`` shows it). Episodes already in ``journal`` are kept, not run."""
-    maze = None if facts.is_cube else get_maze(facts.maze)
     tasks = list(tasks or range(1, facts.task_count + 1))
     if not set(tasks) <= set(range(1, facts.task_count + 1)):
         raise SystemExit(f"--tasks: expected task ids 1..{facts.task_count}, got {tasks}")
     options = options or PlanOptions()
     entries = journal.entries if journal is not None else []
     done = {(e["record"]["seed"], e["record"]["task"], e["record"]["episode"]): e for e in entries}
-    runs = _Runs(facts, maze, figures, control, seeds[0])
-    env = cube.make_env(mode="task") if facts.is_cube else make_env(facts.maze)
+    runs = _Runs(facts, figures, control, seeds[0])
+    env = facts.make_env()
     total = len(seeds) * len(tasks) * episodes_per_task
     desc = f"{facts.name} {options.mode or 'default mode'}"
     try:
@@ -170,8 +173,15 @@ def evaluate(
                         if (seed, task, episode) in done:  # resumed from the journal: kept, not run again
                             runs.keep(done[(seed, task, episode)])
                         else:
-                            result = _episode(
-                                planner, facts, task, episode_seed(seed, task, episode), options, control, replan, env
+                            result = run_model_episode(
+                                planner,
+                                facts,
+                                task,
+                                episode_seed(seed, task, episode),
+                                options,
+                                control=control,
+                                replan=replan,
+                                env=env,
                             )
                             entry = runs.add(seed, task, episode, result)
                             if journal is not None:
@@ -183,21 +193,43 @@ def evaluate(
     return _report(facts, runs, seeds, tasks, episodes_per_task, control)
 
 
-def _episode(planner, facts: ModelFacts, task: int, seed: int, options, control, replan, env=None):
-    """One episode on the model's env: the maze runner or the cube runner."""
+def run_model_episode(
+    planner, facts: ModelFacts, task: int, seed: int, options=None, *, control=None, replan=None, env=None
+):
+    """One episode on the model's env: the maze runner or the cube runner (``control``: the env's default
+    when None: waypoints on a maze, actions on cube-single)."""
     if facts.is_cube:
         indices, fields = facts.state_indices, facts.state_fields
+        control = control or "actions"
         return run_cube_episode(
             planner, indices, task, seed, options, control=control, replan=replan, env=env, fields=fields
         )
+    control = control or "waypoints"
     return run_episode(planner, facts.maze, task, seed, options, control=control, replan=replan, env=env)
+
+
+def draw_episode(facts: ModelFacts, result, path: Path, title: str, plan: int = 0) -> Path:
+    """A PNG of an episode with its ``plan``-th plan: over the maze's walls, or the cube's and gripper's paths."""
+    step, trajectory = result.plans[plan]
+    if facts.is_cube:
+        return plot_cube_episode(facts.state_fields, trajectory, result.path, result.goal, path, title, step)
+    return plot_plan(
+        get_maze(facts.maze),
+        trajectory,
+        result.start,
+        result.goal,
+        path,
+        executed=result.path,
+        waypoints=result.plan_waypoints[plan],
+        title=title,
+    )
 
 
 class _Runs:
     """The episodes of one evaluation as they finish: their records, plan latencies and figures."""
 
-    def __init__(self, facts: ModelFacts, maze, figures: Path | None, control: str, first_seed: int):
-        self.facts, self.maze, self.figures, self.control, self.first_seed = facts, maze, figures, control, first_seed
+    def __init__(self, facts: ModelFacts, figures: Path | None, control: str, first_seed: int):
+        self.facts, self.figures, self.control, self.first_seed = facts, figures, control, first_seed
         self.records: list[dict] = []
         self.latencies: list[float] = []
         self.settings: dict = {}  # of the first episode's first plan
@@ -235,22 +267,7 @@ class _Runs:
             f"{self.facts.name} {self.facts.version} task {task}: {outcome} ({self.control}, seed "
             f"{result.seed}, {result.replans} replans; first plan shown)"
         )
-        if self.facts.is_cube:
-            name = f"{self.facts.name}-task{task}{suffix}.png"
-            plan = result.plans[0][1]
-            plot_cube_episode(self.facts.state_fields, plan, result.path, result.goal, self.figures / name, title)
-            return
-        plot_plan(
-            self.maze,
-            result.plans[0][1],
-            result.start,
-            result.goal,
-            self.figures / f"{self.facts.name}-task{task}{suffix}.png",
-            executed=result.path,
-            waypoints=result.plan_waypoints[0],
-            title=f"{self.facts.name} {self.facts.version} task {task}: {outcome} ({self.control}, seed "
-            f"{result.seed}, {result.replans} replans; first plan shown)",
-        )
+        draw_episode(self.facts, result, self.figures / f"{self.facts.name}-task{task}{suffix}.png", title)
 
 
 def _report(facts: ModelFacts, runs: _Runs, seeds: list[int], tasks: list[int], per_task: int, control: str) -> dict:
@@ -329,33 +346,16 @@ def replay(
 ) -> int:
     """Run one episode of a report again (``options`` and ``run_settings``: ``run_episode``'s, as the
     report used them) and draw each plan it made over the executed path."""
-    result = _episode(planner, facts, task, episode_seed(seed, task, episode), options, **run_settings)
+    result = run_model_episode(planner, facts, task, episode_seed(seed, task, episode), options, **run_settings)
     outcome = f"success at step {result.success_step}" if result.success else "failure"
     print(f"seed {seed} task {task} episode {episode} (reset seed {result.seed}): {outcome}, {result.replans} replans")
-    for index, (step, trajectory) in enumerate(result.plans):
+    for index, (step, _) in enumerate(result.plans):
         name = f"{facts.name}-seed{seed}-task{task}-episode{episode}-plan{index}.png"
         title = (
             f"{facts.name} {facts.version} seed {seed} task {task} episode {episode}: {outcome}; "
             f"plan {index} made at step {step}"
         )
-        if facts.is_cube:
-            fields = facts.state_fields
-            path = plot_cube_episode(fields, trajectory, result.path, result.goal, figures / name, title, step)
-            print(f"wrote {path}")
-            continue
-        maze = get_maze(facts.maze)
-        path = plot_plan(
-            maze,
-            trajectory,
-            result.start,
-            result.goal,
-            figures / f"{facts.name}-seed{seed}-task{task}-episode{episode}-plan{index}.png",
-            executed=result.path,
-            waypoints=result.plan_waypoints[index],
-            title=f"{facts.name} {facts.version} seed {seed} task {task} episode {episode}: {outcome}; "
-            f"plan {index} made at step {step}",
-        )
-        print(f"wrote {path}")
+        print(f"wrote {draw_episode(facts, result, figures / name, title, index)}")
     return 0
 
 

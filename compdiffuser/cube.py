@@ -20,7 +20,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import multiprocessing
@@ -34,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from compdiffuser.data import DATASET_KEYS, save, split_episodes
+from compdiffuser.mazes import seeded_global_numpy
 
 ENV_ID = "cube-single-v0"
 EPISODES = 1000
@@ -133,20 +133,10 @@ def episode_seed(seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
 
 
-@contextlib.contextmanager
-def _seeded_global_numpy(seed: int):
-    saved = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        yield
-    finally:
-        np.random.set_state(saved)
-
-
 def play_episode(env, oracle, seed: int, steps: int) -> dict[str, np.ndarray]:
     """One play episode of ``steps`` rows with OGBench's keys (the last row is the terminal)."""
     rows: dict[str, list] = {key: [] for key in DATASET_KEYS}
-    with _seeded_global_numpy(seed):  # the oracle's plan noise is drawn from NumPy's global RNG
+    with seeded_global_numpy(seed):  # the oracle's plan noise is drawn from NumPy's global RNG
         env.action_space.seed(seed)  # random actions, where a reset draws them (task resets do; see make_env)
         ob, info = env.reset(seed=seed)
         oracle.reset(ob, info)
@@ -210,8 +200,8 @@ def generate(
     stamp.write_text(settings)
     bounds = [(first, min(first + SHARD_EPISODES, total)) for first in range(0, total, SHARD_EPISODES)]
     todo = [(seed, a, b, str(parts), recipe) for a, b in bounds if not _shard_path(parts, a, b).exists()]
-    done = total - sum(b - a for _, a, b, _, _ in todo)
-    print(f"{ENV_ID} play, seed {seed}: {total} episodes, {done} already in {parts}", file=log, flush=True)
+    already = done = total - sum(b - a for _, a, b, _, _ in todo)
+    print(f"{ENV_ID} play, seed {seed}: {total} episodes, {already} already in {parts}", file=log, flush=True)
     start = time.perf_counter()
     if todo:
         context = multiprocessing.get_context("spawn")
@@ -219,7 +209,7 @@ def generate(
             for count, _ in pool.imap_unordered(_write_shard, todo):
                 done += count
                 elapsed = time.perf_counter() - start
-                rate = (done - (total - sum(b - a for _, a, b, _, _ in todo))) * recipe.episode_steps / elapsed
+                rate = (done - already) * recipe.episode_steps / elapsed
                 print(f"  {done}/{total} episodes, {rate:.0f} steps/s", file=log, flush=True)
     shards = [np.load(_shard_path(parts, a, b)) for a, b in bounds]
     arrays = {k: np.concatenate([s[k] for s in shards]) for k in DATASET_KEYS}

@@ -445,6 +445,16 @@ class Planner:
         problem = self.problem(start, goal, seed)
         return self.plan_batch([problem], settings, return_chunks=return_chunks, on_step=on_step)[0]
 
+    def _invdyn_actions(self, normalized_from: torch.Tensor, normalized_to: torch.Tensor) -> torch.Tensor:
+        return self.invdyn(normalized_from, normalized_to).clamp(-1.0, 1.0)
+
+    @torch.inference_mode()
+    def inverse_dynamics(self, states, next_states) -> np.ndarray:
+        """The actions that take ``states`` to ``next_states`` ((N, state_dim) world units each), as the plans'
+        actions are made: for a controller that acts from where it is toward the plan's next state."""
+        pairs = [torch.as_tensor(np.asarray(x), dtype=torch.float32) for x in (states, next_states)]
+        return self._invdyn_actions(*(self.normalizer.normalize(x) for x in pairs)).numpy()
+
     @torch.inference_mode()
     def plan_batch(
         self,
@@ -475,7 +485,7 @@ class Planner:
         normalized = [self.normalizer.normalize(c.trajectory) for c in chosen]
         pairs_from = torch.cat([t[:-1] for t in normalized])
         pairs_to = torch.cat([t[1:] for t in normalized])
-        actions = self.invdyn(pairs_from, pairs_to).clamp(-1.0, 1.0).split([len(t) - 1 for t in normalized])
+        actions = self._invdyn_actions(pairs_from, pairs_to).split([len(t) - 1 for t in normalized])
         finished = time.perf_counter()
         timings["rank_blend_s"] = ranked - began - timings["sample_s"] - timings["route_s"]
         timings.update(invdyn_s=finished - ranked, compute_s=finished - began, total_s=finished - began)

@@ -7,6 +7,7 @@ import pytest
 
 from compdiffuser import cube
 from compdiffuser.data import load, split_episodes
+from compdiffuser.mazes import seeded_global_numpy
 
 SHORT = cube.PlayRecipe(episodes=2, episode_steps=301)
 
@@ -48,7 +49,7 @@ def test_replaying_the_actions_in_the_env_reproduces_the_states(two_episodes):
     env = cube.make_env(mode="data_collection", max_episode_steps=SHORT.episode_steps)
     seed = cube.episode_seed(0, 0)
     env.action_space.seed(seed)
-    with cube._seeded_global_numpy(seed):
+    with seeded_global_numpy(seed):
         ob, _ = env.reset(seed=seed)
     observations, actions = two_episodes["observations"], two_episodes["actions"]
     np.testing.assert_allclose(ob, observations[0], atol=1e-5)
