@@ -31,7 +31,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.types import PlanOptions, PlanResult
-from compdiffuser_api.convert import plan_request, plan_result
+from compdiffuser_api.convert import from_tensor, plan_request, plan_result, to_tensor
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 
@@ -275,6 +275,19 @@ class PlannerClient:
         began = time.perf_counter()
         response = self._call(self._stub.Plan, request, timeout)
         return plan_result(response, total_s=time.perf_counter() - began)
+
+    def act(
+        self, states, targets, *, model: str | None = None, version: str | None = None, timeout: float | None = None
+    ) -> np.ndarray:
+        """Same as ``Planner.act``: closed-loop actions (rows, action_dim) from observed states toward targets."""
+        states, targets = (np.atleast_2d(np.asarray(x, dtype=np.float32)) for x in (states, targets))
+        request = pb.ActRequest(
+            model=self.model if model is None else model,
+            version=self.version if version is None else version,
+            states=to_tensor(states),
+            targets=to_tensor(targets),
+        )
+        return from_tensor(self._call(self._stub.Act, request, timeout).actions)
 
     def list_models(self) -> list[pb.ModelInfo]:
         return list(self._call(self._stub.ListModels, pb.ListModelsRequest()).models)

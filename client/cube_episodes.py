@@ -12,11 +12,15 @@ as the quarter-turn equivalent nearest the cube's current yaw at every plan (``c
 same goal, without regrasps to turn the cube to one particular face (OGBench's oracle places the cube the
 same way).
 
-The action is an effector command, not a position, so the only control is ``actions``: the plan's
-inverse-dynamics actions, one per env step (stride 1), open loop between plans. Plans are redone from the
-observed state every ``CubeReplan.every`` steps (closed loop through replanning) and when a plan runs out,
-at most ``CubeReplan.max_replans`` times; with the replans spent, an arm whose plan has run out gets the
-zero command (action 0 in every dimension).
+The action is an effector command, not a position. Two controls:
+
+- ``actions``: the plan's inverse-dynamics actions, one per env step (stride 1), open loop between plans;
+- ``track``: closed loop, every step ``act(observed state, the plan's next frame)`` (the service's ``Act``,
+  the same inverse dynamics from where the arm really is), so that the arm follows the plan in time.
+
+Plans are redone from the observed state every ``CubeReplan.every`` steps and when a plan runs out, at most
+``CubeReplan.max_replans`` times; with the replans spent, an arm whose plan has run out gets the zero command
+(action 0 in every dimension).
 """
 
 from __future__ import annotations
@@ -26,12 +30,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from client.client import InvalidArgument
 from client.episodes import EpisodeResult, PlannerLike
 from compdiffuser import cube
+from compdiffuser.errors import PlanArgumentError
 from compdiffuser.mazes import seeded_global_numpy
 from compdiffuser.types import PlanOptions
 
 CUBE_MAX_STEPS = 200  # OGBench registers cube-single-v0 with 200 steps
+CUBE_CONTROLS = ("actions", "track")
+REFUSED = (PlanArgumentError, InvalidArgument)  # in process / over gRPC: a plan refused for its arguments
 
 
 @dataclass(frozen=True)
@@ -87,10 +95,10 @@ def run_cube_episode(
     """Reset cube-single task ``task_id`` under ``seed``, plan with ``options`` from the planned part of the
     observation to that of the goal observation, and act with the plan's actions for up to ``max_steps``.
     ``fields``: the planned state's field names (the model's ``state_fields``), for the goal's cube yaw."""
-    if control != "actions":
+    if control not in CUBE_CONTROLS:
         raise ValueError(
-            f"control: expected 'actions' for cube-single (its action is an effector command, not a position "
-            f"a controller could track), got {control!r}"
+            f"control: expected one of {list(CUBE_CONTROLS)} for cube-single (its action is an effector command: "
+            f"the plan's actions open loop, or the inverse dynamics toward the plan's next frame), got {control!r}"
         )
     if not 1 <= task_id <= len(cube.TASK_NAMES):
         raise ValueError(f"task_id: expected 1..{len(cube.TASK_NAMES)}, got {task_id}")
@@ -111,25 +119,39 @@ def run_cube_episode(
         plans: list[tuple[int, np.ndarray]] = []
         seconds: list[float] = []
         settings: dict = {}
+        refused: list[tuple[int, str]] = []  # (step, why) of replans the planner refused
         actions, plan_step = np.zeros((0, 5)), 0
         success_step: int | None = None
         steps = 0
         for step in range(max_steps):
             replans_left = len(plans) - 1 < replan.max_replans
             due = step - plan_step >= replan.every or step - plan_step >= len(actions)
+            due = due and (not refused or step - refused[-1][0] >= replan.every)
             if not plans or (due and replans_left):
                 began = time.perf_counter()
                 current = observations[-1][indices]
                 target = cube.symmetric_goal(goal, current, fields)
-                result = planner.plan(current, target, options, seed=plan_seed(seed, len(plans)))
-                seconds.append(time.perf_counter() - began)
+                try:
+                    result = planner.plan(current, target, options, seed=plan_seed(seed, len(plans)))
+                except REFUSED as error:  # a replan the service refuses (a route from here): keep the last plan
+                    if not plans:
+                        raise
+                    refused.append((step, str(error)))
+                    result = None
+                else:
+                    seconds.append(time.perf_counter() - began)
+            else:
+                result = None
+            if result is not None:
                 if not plans:
                     settings.update(
                         mode=result.mode,
+                        route=getattr(result, "route", None),
                         num_chunks=result.num_chunks,
                         num_candidates=result.num_candidates,
                         denoise_steps=result.denoise_steps,
                         replan_every=replan.every,
+                        control=control,
                         max_replans=replan.max_replans,
                     )
                 if result.stride != 1:
@@ -138,7 +160,11 @@ def run_cube_episode(
                     )
                 plans.append((step, result.trajectory))
                 actions, plan_step = np.asarray(result.actions, dtype=np.float64), step
-            if step - plan_step < len(actions):
+                frames = np.asarray(result.trajectory, dtype=np.float64)
+            if step - plan_step < len(actions) and control == "track":
+                state = observations[-1][indices]
+                action = np.clip(np.asarray(planner.act(state, frames[step - plan_step + 1]))[0], -1.0, 1.0)
+            elif step - plan_step < len(actions):
                 action = np.clip(actions[step - plan_step], -1.0, 1.0)
             else:  # the last plan ran out and no replans are left: the zero command
                 action = np.zeros(actions.shape[1])
@@ -149,6 +175,7 @@ def run_cube_episode(
                 success_step = steps
                 break
         states = np.stack(observations)[:, indices]
+        settings["refused_replans"] = len(refused)
         return CubeEpisodeResult(
             maze="cube-single",
             task_id=task_id,

@@ -30,14 +30,15 @@ import numpy as np
 from tqdm import tqdm
 
 from client.client import PlannerClient
-from client.cube_episodes import CubeReplan, check_fields, run_cube_episode
+from client.cube_episodes import CUBE_CONTROLS, CUBE_MAX_STEPS, CubeReplan, check_fields, run_cube_episode
 from client.episodes import CONTROLS, REPLAN_POLICIES, PlannerLike, ReplanPolicy, episode_seed, run_episode
 from client.plots import plot_cube_episode, plot_plan
 from compdiffuser import cube
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.mazes import get_maze, make_env
 from compdiffuser.runtime import available_cpus
-from compdiffuser.types import PlanOptions
+from compdiffuser.types import PlanOptions, Route
+from compdiffuser_api.convert import ROUTE_TO_NAME
 
 
 def resolve_model_dir(path: Path) -> Path:
@@ -62,6 +63,7 @@ class ModelFacts:
     env: str = "pointmaze"
     state_indices: tuple[int, ...] = ()  # observation indices of the planned state (empty: all of it)
     state_fields: tuple[str, ...] = ()
+    default_route: str = "off"
 
     @classmethod
     def of(cls, planner) -> ModelFacts:
@@ -73,6 +75,7 @@ class ModelFacts:
             data.env,
             tuple(data.state_indices or ()),
             tuple(data.state_fields or ()),
+            Route(planner.limits.route).value,
         )
 
     @classmethod
@@ -85,6 +88,7 @@ class ModelFacts:
             info.env or "pointmaze",
             tuple(info.state_indices),
             tuple(info.state_fields),
+            ROUTE_TO_NAME.get(info.default_route, Route.OFF).value,
         )
 
     @property
@@ -200,7 +204,7 @@ def run_model_episode(
     when None: waypoints on a maze, actions on cube-single)."""
     if facts.is_cube:
         indices, fields = facts.state_indices, facts.state_fields
-        control = control or "actions"
+        control = control or "track"
         return run_cube_episode(
             planner, indices, task, seed, options, control=control, replan=replan, env=env, fields=fields
         )
@@ -369,7 +373,11 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--mode", default=None, help="composition mode (default: the model's)")
     parser.add_argument(
-        "--control", default=None, choices=CONTROLS, help="default: waypoints on a maze, actions on cube-single"
+        "--control",
+        default=None,
+        choices=sorted(set(CONTROLS) | set(CUBE_CONTROLS)),
+        help="maze: waypoints (default) or actions; cube-single: track (default: closed-loop inverse dynamics toward "
+        "the plan's next frame, the service's Act) or actions (the plan's own, open loop)",
     )
     parser.add_argument("--num-chunks", type=int, default=None)
     parser.add_argument("--num-candidates", type=int, default=None)
@@ -493,19 +501,24 @@ def main(argv: list[str] | None = None) -> int:
             check_fields(facts.state_indices, facts.state_fields)
         except ValueError as error:
             raise SystemExit(f"--model {args.model}: {error}") from None
-        args.control = args.control or "actions"
-        if args.control != "actions":
+        args.control = args.control or "track"
+        if args.control not in CUBE_CONTROLS:
             parser.error(
-                f"--control: expected 'actions' for a cube-single model (no position to track), got {args.control!r}"
+                f"--control: expected one of {list(CUBE_CONTROLS)} for a cube-single model, got {args.control!r}"
             )
-        if args.max_replans is not None or args.replan_every is not None:
-            base = CubeReplan()
+        routed = (args.route or facts.default_route) != "off"
+        if args.max_replans is not None or args.replan_every is not None or routed:
+            # a route plans the whole task: by default it is redone only when it runs out (measured: every 16
+            # steps re-attaches mid-grasp and costs success, docs/MANIPULATION.md)
+            base = CubeReplan(every=CUBE_MAX_STEPS) if routed else CubeReplan()
             replan = CubeReplan(
                 every=base.every if args.replan_every is None else args.replan_every,
                 max_replans=base.max_replans if args.max_replans is None else args.max_replans,
             )
     else:
         args.control = args.control or "waypoints"
+        if args.control not in CONTROLS:
+            parser.error(f"--control: expected one of {list(CONTROLS)} for a maze model, got {args.control!r}")
         if args.replan_every is not None:
             parser.error("--replan-every: only for cube-single models (a maze replans on drift)")
         if args.max_replans is not None:

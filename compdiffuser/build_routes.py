@@ -15,10 +15,18 @@ import sys
 import time
 from pathlib import Path
 
+from compdiffuser.manip_routes import ManipulationGraph, ManipulationSpec, build_manipulation_graph
 from compdiffuser.routes import GRAPH_KINDS, ROUTES_FILE, GraphSpec, build_graph
 
 
-def build_for_model(model_dir: Path, version: str, spec: GraphSpec, dataset: Path | None, models_dir: Path | None):
+def build_for_model(
+    model_dir: Path,
+    version: str,
+    spec: GraphSpec,
+    dataset: Path | None,
+    models_dir: Path | None,
+    manipulation: ManipulationSpec | None = None,
+):
     """Copy ``model_dir`` to a new version directory with a route graph built from the model's own dataset,
     listed and hashed in its manifest. Returns (directory, graph, build seconds)."""
     from compdiffuser import data as datasets
@@ -27,19 +35,32 @@ def build_for_model(model_dir: Path, version: str, spec: GraphSpec, dataset: Pat
     manifest = read_manifest(model_dir)
     verify_files(model_dir, manifest)
     d = manifest.data
-    if d.env != "pointmaze":
-        raise SystemExit(
-            f"--model: expected a point-maze model (route graphs are built and timed for a point), got env {d.env!r}"
-        )
-    path = dataset or datasets.default_dataset_path(d.maze, d.kind, d.seed)
-    if not Path(path).exists():
-        print(f"dataset {path} missing; generating it (maze {d.maze}, {d.kind}, seed {d.seed})", file=sys.stderr)
-        datasets.save(path, datasets.generate(d.maze, d.kind, seed=d.seed, episodes=d.episodes))
-    episodes = datasets.split_episodes(datasets.load(path), "observations")
-    if len(episodes) != d.episodes:
+    if d.env == "cube-single":
+        from compdiffuser import cube
+
+        path = dataset or cube.default_dataset_path(d.seed)
+        if not Path(path).exists():
+            print(f"dataset {path} missing; generating it (cube-single play, seed {d.seed}: about 20 min on 2 cores)")
+            cube.generate(
+                d.seed, Path(path), cube.PlayRecipe(episodes=d.episodes or cube.EPISODES), with_validation=False
+            )
+        indices = list(d.state_indices)
+        episodes = [e[:, indices] for e in datasets.split_episodes(datasets.load(path), "observations")]
+    elif d.env == "pointmaze":
+        path = dataset or datasets.default_dataset_path(d.maze, d.kind, d.seed)
+        if not Path(path).exists():
+            print(f"dataset {path} missing; generating it (maze {d.maze}, {d.kind}, seed {d.seed})", file=sys.stderr)
+            datasets.save(path, datasets.generate(d.maze, d.kind, seed=d.seed, episodes=d.episodes))
+        episodes = datasets.split_episodes(datasets.load(path), "observations")
+    else:
+        raise SystemExit(f"--model: expected a point-maze or cube-single model, got env {d.env!r}")
+    if d.episodes is not None and len(episodes) != d.episodes:
         raise SystemExit(f"{path}: {len(episodes)} episodes, the model was trained on {d.episodes}")
     began = time.perf_counter()
-    graph = build_graph(episodes, spec)
+    if d.env == "cube-single":
+        graph = build_manipulation_graph(episodes, d.state_fields, manipulation or ManipulationSpec())
+    else:
+        graph = build_graph(episodes, spec)
     seconds = time.perf_counter() - began
     target = (models_dir or model_dir.parent) / version
     if target.exists():
@@ -59,9 +80,11 @@ CARD_SECTION = "## Route graph"
 def write_card_section(directory: Path, graph, seconds: float, source: Path) -> None:
     """Put a "Route graph" section (what was built, from what, how long it took) before the card's
     evaluation section, replacing an earlier one; the card's hash in the manifest follows."""
-    from compdiffuser.checkpoint import CARD, write_text_file
 
     spec = graph.spec
+    if isinstance(graph, ManipulationGraph):
+        write_manipulation_section(directory, graph, seconds, source)
+        return
     if spec.kind == "dense":
         nodes = f"every {spec.every}th state of every episode (and its last)"
         edges = (
@@ -85,6 +108,14 @@ def write_card_section(directory: Path, graph, seconds: float, source: Path) -> 
         + (f" --every {spec.every}" if spec.kind == "dense" else f" --centres {spec.centres}")
         + "`\n\n"
     )
+    _put_section(directory, section)
+
+
+def _put_section(directory: Path, section: str) -> None:
+    """The card with ``section`` before its evaluation (replacing an earlier route section), retitled to the
+    new version; the card's hash in the manifest follows."""
+    from compdiffuser.checkpoint import CARD, write_text_file
+
     card = (directory / CARD).read_text()
     title, _, body = card.partition("\n")
     if title.startswith("# "):  # "# <name> <version>" of the model it was copied from
@@ -98,12 +129,36 @@ def write_card_section(directory: Path, graph, seconds: float, source: Path) -> 
     write_text_file(directory, CARD, card)
 
 
+def write_manipulation_section(directory: Path, graph: ManipulationGraph, seconds: float, source: Path) -> None:
+    spec = graph.spec
+    size = (directory / ROUTES_FILE).stat().st_size
+    section = (
+        f"{CARD_SECTION}\n\n"
+        f"`{ROUTES_FILE}` ({size / 1e6:.2f} MB, built in {seconds:.1f} s from the training play data): a manipulation "
+        f"graph (`compdiffuser.manip_routes`), {graph.num_nodes:,} nodes (every {spec.every}th planned state of every "
+        f"episode, float16), {graph.num_edges:,} directed edges: forward in time within an episode (cost: env steps) "
+        f"and up to {spec.max_links} links per node to states of other episodes within {spec.link_radius * 100:g} cm "
+        f"(arm, cube, gripper opening x {spec.gripper_weight:g} m, yaws x {spec.yaw_weight:g} m; cost: distance / "
+        f"{spec.link_speed:g} m per step + 1). A start attaches to resting cubes within {spec.attach_cube * 100:g} cm "
+        f"(2 and 4 times that where none is so close) with the gripper open above them, or to states within "
+        f"{spec.attach_radius * 100:g} cm; the goal is every state with the cube within {spec.goal_radius * 100:g} cm "
+        f"of the goal's. The planner's and inverse dynamics' weights are those of `{source}`. Rebuild: "
+        f"`python -m compdiffuser.build_routes --model {source} --version {directory.name} --models-dir {directory.parent}`\n\n"
+    )
+    _put_section(directory, section)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m compdiffuser.build_routes", description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", type=Path, required=True, help="models/<name>/<version> to start from")
     parser.add_argument("--version", required=True, help="the new version directory's name, e.g. v2")
     parser.add_argument("--models-dir", type=Path, default=None, help="default: beside --model")
-    parser.add_argument("--dataset", type=Path, default=None, help="default: data/pointmaze-<maze>-<kind>-seed<s>.npz")
+    parser.add_argument(
+        "--dataset",
+        type=Path,
+        default=None,
+        help="default: data/pointmaze-<maze>-<kind>-seed<s>.npz or data/cube-single-play-seed<s>.npz",
+    )
     parser.add_argument("--kind", choices=GRAPH_KINDS, default="dense")
     parser.add_argument("--every", type=int, default=GraphSpec.every, help="dense: env steps between nodes")
     parser.add_argument("--centres", type=int, default=GraphSpec.centres, help="sparse: k-means centres")

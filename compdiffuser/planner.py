@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.special import erf
 
 from compdiffuser.architectures import architecture
 from compdiffuser.checkpoint import (
@@ -42,6 +43,7 @@ from compdiffuser.compose import (
 )
 from compdiffuser.diffusion import DDIMSampler, NoiseSchedule
 from compdiffuser.errors import PlanArgumentError
+from compdiffuser.manip_routes import ManipulationGraph
 from compdiffuser.mazes import get_maze
 from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser
 from compdiffuser.obstacles import ClearanceField
@@ -178,7 +180,9 @@ class Planner:
         margin = self.limits.input_margin * (high - low)
         self.accepted_low, self.accepted_high = low - margin, high + margin
         self._clearance: ClearanceField | None = None
-        self.routes: RouteGraph | None = None  # the dataset's waypoint graph, if the model directory has one
+        # the dataset's waypoint graph, if the model directory has one (a manipulation graph for cube models)
+        self.routes: RouteGraph | ManipulationGraph | None = None
+        self._numpy_invdyn: list[tuple[np.ndarray, np.ndarray]] | None = None
 
     # ---------------------------------------------------------------- loading
     @classmethod
@@ -211,7 +215,12 @@ class Planner:
         planner = cls(manifest, denoiser, invdyn, directory, compute_dtype, device)
         if ROUTES_FILE in manifest.files:
             try:
-                planner.routes = RouteGraph.load(directory / ROUTES_FILE, manifest.state_dim)
+                if manifest.data.env == "pointmaze":
+                    planner.routes = RouteGraph.load(directory / ROUTES_FILE, manifest.state_dim)
+                else:
+                    planner.routes = ManipulationGraph.load(
+                        directory / ROUTES_FILE, manifest.state_dim, manifest.data.state_fields
+                    )
             except ValueError as error:
                 raise ModelLoadError(f"{directory / ROUTES_FILE}: invalid route graph: {error}") from None
         if manifest.planning.route != Route.OFF and (planner.routes is None or not planner.architecture.routes):
@@ -403,7 +412,15 @@ class Planner:
             return 0
         if route is None:
             raise ValueError("segments: a routed plan's cost needs its route")
-        return len(waypoints_along(route, self.limits.route_spacing * settings.num_chunks)) - 1
+        return len(waypoints_along(route, self.route_spacing(settings.num_chunks))) - 1
+
+    def route_spacing(self, num_chunks: int) -> float:
+        """Route cost between two waypoints for segments of ``num_chunks`` chunks: a point's route (cost: env steps
+        at the route's speed) is spaced by ``route_spacing`` per chunk; a timed (manipulation) route by the env
+        steps that the segment's chunks last."""
+        if getattr(self.routes, "timed", False):
+            return float((self.plan_length(num_chunks) - 1) * self.geometry.stride)
+        return self.limits.route_spacing * num_chunks
 
     def cost(self, settings: PlanSettings, segments: int = 1) -> tuple[int, str]:
         """What one plan costs the denoiser: rows summed over its network calls (``chunks × candidates ×
@@ -454,6 +471,49 @@ class Planner:
         actions are made: for a controller that acts from where it is toward the plan's next state."""
         pairs = [torch.as_tensor(np.asarray(x), dtype=torch.float32) for x in (states, next_states)]
         return self._invdyn_actions(*(self.normalizer.normalize(x) for x in pairs)).numpy()
+
+    MAX_ACT_ROWS = 1024
+
+    def act(self, states, targets) -> np.ndarray:
+        """Closed-loop actions: the inverse dynamics from each observed state (rows, state_dim) toward its target
+        (rows, state_dim), world units; a single state and target may be given as two 1-D sequences. Validated
+        like a plan's start and goal (``PlanArgumentError`` naming ``states`` or ``targets``)."""
+        rows = []
+        for name, value in (("states", states), ("targets", targets)):
+            try:
+                array = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise PlanArgumentError(name, f"rows of {self.state_dim} numbers", repr(value)) from None
+            array = array[None] if array.ndim == 1 else array
+            if array.ndim != 2 or array.shape[1] != self.state_dim or not 1 <= len(array) <= self.MAX_ACT_ROWS:
+                raise PlanArgumentError(
+                    name,
+                    f"shape (rows, {self.state_dim}) with 1 <= rows <= {self.MAX_ACT_ROWS}",
+                    f"shape {array.shape}",
+                )
+            for row in array:
+                self._state(name, row)
+            rows.append(array)
+        if len(rows[0]) != len(rows[1]):
+            raise PlanArgumentError("targets", f"{len(rows[0])} rows (one per state)", f"{len(rows[1])} rows")
+        x = np.concatenate([self.normalizer.normalize(r) for r in rows], axis=1)
+        for weight, bias in self._act_layers[:-1]:
+            x = x @ weight.T + bias
+            x = 0.5 * x * (1.0 + erf(x / np.sqrt(2.0)))  # exact GELU, as nn.GELU()
+        weight, bias = self._act_layers[-1]
+        return np.clip(x @ weight.T + bias, -1.0, 1.0).astype(np.float32)
+
+    @property
+    def _act_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The inverse dynamics' linear layers as float64 NumPy arrays: ``act`` runs in NumPy on the caller's
+        thread (a few hundred microseconds), so that a controller's Act never waits behind a plan on the
+        service's one PyTorch thread."""
+        if self._numpy_invdyn is None:
+            linears = [m for m in self.invdyn.net if isinstance(m, torch.nn.Linear)]
+            self._numpy_invdyn = [
+                (m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy()) for m in linears
+            ]
+        return self._numpy_invdyn
 
     @torch.inference_mode()
     def plan_batch(
@@ -591,14 +651,20 @@ class Planner:
         n, c, dim = settings.num_chunks, settings.num_candidates, self.state_dim
         began = time.perf_counter()
         routes = [p.route if p.route is not None else self.route(p.start, p.goal) for p in problems]
-        spacing = self.limits.route_spacing * n
+        timed = getattr(self.routes, "timed", False)  # a manipulation route: one frame per env step already
+        # a timed route's segments last what n chunks last (their env steps), a point's route is spaced by cost
+        spacing = self.route_spacing(n)
         waypoints = [waypoints_along(r, spacing) for r in routes]
         frame_distance = self.limits.route_speed * self.geometry.stride
+
+        def timing(path: np.ndarray) -> np.ndarray:
+            return path[:: self.geometry.stride] if timed else retime(path, frame_distance)
+
         timings["route_s"] = time.perf_counter() - began
         if settings.route == Route.DIRECT:
             chosen = []
             for route, points in zip(routes, waypoints, strict=True):
-                trajectory = torch.as_tensor(retime(route.points, frame_distance), dtype=torch.float32)
+                trajectory = torch.as_tensor(timing(route.points), dtype=torch.float32)
                 no_chunks = torch.zeros(0, self.geometry.horizon, dim)
                 chosen.append(_Chosen(no_chunks, trajectory, torch.zeros(0), 0.0, points))
             return chosen
@@ -646,7 +712,7 @@ class Planner:
                 total += float(junctions[segment, best])
             first += k
             path = torch.cat(pieces).double().numpy()
-            trajectory = torch.as_tensor(retime(path, frame_distance), dtype=torch.float32)
+            trajectory = torch.as_tensor(path if timed else retime(path, frame_distance), dtype=torch.float32)
             chosen.append(_Chosen(torch.cat(chunks), trajectory, torch.cat(scores), total, points))
         return chosen
 

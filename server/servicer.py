@@ -9,9 +9,10 @@ import uuid
 
 import grpc
 
+from compdiffuser.errors import PlanArgumentError
 from compdiffuser.planner import Caps
 from compdiffuser.types import Route
-from compdiffuser_api.convert import NAME_TO_MODE, NAME_TO_ROUTE, plan_options, plan_response
+from compdiffuser_api.convert import NAME_TO_MODE, NAME_TO_ROUTE, from_tensor, plan_options, plan_response, to_tensor
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 from server.batching import Batcher, PendingPlan
@@ -79,6 +80,14 @@ def caller_identity(context: grpc.ServicerContext, metadata_key: str | None = No
         if values:
             return "cert:" + values[0].decode(errors="replace")
     return context.peer() or "unknown"
+
+
+def tensor_rows(name: str, tensor: pb.Tensor):
+    """A request's (rows, dim) tensor, or ``PlanArgumentError`` naming the field."""
+    try:
+        return from_tensor(tensor)
+    except ValueError as error:
+        raise PlanArgumentError(name, "a tensor whose values fill its shape", str(error)) from None
 
 
 class PlannerServicer(planner_pb2_grpc.PlannerServicer):
@@ -176,6 +185,18 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
             compute_s=pending.finished - pending.started + pending.route_search_s,
             batch_size=pending.batch_size,
         )
+
+    def Act(self, request: pb.ActRequest, context: grpc.ServicerContext) -> pb.ActResponse:
+        """The inverse dynamics in NumPy on this gRPC thread (``Planner.act``): never queued behind plans."""
+        request_id = self._request_id(context)
+        context.set_trailing_metadata((("x-request-id", request_id),))
+        try:
+            model = self.repository.get(request.model, request.version)
+            states, targets = (tensor_rows(name, getattr(request, name)) for name in ("states", "targets"))
+            actions = model.planner.act(states, targets)
+        except Exception as error:
+            self._fail(context, error, request_id, "Act")
+        return pb.ActResponse(actions=to_tensor(actions), model=model.planner.name, version=model.planner.version)
 
     def ListModels(self, request: pb.ListModelsRequest, context: grpc.ServicerContext) -> pb.ListModelsResponse:
         try:

@@ -175,7 +175,7 @@ def test_client_evaluate_drives_cube_episodes_with_the_model(cube_model, tmp_pat
     argv += ["--replan-every", "50", "--json", str(out), "--figures", str(tmp_path / "figures"), "--no-progress"]
     assert evaluate.main(argv) == 0
     report = json.loads(out.read_text())
-    assert (report["env"], report["dataset"], report["control"]) == ("cube-single", "cube-single-play", "actions")
+    assert (report["env"], report["dataset"], report["control"]) == ("cube-single", "cube-single-play", "track")
     assert len(report["episodes"]) == 2 and all(e["steps"] <= 200 for e in report["episodes"])
     assert all(e["replans"] >= 3 for e in report["episodes"] if not e["success"])  # every 50 steps over 200
     assert sorted(p.name for p in (tmp_path / "figures").iterdir())[0] == "tiny-cube-task1.png"

@@ -127,6 +127,28 @@ class PlanResponse(_message.Message):
     guidance_weight: float
     def __init__(self, trajectory: _Optional[_Union[Tensor, _Mapping]] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., chunks: _Optional[_Union[Tensor, _Mapping]] = ..., score: _Optional[float] = ..., model: _Optional[str] = ..., version: _Optional[str] = ..., seed: _Optional[int] = ..., num_chunks: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., num_candidates: _Optional[int] = ..., denoise_steps: _Optional[int] = ..., stride: _Optional[int] = ..., queue_seconds: _Optional[float] = ..., compute_seconds: _Optional[float] = ..., batch_size: _Optional[int] = ..., candidate_scores: _Optional[_Iterable[float]] = ..., request_id: _Optional[str] = ..., obstacle_guidance: _Optional[float] = ..., route: _Optional[_Union[Route, str]] = ..., waypoints: _Optional[_Union[Tensor, _Mapping]] = ..., timings: _Optional[_Mapping[str, float]] = ..., guidance_weight: _Optional[float] = ...) -> None: ...
 
+class ActRequest(_message.Message):
+    __slots__ = ("model", "version", "states", "targets")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    STATES_FIELD_NUMBER: _ClassVar[int]
+    TARGETS_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    version: str
+    states: Tensor
+    targets: Tensor
+    def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ..., states: _Optional[_Union[Tensor, _Mapping]] = ..., targets: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+
+class ActResponse(_message.Message):
+    __slots__ = ("actions", "model", "version")
+    ACTIONS_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    actions: Tensor
+    model: str
+    version: str
+    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., model: _Optional[str] = ..., version: _Optional[str] = ...) -> None: ...
+
 class ListModelsRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...

@@ -55,6 +55,11 @@ class PlannerStub:
                 request_serializer=compdiffuser_dot_v1_dot_planner__pb2.ReloadModelsRequest.SerializeToString,
                 response_deserializer=compdiffuser_dot_v1_dot_planner__pb2.ReloadModelsResponse.FromString,
                 _registered_method=True)
+        self.Act = channel.unary_unary(
+                '/compdiffuser.v1.Planner/Act',
+                request_serializer=compdiffuser_dot_v1_dot_planner__pb2.ActRequest.SerializeToString,
+                response_deserializer=compdiffuser_dot_v1_dot_planner__pb2.ActResponse.FromString,
+                _registered_method=True)
 
 
 class PlannerServicer:
@@ -89,6 +94,15 @@ class PlannerServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Act(self, request, context):
+        """Closed-loop actions: the model's inverse dynamics from each observed state toward a target state (a
+        frame of a plan, typically the next one). For a controller that follows a plan from where the robot
+        really is, at its control rate, between plans; answered at once (not batched with plans).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_PlannerServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -111,6 +125,11 @@ def add_PlannerServicer_to_server(servicer, server):
                     servicer.ReloadModels,
                     request_deserializer=compdiffuser_dot_v1_dot_planner__pb2.ReloadModelsRequest.FromString,
                     response_serializer=compdiffuser_dot_v1_dot_planner__pb2.ReloadModelsResponse.SerializeToString,
+            ),
+            'Act': grpc.unary_unary_rpc_method_handler(
+                    servicer.Act,
+                    request_deserializer=compdiffuser_dot_v1_dot_planner__pb2.ActRequest.FromString,
+                    response_serializer=compdiffuser_dot_v1_dot_planner__pb2.ActResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -221,6 +240,33 @@ class Planner:
             '/compdiffuser.v1.Planner/ReloadModels',
             compdiffuser_dot_v1_dot_planner__pb2.ReloadModelsRequest.SerializeToString,
             compdiffuser_dot_v1_dot_planner__pb2.ReloadModelsResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Act(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/compdiffuser.v1.Planner/Act',
+            compdiffuser_dot_v1_dot_planner__pb2.ActRequest.SerializeToString,
+            compdiffuser_dot_v1_dot_planner__pb2.ActResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -1,0 +1,306 @@
+"""Routes over manipulation play data: a time-directed graph of the dataset's own states (cube-single).
+
+The point-maze graph (``compdiffuser.routes``) links states by position and times its routes by arc
+length. A manipulation route is different in three ways, and this module is that graph:
+
+- direction: a grasp, a lift and a release are not reversible by running them backwards, so edges follow
+  an episode forward in time only (every ``every``-th state, cost: the env steps between them);
+- links: two states of different episodes are linked when the arm, the gripper, the cube and both yaws
+  agree (a weighted distance in metres, ``link_radius``; cost: distance / ``link_speed`` + 1 steps): the
+  arm carrying the cube through the same point in two episodes, or resting the same way;
+- ends: the start attaches to dataset states that have the cube where ours is (within ``attach_cube``, or
+  2 or 4 times that where the data has no cube so close), at rest, with the gripper open and the arm above
+  it (``pregrasp_height``), the arm's distance to them costing distance / ``arm_speed`` steps; and to states
+  near ours in every part (``attach_radius``, as a link: mid-task, the arm holding the cube). The goal is a
+  set: every state whose cube is within ``goal_radius`` of the goal's cube (the arm's goal pose does not
+  matter; success is about the cube).
+
+A route is returned as a time-indexed trajectory, one frame per env step (within an episode the stored
+states are interpolated between nodes; a link or the start's approach is interpolated over its cost), and
+in the caller's frame: until the route lifts the cube, the arm and the cube are shifted by the
+difference between our cube and the dataset's, so that the route grasps our cube rather than one a
+centimetre beside it. Nothing here reads OGBench's simulator; the graph is built from the training data
+only.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from safetensors import SafetensorError, safe_open
+from safetensors.numpy import load_file, save_file
+from scipy.sparse import coo_matrix, csr_matrix, hstack, vstack
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from compdiffuser import cube
+from compdiffuser.routes import GraphRoute, RouteError
+
+MANIPULATION_ROUTES_FORMAT = "compdiffuser-manipulation-routes-1"
+REST_HEIGHT = 0.025  # metres: the cube's centre rests at 0.02
+REQUIRED_FIELDS = ("effector_pos", "effector_yaw_cos_sin", "gripper_opening", "cube_pos", "cube_yaw_cos_sin")
+
+
+@dataclass(frozen=True)
+class ManipulationSpec:
+    """How a manipulation graph is built and searched; distances in metres, costs in env steps."""
+
+    every: int = 4
+    link_radius: float = 0.015
+    max_links: int = 6
+    link_speed: float = 0.01
+    gripper_weight: float = 0.01  # metres per unit of the scaled gripper opening (0..3)
+    yaw_weight: float = 0.02  # metres per unit of a yaw's cos/sin
+    attach_cube: float = 0.01
+    pregrasp_height: float = 0.06
+    open_gripper: float = 0.15
+    arm_speed: float = 0.01
+    attach_radius: float = 0.03
+    goal_radius: float = 0.02
+
+    def __post_init__(self):
+        if self.every < 1 or self.max_links < 1:
+            raise ValueError(f"every, max_links: expected integers >= 1, got {self.every}, {self.max_links}")
+        for name, value in asdict(self).items():
+            if name not in ("every", "max_links") and not value > 0:
+                raise ValueError(f"{name}: expected a number > 0, got {value}")
+
+
+class ManipulationGraph:
+    """Nodes (N, D) planned states (float16 on disk), forward edges and links (CSR)."""
+
+    timed = True  # routes are time-indexed trajectories (one frame per env step): never re-timed by arc length
+
+    def __init__(self, nodes, indptr, indices, costs, spec: ManipulationSpec, fields):
+        self.nodes = np.asarray(nodes, dtype=np.float32)
+        self.spec, self.fields = spec, tuple(fields)
+        missing = set(REQUIRED_FIELDS) - set(self.fields)
+        if missing:
+            raise ValueError(f"fields: a manipulation graph needs {list(REQUIRED_FIELDS)}, missing {sorted(missing)}")
+        self.columns = cube.state_columns(self.fields)
+        n = len(self.nodes)
+        self.matrix = csr_matrix((costs.astype(np.float64), indices.astype(np.int64), indptr.astype(np.int64)), (n, n))
+        self.features = features(self.nodes, self.columns, spec)
+        self._cube = self.features[:, 3:6]
+        self._arm = self.features[:, 0:3]
+        self.tree = cKDTree(self._cube)
+        self._full_tree: cKDTree | None = None  # over all features, built on first use (attaching mid-task)
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self.nodes)
+
+    @property
+    def num_edges(self) -> int:
+        return int(self.matrix.nnz)
+
+    def _world(self, states: np.ndarray, field: str) -> np.ndarray:
+        return cube.world_xyz(np.asarray(states)[..., self.columns[field]])
+
+    # ------------------------------------------------------------------ routing
+    def route(self, start: np.ndarray, goal: np.ndarray) -> GraphRoute:
+        """The cheapest route from ``start`` to any state with the cube within ``goal_radius`` of the goal's
+        cube, as a time-indexed trajectory from ``start`` (see the module docstring). Raises ``RouteError``
+        naming ``start`` (no dataset state has the cube where ours is, at rest, ready to grasp) or ``goal``
+        (no dataset state has the cube there, or none is reachable)."""
+        spec = self.spec
+        start, goal = np.asarray(start, dtype=np.float64), np.asarray(goal, dtype=np.float64)
+        our_cube, our_arm = self._world(start, "cube_pos"), self._world(start, "effector_pos")
+        for radius in spec.attach_cube * np.array([1.0, 2.0, 4.0]):  # the nearest resting cubes first
+            near = np.asarray(self.tree.query_ball_point(our_cube, radius), dtype=np.int64)
+            opening = self.nodes[near, self.columns["gripper_opening"].start]
+            ready = near[
+                (self._cube[near, 2] < REST_HEIGHT)
+                & (opening < spec.open_gripper)
+                & (self._arm[near, 2] > spec.pregrasp_height)
+            ]
+            if len(ready):
+                break
+        approach = np.linalg.norm(self._arm[ready] - our_arm, axis=1) / spec.arm_speed + 1.0
+        # ... and any state close to ours in every part (the arm carrying the cube, say), as a link would be
+        close, within = self._close(start)
+        ready, approach = np.concatenate([ready, close]), np.concatenate([approach, within / spec.link_speed + 1.0])
+        if len(ready) == 0:
+            raise RouteError(
+                "start",
+                f"a state the play data has near this one: the cube at rest within {radius * 100:g} cm with "
+                f"the gripper open above it, or arm, gripper and cube within {spec.attach_radius * 100:g} cm "
+                f"({len(near)} dataset states have the cube that close, none of them such a state)",
+                np.round(our_cube, 4).tolist(),
+            )
+        goal_cube = self._world(goal, "cube_pos")
+        targets = np.asarray(self.tree.query_ball_point(goal_cube, spec.goal_radius), dtype=np.int64)
+        if len(targets) == 0:
+            raise RouteError(
+                "goal",
+                f"a cube position the play data reaches (no dataset state within {spec.goal_radius * 100:g} cm)",
+                np.round(goal_cube, 4).tolist(),
+            )
+        n = self.num_nodes
+        source = csr_matrix((approach, (np.zeros(len(ready), dtype=np.int64), ready)), shape=(1, n + 1))
+        matrix = vstack([hstack([self.matrix, csr_matrix((n, 1))]), source]).tocsr()
+        distance, previous = dijkstra(matrix, indices=n, return_predecessors=True)
+        end = targets[np.argmin(distance[targets])]
+        if not np.isfinite(distance[end]):
+            raise RouteError(
+                "goal",
+                "a cube position reachable from the start in the play data's graph (none of the "
+                f"{len(targets)} dataset states with the cube there is connected to the start)",
+                np.round(goal_cube, 4).tolist(),
+            )
+        path = [int(end)]
+        while previous[path[-1]] != n:
+            path.append(int(previous[path[-1]]))
+        path.reverse()
+        first_cost = float(approach[ready == path[0]].min())
+        return self._trajectory(start, np.asarray(path), first_cost)
+
+    def _close(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        point = features(state[None], self.columns, self.spec)[0]
+        if self._full_tree is None:
+            self._full_tree = cKDTree(self.features)
+        distance, index = self._full_tree.query(
+            point, k=self.spec.max_links, distance_upper_bound=self.spec.attach_radius
+        )
+        keep = np.isfinite(distance)
+        return np.asarray(index[keep], dtype=np.int64), np.asarray(distance[keep])
+
+    def _trajectory(self, start: np.ndarray, path: np.ndarray, approach_cost: float) -> GraphRoute:
+        """Frames one env step apart: start -> first node over the approach cost, node to node over each edge's
+        cost (the env steps between two nodes of an episode, a link's cost), shifted to our cube until it lifts."""
+        frames = [start[None]]
+        cost = [0.0]
+        previous = start
+        costs = [approach_cost] + [float(self.matrix[a, b]) for a, b in itertools.pairwise(path)]
+        for node, edge in zip(path, costs, strict=True):
+            steps = max(1, round(edge))
+            target = self.nodes[node].astype(np.float64)
+            weights = np.arange(1, steps + 1, dtype=np.float64)[:, None] / steps
+            frames.append(previous + weights * (target - previous))
+            cost.extend(cost[-1] + np.arange(1, steps + 1, dtype=np.float64))
+            previous = target
+        points = np.concatenate(frames)
+        points = self._shift_to(points, start)
+        points[0] = start
+        return GraphRoute(points=points, cost=np.asarray(cost), nodes=path)
+
+    def _shift_to(self, points: np.ndarray, start: np.ndarray) -> np.ndarray:
+        """Move the arm and the cube by (our cube - the route's cube) in every frame before the route's cube
+        leaves the table or moves away from where it started (after that the route carries our cube)."""
+        pos, eff = self.columns["cube_pos"], self.columns["effector_pos"]
+        route_cube = cube.world_xyz(points[:, pos])
+        resting = route_cube[:, 2] < REST_HEIGHT
+        first = route_cube[min(1, len(points) - 1)]
+        resting &= np.linalg.norm(route_cube[:, :2] - first[:2], axis=1) < 2 * self.spec.attach_cube
+        before = np.cumprod(resting[1:]).astype(bool)  # frames 1.. until the route's cube first lifts or moves
+        offset = (cube.world_xyz(start[pos]) - route_cube[1:][before]) * cube.XYZ_SCALE
+        shifted = points.copy()
+        rows = np.flatnonzero(before) + 1
+        shifted[rows, pos] += offset
+        shifted[rows, eff] += offset
+        return shifted
+
+    # ------------------------------------------------------------------ storage
+    def tensors(self) -> dict[str, np.ndarray]:
+        return {
+            "nodes": self.nodes.astype(np.float16),
+            "indptr": self.matrix.indptr.astype(np.int32),
+            "indices": self.matrix.indices.astype(np.int32),
+            "costs": self.matrix.data.astype(np.float32),
+        }
+
+    def save(self, path: Path) -> None:
+        metadata = {
+            "format": MANIPULATION_ROUTES_FORMAT,
+            "spec": json.dumps(asdict(self.spec)),
+            "fields": json.dumps(list(self.fields)),
+        }
+        save_file(self.tensors(), str(path), metadata=metadata)
+
+    @classmethod
+    def load(cls, path: Path, state_dim: int, fields) -> ManipulationGraph:
+        """Read and check a graph file; ``ValueError`` saying what is wrong."""
+        try:
+            tensors = load_file(str(path))
+            with safe_open(str(path), "np") as handle:
+                metadata = handle.metadata() or {}
+        except (SafetensorError, OSError) as error:
+            raise ValueError(f"not a readable safetensors file: {error}") from None
+        if metadata.get("format") != MANIPULATION_ROUTES_FORMAT:
+            raise ValueError(f"expected metadata format {MANIPULATION_ROUTES_FORMAT!r}, got {metadata.get('format')!r}")
+        try:
+            spec = ManipulationSpec(**json.loads(metadata["spec"]))
+            stored_fields = tuple(json.loads(metadata["fields"]))
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"invalid build spec in the metadata: {error}") from None
+        if tuple(fields) != stored_fields:
+            raise ValueError(f"built for state fields {list(stored_fields)}, the model plans {list(fields)}")
+        expected = {"nodes", "indptr", "indices", "costs"}
+        if set(tensors) != expected:
+            raise ValueError(f"expected tensors {sorted(expected)}, got {sorted(tensors)}")
+        nodes, indptr, indices, costs = (tensors[k] for k in ("nodes", "indptr", "indices", "costs"))
+        n = len(nodes)
+        if nodes.ndim != 2 or nodes.shape[1] != state_dim or n < 1 or not np.all(np.isfinite(nodes)):
+            raise ValueError(f"nodes: expected finite (N >= 1, {state_dim}), got {nodes.shape}")
+        if indptr.shape != (n + 1,) or indptr[0] != 0 or np.any(np.diff(indptr) < 0) or indptr[-1] != len(indices):
+            raise ValueError(f"indptr: expected a non-decreasing ({n + 1},) from 0 to {len(indices)}")
+        if costs.shape != indices.shape or np.any(indices < 0) or np.any(indices >= n):
+            raise ValueError(f"indices/costs: expected equal lengths and node indices in [0, {n})")
+        if not np.all(np.isfinite(costs)) or np.any(costs <= 0):
+            raise ValueError("costs: expected finite positive values")
+        return cls(nodes, indptr, indices, costs, spec, stored_fields)
+
+
+def features(states: np.ndarray, columns: dict, spec: ManipulationSpec) -> np.ndarray:
+    """The linking metric's coordinates, in metres: arm xyz, cube xyz, the weighted gripper opening and yaws."""
+    states = np.asarray(states, dtype=np.float64)
+    return np.concatenate(
+        [
+            cube.world_xyz(states[:, columns["effector_pos"]]),
+            cube.world_xyz(states[:, columns["cube_pos"]]),
+            spec.gripper_weight * states[:, columns["gripper_opening"]],
+            spec.yaw_weight * states[:, columns["effector_yaw_cos_sin"]],
+            spec.yaw_weight * states[:, columns["cube_yaw_cos_sin"]],
+        ],
+        axis=1,
+    )
+
+
+def build_manipulation_graph(episodes: list[np.ndarray], fields, spec: ManipulationSpec) -> ManipulationGraph:
+    """Build from the play data's episodes (a list of (T, D) planned-state arrays)."""
+    columns = cube.state_columns(tuple(fields))
+    nodes, episode, step = [], [], []
+    for e, states in enumerate(episodes):
+        picks = np.arange(0, len(states), spec.every)
+        nodes.append(states[picks])
+        episode.append(np.full(len(picks), e))
+        step.append(picks)
+    nodes, episode, step = np.concatenate(nodes), np.concatenate(episode), np.concatenate(step)
+    n = len(nodes)
+    same = episode[1:] == episode[:-1]
+    rows = np.flatnonzero(same)
+    forward = (rows, rows + 1, (step[rows + 1] - step[rows]).astype(np.float64))
+    points = features(nodes, columns, spec)
+    tree = cKDTree(points)
+    distances, neighbours = tree.query(points, k=min(spec.max_links + 5, n), distance_upper_bound=spec.link_radius)
+    link_rows, link_cols, link_costs = [], [], []
+    for column in range(1, neighbours.shape[1]):  # column 0 is the node itself
+        valid = np.isfinite(distances[:, column])
+        valid &= episode[np.minimum(neighbours[:, column], n - 1)] != episode
+        link_rows.append(np.flatnonzero(valid))
+        link_cols.append(neighbours[valid, column])
+        link_costs.append(distances[valid, column] / spec.link_speed + 1.0)
+    link_rows, link_cols, link_costs = map(np.concatenate, (link_rows, link_cols, link_costs))
+    order = np.lexsort((link_costs, link_rows))
+    link_rows, link_cols, link_costs = link_rows[order], link_cols[order], link_costs[order]
+    rank = np.arange(len(link_rows)) - np.searchsorted(link_rows, link_rows)
+    keep = rank < spec.max_links
+    rows = np.concatenate([forward[0], link_rows[keep]])
+    cols = np.concatenate([forward[1], link_cols[keep]])
+    costs = np.concatenate([forward[2], link_costs[keep]])
+    matrix = coo_matrix((costs, (rows, cols)), shape=(n, n)).tocsr()  # no duplicates: links join episodes
+    return ManipulationGraph(nodes.astype(np.float16), matrix.indptr, matrix.indices, matrix.data, spec, fields)
