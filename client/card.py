@@ -21,9 +21,11 @@ def evaluation_section(reports: list[dict]) -> str:
     if any(r.get("env") == "cube-single" for r in reports):
         intro = [
             "OGBench cube-single tasks 1–5 (— where a run left a task out), success = the cube's centre within 4 cm "
-            "of its target within 200 steps, the plan's inverse-dynamics actions played one per step, a new plan "
-            "from the observed state every N steps (control column); success is the mean over seeds of each "
-            "seed's rate over its tasks × N episodes, ± the std over seeds.",
+            "of its target within 200 steps; success is the mean over seeds of each seed's rate over its tasks × N "
+            "episodes, ± the std over seeds. Control: actions = the plan's inverse-dynamics actions played one per "
+            "step, open loop; track = every step the inverse dynamics from the observed state toward the plan's "
+            "next frame (the service's Act); a new plan from the observed state every N steps (a route's: when it "
+            "runs out) and, with a drift, when the observed cube strays that far from the plan's.",
             "",
         ]
     else:
@@ -45,8 +47,10 @@ def evaluation_section(reports: list[dict]) -> str:
         "direct = the route itself, no diffusion (mode, candidates and steps do not apply). Mean steps: of the "
         "successful episodes, to success."
         if not any(r.get("env") == "cube-single" for r in reports)
-        else "Route: off, plain composition from start to goal (a cube-single model has no route graph). Mean "
-        "steps: of the successful episodes, to success.",
+        else "Route (`compdiffuser.manip_routes`): off = plain composition from start to goal (the method as "
+        "published); direct = the route over the play data's own states, no diffusion (mode, candidates and "
+        "steps do not apply); segments = waypoints along that route one segment's chunks apart, each segment "
+        "composed by the chunk model with both ends pinned. Mean steps: of the successful episodes, to success.",
         "",
         "| mode | route | control | n | candidates | denoising steps | guidance | obstacle guidance | "
         "seeds × episodes/task | success % | task 1 | task 2 | task 3 | task 4 | task 5 | mean steps | "
@@ -68,8 +72,10 @@ def evaluation_section(reports: list[dict]) -> str:
         steps = r.get("success_steps_mean")
         replans = r.get("max_replans")  # absent in reports from before the field
         control = r["control"] + ("" if replans is None else f", ≤ {replans} replans" if replans else ", one plan")
-        if r.get("replan_every"):
+        if r.get("replan_every") and r["replan_every"] < 200:
             control += f", a plan every {r['replan_every']} steps"
+        if r.get("replan_drift"):
+            control += f", and at {r['replan_drift'] * 100:g} cm of cube drift"
         lines.append(
             f"| {sampling[0]} | {route} | {control} | {sampling[1]} | {sampling[2]} | {sampling[3]} | "
             f"{sampling[4]} | {r.get('obstacle_guidance', 0.0):g} | "
@@ -78,8 +84,18 @@ def evaluation_section(reports: list[dict]) -> str:
             f"{r['plan_latency_p95_s']:.3f} |"
         )
     lines += ["", "Commands (seeds as listed; each report's JSON is committed under `results/`):", ""]
-    lines += [f"- `{r['command']}`" for r in reports]
+    lines += [f"- `{command}`" for command in map(_reproducing, reports)]
     return "\n".join(lines) + "\n"
+
+
+def _reproducing(report: dict) -> str:
+    """The report's command, made to reproduce it today: cube route runs from before drift replanning became
+    the route default (client.cube_episodes.default_replan) ran without it, so they need ``--replan-drift 0``."""
+    command = report["command"]
+    routed = report.get("env") == "cube-single" and report.get("route", "off") != "off"
+    if routed and not report.get("replan_drift") and "--replan-drift" not in command:
+        command += " --replan-drift 0"
+    return command
 
 
 def main(argv: list[str] | None = None) -> int:

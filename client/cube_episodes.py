@@ -45,14 +45,20 @@ REFUSED = (PlanArgumentError, InvalidArgument)  # in process / over gRPC: a plan
 @dataclass(frozen=True)
 class CubeReplan:
     """Replan from the observed state every ``every`` env steps or when the plan runs out, at most
-    ``max_replans`` times in all (0: one open-loop plan)."""
+    ``max_replans`` times in all (0: one open-loop plan); with ``drift`` (metres), also when the observed cube is
+    farther than that from where the plan has it at this step (dropped, or pushed), at least ``drift_gap`` steps
+    after the last plan."""
 
     every: int = 16
     max_replans: int = 20
+    drift: float | None = None
+    drift_gap: int = 8
 
     def __post_init__(self):
         if self.every < 1 or self.max_replans < 0:
             raise ValueError(f"replan: expected every >= 1 and max_replans >= 0, got {self.every}, {self.max_replans}")
+        if self.drift is not None and not self.drift > 0:
+            raise ValueError(f"replan.drift: expected metres > 0 or None, got {self.drift}")
 
 
 @dataclass
@@ -61,6 +67,16 @@ class CubeEpisodeResult(EpisodeResult):
 
     observations: np.ndarray | None = None
     goal_observation: np.ndarray | None = None
+
+
+ROUTE_DRIFT = 0.03  # metres: a routed plan is redone when the cube strays this far from it (measured: 96.7 -> 98.3 %)
+
+
+def default_replan(routed: bool) -> CubeReplan:
+    """The replanning a cube episode gets unless told otherwise: a composed plan every 16 steps; a route (which
+    plans the whole task) only when it runs out or the cube strays ``ROUTE_DRIFT`` from it (replanning a route
+    every 16 steps re-attaches it mid-grasp: 4 of 10 against 10 of 10, docs/MANIPULATION.md)."""
+    return CubeReplan(every=CUBE_MAX_STEPS, drift=ROUTE_DRIFT) if routed else CubeReplan()
 
 
 def plan_seed(seed: int, plan: int) -> int:
@@ -120,12 +136,20 @@ def run_cube_episode(
         seconds: list[float] = []
         settings: dict = {}
         refused: list[tuple[int, str]] = []  # (step, why) of replans the planner refused
+        block = cube.state_columns(tuple(fields))["cube_pos"]
         actions, plan_step = np.zeros((0, 5)), 0
+        frames = np.zeros((0, len(indices)))
         success_step: int | None = None
         steps = 0
         for step in range(max_steps):
             replans_left = len(plans) - 1 < replan.max_replans
             due = step - plan_step >= replan.every or step - plan_step >= len(actions)
+            if plans and replan.drift is not None and step - plan_step >= replan.drift_gap:
+                planned = cube.world_xyz(frames[min(step - plan_step, len(frames) - 1), block])
+                due = (
+                    due
+                    or float(np.linalg.norm(cube.world_xyz(observations[-1][indices][block]) - planned)) > replan.drift
+                )
             due = due and (not refused or step - refused[-1][0] >= replan.every)
             if not plans or (due and replans_left):
                 began = time.perf_counter()
@@ -151,6 +175,7 @@ def run_cube_episode(
                         num_candidates=result.num_candidates,
                         denoise_steps=result.denoise_steps,
                         replan_every=replan.every,
+                        replan_drift=replan.drift,
                         control=control,
                         max_replans=replan.max_replans,
                     )

@@ -30,7 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from client.client import PlannerClient
-from client.cube_episodes import CUBE_CONTROLS, CUBE_MAX_STEPS, CubeReplan, check_fields, run_cube_episode
+from client.cube_episodes import CUBE_CONTROLS, CubeReplan, check_fields, default_replan, run_cube_episode
 from client.episodes import CONTROLS, REPLAN_POLICIES, PlannerLike, ReplanPolicy, episode_seed, run_episode
 from client.plots import plot_cube_episode, plot_plan
 from compdiffuser import cube
@@ -201,10 +201,13 @@ def run_model_episode(
     planner, facts: ModelFacts, task: int, seed: int, options=None, *, control=None, replan=None, env=None
 ):
     """One episode on the model's env: the maze runner or the cube runner (``control``: the env's default
-    when None: waypoints on a maze, actions on cube-single)."""
+    when None: waypoints on a maze, track on cube-single; ``replan``: the env's default for the route in effect)."""
     if facts.is_cube:
         indices, fields = facts.state_indices, facts.state_fields
         control = control or "track"
+        if replan is None:
+            route = getattr(options, "route", None) or facts.default_route
+            replan = default_replan(Route(route) != Route.OFF)
         return run_cube_episode(
             planner, indices, task, seed, options, control=control, replan=replan, env=env, fields=fields
         )
@@ -295,6 +298,7 @@ def _report(facts: ModelFacts, runs: _Runs, seeds: list[int], tasks: list[int], 
         "route": str(settings.get("route", "off")),
         "max_replans": settings.get("max_replans"),
         **({"replan_every": settings["replan_every"]} if "replan_every" in settings else {}),
+        **({"replan_drift": settings["replan_drift"]} if settings.get("replan_drift") else {}),
         "seeds": seeds,
         "episodes_per_task": per_task,
         "success_by_task": {str(t): float(np.mean(v)) for t, v in by_task.items()},
@@ -388,6 +392,13 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help=f"cube-single: replan from the observed state every N env steps (default {CubeReplan.every})",
+    )
+    parser.add_argument(
+        "--replan-drift",
+        type=float,
+        default=None,
+        help="cube-single: also replan when the observed cube is this many metres from where the plan has it "
+        "(default: 0.03 with a route, none without; 0: never)",
     )
     parser.add_argument("--tasks", type=int, nargs="+", default=None, help="task ids (default: all five)")
     parser.add_argument(
@@ -507,20 +518,19 @@ def main(argv: list[str] | None = None) -> int:
                 f"--control: expected one of {list(CUBE_CONTROLS)} for a cube-single model, got {args.control!r}"
             )
         routed = (args.route or facts.default_route) != "off"
-        if args.max_replans is not None or args.replan_every is not None or routed:
-            # a route plans the whole task: by default it is redone only when it runs out (measured: every 16
-            # steps re-attaches mid-grasp and costs success, docs/MANIPULATION.md)
-            base = CubeReplan(every=CUBE_MAX_STEPS) if routed else CubeReplan()
+        if args.max_replans is not None or args.replan_every is not None or args.replan_drift is not None or routed:
+            base = default_replan(routed)
             replan = CubeReplan(
                 every=base.every if args.replan_every is None else args.replan_every,
                 max_replans=base.max_replans if args.max_replans is None else args.max_replans,
+                drift=base.drift if args.replan_drift is None else (args.replan_drift or None),
             )
     else:
         args.control = args.control or "waypoints"
         if args.control not in CONTROLS:
             parser.error(f"--control: expected one of {list(CONTROLS)} for a maze model, got {args.control!r}")
-        if args.replan_every is not None:
-            parser.error("--replan-every: only for cube-single models (a maze replans on drift)")
+        if args.replan_every is not None or args.replan_drift is not None:
+            parser.error("--replan-every, --replan-drift: only for cube-single models (a maze replans on drift)")
         if args.max_replans is not None:
             base = REPLAN_POLICIES[facts.maze]
             replan = ReplanPolicy(args.max_replans, base.distance_threshold, base.waypoint_discount, base.overtime)

@@ -143,7 +143,8 @@ def write_manipulation_section(directory: Path, graph: ManipulationGraph, second
         f"(2 and 4 times that where none is so close) with the gripper open above them, or to states within "
         f"{spec.attach_radius * 100:g} cm; the goal is every state with the cube within {spec.goal_radius * 100:g} cm "
         f"of the goal's. The planner's and inverse dynamics' weights are those of `{source}`. Rebuild: "
-        f"`python -m compdiffuser.build_routes --model {source} --version {directory.name} --models-dir {directory.parent}`\n\n"
+        f"`python -m compdiffuser.build_routes --model {source} --version {directory.name} "
+        f"--models-dir {directory.parent}`\n\n"
     )
     _put_section(directory, section)
 

@@ -476,8 +476,9 @@ class Planner:
 
     def act(self, states, targets) -> np.ndarray:
         """Closed-loop actions: the inverse dynamics from each observed state (rows, state_dim) toward its target
-        (rows, state_dim), world units; a single state and target may be given as two 1-D sequences. Validated
-        like a plan's start and goal (``PlanArgumentError`` naming ``states`` or ``targets``)."""
+        (rows, state_dim), world units; a single state and target may be given as two 1-D sequences. Shapes and
+        finiteness are checked (``PlanArgumentError`` naming ``states`` or ``targets``), the range is not: an arm
+        observed outside the training data's range still gets an action (the network extrapolates there)."""
         rows = []
         for name, value in (("states", states), ("targets", targets)):
             try:
@@ -491,8 +492,8 @@ class Planner:
                     f"shape (rows, {self.state_dim}) with 1 <= rows <= {self.MAX_ACT_ROWS}",
                     f"shape {array.shape}",
                 )
-            for row in array:
-                self._state(name, row)
+            if not np.all(np.isfinite(array)):
+                raise PlanArgumentError(name, "finite values", array.tolist())
             rows.append(array)
         if len(rows[0]) != len(rows[1]):
             raise PlanArgumentError("targets", f"{len(rows[0])} rows (one per state)", f"{len(rows[1])} rows")

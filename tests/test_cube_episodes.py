@@ -114,6 +114,27 @@ def test_a_plan_that_does_nothing_fails_and_replans(env):
     assert [s for s, _ in runs_out.plans] == [0, 29, 58]  # a plan that runs out is renewed, within the limit
 
 
+class Teleport(Still):
+    """A plan whose cube moves 10 cm along x over its 30 frames while the arm does nothing: the real cube stays."""
+
+    def plan(self, start, goal, options=None, *, seed=None):
+        result = super().plan(start, goal, options, seed=seed)
+        block = cube.state_columns(FIELDS)["cube_pos"]
+        result.trajectory[:, block.start] += np.linspace(0.0, 0.1 * cube.XYZ_SCALE, 30)
+        return result
+
+
+def test_a_cube_that_strays_from_the_plan_is_replanned(env):
+    drift = CubeReplan(every=200, max_replans=3, drift=0.03, drift_gap=4)
+    result = run_cube_episode(Teleport(), INDICES, 2, seed=1, env=env, replan=drift)
+    # 3 cm of the plan's 10 cm lie 8.7 frames in (the cube moves 0.345 cm a frame): a replan at 9 steps each time
+    assert [s for s, _ in result.plans] == [0, 9, 18, 27]
+    assert result.settings["replan_drift"] == 0.03
+    assert [s for s, _ in run_cube_episode(Still(), INDICES, 2, seed=1, env=env, replan=drift).plans] == [0, 29, 58, 87]
+    with pytest.raises(ValueError, match=r"replan\.drift: expected metres > 0"):
+        CubeReplan(drift=0.0)
+
+
 def test_same_seed_same_episode_start_and_goal(env):
     """OGBench's env draws a task reset's settling actions unseeded; ours is seeded (cube.make_env)."""
     other = cube.make_env(mode="task")
@@ -139,7 +160,7 @@ def test_the_goal_yaw_is_the_quarter_turn_nearest_the_cube():
 
 
 def test_bad_arguments_are_named(env):
-    with pytest.raises(ValueError, match="control: expected 'actions'"):
+    with pytest.raises(ValueError, match=r"control: expected one of \['actions', 'track'\]"):
         run_cube_episode(None, INDICES, 1, seed=0, env=env, control="waypoints")
     with pytest.raises(ValueError, match=r"task_id: expected 1..5, got 6"):
         run_cube_episode(None, INDICES, 6, seed=0, env=env)

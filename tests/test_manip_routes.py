@@ -79,7 +79,7 @@ def test_a_route_grasps_our_cube_where_it_is_not_the_datasets(play):
     before_lift = np.flatnonzero(block[:, 2] >= REST_HEIGHT)[0]
     np.testing.assert_allclose(block[:before_lift], np.repeat(block[:1], before_lift, axis=0), atol=1e-3)
     arm = _world(points, "effector_pos")
-    assert np.linalg.norm(arm[before_lift, :2] - block[0, :2]) < 0.01  # the gripper is at our cube when it lifts
+    assert np.linalg.norm(arm[before_lift - 1, :2] - block[0, :2]) < 0.01  # the gripper is at our cube as it lifts
 
 
 def test_unroutable_starts_and_goals_name_the_field(play):
