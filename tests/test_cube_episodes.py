@@ -12,6 +12,7 @@ from ogbench.manipspace.oracles.plan.cube_plan import CubePlanOracle
 from client.cube_episodes import CubeReplan, run_cube_episode
 from client.plots import plot_cube_episode
 from compdiffuser import cube
+from compdiffuser.errors import PlanArgumentError
 
 FIELDS = list(cube.DEFAULT_STATE)
 INDICES = cube.state_indices(FIELDS)
@@ -133,6 +134,27 @@ def test_a_cube_that_strays_from_the_plan_is_replanned(env):
     assert [s for s, _ in run_cube_episode(Still(), INDICES, 2, seed=1, env=env, replan=drift).plans] == [0, 29, 58, 87]
     with pytest.raises(ValueError, match=r"replan\.drift: expected metres > 0"):
         CubeReplan(drift=0.0)
+
+
+class RefusesOnce(Still):
+    """Refuses its second plan (as a route refuses a start with the cube still falling), then plans again."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def plan(self, start, goal, options=None, *, seed=None):
+        self.calls += 1
+        if self.calls == 2:
+            raise PlanArgumentError("start", "a state the play data has near this one", "a falling cube")
+        return super().plan(start, goal, options, seed=seed)
+
+
+def test_a_refused_replan_keeps_the_plan_and_is_tried_again(env):
+    replan = CubeReplan(every=200, max_replans=2, drift_gap=8)
+    result = run_cube_episode(RefusesOnce(), INDICES, 2, seed=1, env=env, replan=replan)
+    # the first plan runs out at step 29, that replan is refused, tried again 8 steps later
+    assert [s for s, _ in result.plans] == [0, 37, 66]
+    assert result.settings["refused_replans"] == 1
 
 
 def test_same_seed_same_episode_start_and_goal(env):
