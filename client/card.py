@@ -12,6 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
+from client.cube_episodes import CUBE_MAX_STEPS
 from compdiffuser.checkpoint import CARD, write_text_file
 
 HEADING = "## Evaluation"
@@ -72,7 +73,7 @@ def evaluation_section(reports: list[dict]) -> str:
         steps = r.get("success_steps_mean")
         replans = r.get("max_replans")  # absent in reports from before the field
         control = r["control"] + ("" if replans is None else f", ≤ {replans} replans" if replans else ", one plan")
-        if r.get("replan_every") and r["replan_every"] < 200:
+        if r.get("replan_every") and r["replan_every"] < CUBE_MAX_STEPS:  # a route's: only when it runs out
             control += f", a plan every {r['replan_every']} steps"
         if r.get("replan_drift"):
             control += f", and at {r['replan_drift'] * 100:g} cm of cube drift"

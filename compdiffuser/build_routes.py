@@ -25,7 +25,6 @@ def build_for_model(
     spec: GraphSpec,
     dataset: Path | None,
     models_dir: Path | None,
-    manipulation: ManipulationSpec | None = None,
 ):
     """Copy ``model_dir`` to a new version directory with a route graph built from the model's own dataset,
     listed and hashed in its manifest. Returns (directory, graph, build seconds)."""
@@ -58,7 +57,7 @@ def build_for_model(
         raise SystemExit(f"{path}: {len(episodes)} episodes, the model was trained on {d.episodes}")
     began = time.perf_counter()
     if d.env == "cube-single":
-        graph = build_manipulation_graph(episodes, d.state_fields, manipulation or ManipulationSpec())
+        graph = build_manipulation_graph(episodes, d.state_fields, ManipulationSpec())
     else:
         graph = build_graph(episodes, spec)
     seconds = time.perf_counter() - began

@@ -88,7 +88,7 @@ class ManipulationGraph:
         self._cube = self.features[:, 3:6]
         self._arm = self.features[:, 0:3]
         self.tree = cKDTree(self._cube)
-        self._full_tree: cKDTree | None = None  # over all features, built on first use (attaching mid-task)
+        self._full_tree = cKDTree(self.features)  # over every part: attaching a start mid-task (every route asks)
 
     @property
     def num_nodes(self) -> int:
@@ -161,8 +161,6 @@ class ManipulationGraph:
 
     def _close(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         point = features(state[None], self.columns, self.spec)[0]
-        if self._full_tree is None:
-            self._full_tree = cKDTree(self.features)
         distance, index = self._full_tree.query(
             point, k=self.spec.max_links, distance_upper_bound=self.spec.attach_radius
         )

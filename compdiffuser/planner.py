@@ -418,7 +418,7 @@ class Planner:
         """Route cost between two waypoints for segments of ``num_chunks`` chunks: a point's route (cost: env steps
         at the route's speed) is spaced by ``route_spacing`` per chunk; a timed (manipulation) route by the env
         steps that the segment's chunks last."""
-        if getattr(self.routes, "timed", False):
+        if self.routes is not None and self.routes.timed:
             return float((self.plan_length(num_chunks) - 1) * self.geometry.stride)
         return self.limits.route_spacing * num_chunks
 
@@ -652,8 +652,7 @@ class Planner:
         n, c, dim = settings.num_chunks, settings.num_candidates, self.state_dim
         began = time.perf_counter()
         routes = [p.route if p.route is not None else self.route(p.start, p.goal) for p in problems]
-        timed = getattr(self.routes, "timed", False)  # a manipulation route: one frame per env step already
-        # a timed route's segments last what n chunks last (their env steps), a point's route is spaced by cost
+        timed = self.routes.timed  # a manipulation route: one frame per env step already
         spacing = self.route_spacing(n)
         waypoints = [waypoints_along(r, spacing) for r in routes]
         frame_distance = self.limits.route_speed * self.geometry.stride

@@ -88,6 +88,8 @@ class GraphRoute:
 class RouteGraph:
     """Nodes (N, D) and a directed edge list in CSR form; see the module docstring."""
 
+    timed = False  # routes are polylines, re-timed by arc length (a ManipulationGraph's are time-indexed)
+
     def __init__(self, nodes: np.ndarray, indptr: np.ndarray, indices: np.ndarray, costs: np.ndarray, spec: GraphSpec):
         self.nodes = np.ascontiguousarray(nodes, dtype=np.float32)
         self.spec = spec
