@@ -80,6 +80,20 @@ def default_replan(routed: bool) -> CubeReplan:
     return CubeReplan(every=CUBE_MAX_STEPS, drift=ROUTE_DRIFT) if routed else CubeReplan()
 
 
+def replan_for(
+    routed: bool, every: int | None = None, max_replans: int | None = None, drift: float | None = None
+) -> CubeReplan:
+    """``default_replan(routed)`` with the given settings in place of its own (None keeps the default; a drift
+    of 0 turns drift replanning off): what ``client.evaluate``'s flags ask for (and, with none, what the demo
+    and every episode of ``client.evaluate.run_model_episode`` get)."""
+    base = default_replan(routed)
+    return CubeReplan(
+        every=base.every if every is None else every,
+        max_replans=base.max_replans if max_replans is None else max_replans,
+        drift=base.drift if drift is None else (drift or None),
+    )
+
+
 def plan_seed(seed: int, plan: int) -> int:
     """The sampling seed of an episode's ``plan``-th plan: distinct across episodes and plans (consecutive
     episode seeds would otherwise share noise between plan k of one and plan 0 of the next)."""

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -30,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from client.client import PlannerClient
-from client.cube_episodes import CUBE_CONTROLS, CubeReplan, check_fields, default_replan, run_cube_episode
+from client.cube_episodes import CUBE_CONTROLS, CubeReplan, check_fields, replan_for, run_cube_episode
 from client.episodes import CONTROLS, REPLAN_POLICIES, PlannerLike, ReplanPolicy, episode_seed, run_episode
 from client.plots import plot_cube_episode, plot_plan
 from compdiffuser import cube
@@ -206,8 +207,7 @@ def run_model_episode(
         indices, fields = facts.state_indices, facts.state_fields
         control = control or "track"
         if replan is None:
-            route = getattr(options, "route", None) or facts.default_route
-            replan = default_replan(Route(route) != Route.OFF)
+            replan = replan_for(Route(getattr(options, "route", None) or facts.default_route) != Route.OFF)
         return run_cube_episode(
             planner, indices, task, seed, options, control=control, replan=replan, env=env, fields=fields
         )
@@ -483,9 +483,26 @@ def _journal(args: argparse.Namespace, facts: ModelFacts, replan: ReplanPolicy |
         "denoise_steps": args.denoise_steps,
         "replan": None if replan is None else asdict(replan),
         "obstacle_guidance": args.obstacle_guidance,
-        "route": args.route,
+        "route": args.route or facts.default_route,  # as run (the report's command spells it out too)
     }
     return Journal(args.json.with_name(args.json.name + ".partial.jsonl"), header, args.resume)
+
+
+def _resolved_command(argv: list[str], args: argparse.Namespace, facts: ModelFacts, replan) -> str:
+    """The command line as given, with the episode settings it left to defaults appended as flags (the
+    control, the route, and a cube model's replanning), so that it reproduces the report after a default
+    changes."""
+    added = {"--control": args.control, "--route": args.route or facts.default_route}
+    if isinstance(replan, CubeReplan):
+        added |= {
+            "--replan-every": replan.every,
+            "--max-replans": replan.max_replans,
+            "--replan-drift": 0 if replan.drift is None else f"{replan.drift:g}",
+        }
+    argv = [item for item in argv if item != "--resume"]  # how the run was carried out, not what it ran
+    given = {item.split("=", 1)[0] for item in argv}
+    extra = [part for flag, value in added.items() if flag not in given for part in (flag, str(value))]
+    return shlex.join(["python", "-m", "client.evaluate", *argv, *extra])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -518,13 +535,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"--control: expected one of {list(CUBE_CONTROLS)} for a cube-single model, got {args.control!r}"
             )
         routed = (args.route or facts.default_route) != "off"
-        if args.max_replans is not None or args.replan_every is not None or args.replan_drift is not None or routed:
-            base = default_replan(routed)
-            replan = CubeReplan(
-                every=base.every if args.replan_every is None else args.replan_every,
-                max_replans=base.max_replans if args.max_replans is None else args.max_replans,
-                drift=base.drift if args.replan_drift is None else (args.replan_drift or None),
-            )
+        replan = replan_for(routed, args.replan_every, args.max_replans, args.replan_drift)
     else:
         args.control = args.control or "waypoints"
         if args.control not in CONTROLS:
@@ -556,7 +567,7 @@ def main(argv: list[str] | None = None) -> int:
         # A monolithic model has no condition to guide (method.md §6.1): no weight, rather than the manifest's.
         report["guidance_weight"] = resolved.guidance_weight if planner.architecture.guided else None
         report["compute_dtype"] = args.compute_dtype
-    report["command"] = "python -m client.evaluate " + " ".join(argv if argv is not None else sys.argv[1:])
+    report["command"] = _resolved_command(argv if argv is not None else sys.argv[1:], args, facts, replan)
     print_report(report)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -22,67 +22,64 @@ from compdiffuser.routes import GRAPH_KINDS, ROUTES_FILE, GraphSpec, build_graph
 def build_for_model(
     model_dir: Path,
     version: str,
-    spec: GraphSpec,
+    spec: GraphSpec | None,
     dataset: Path | None,
     models_dir: Path | None,
+    default_route: str | None = None,
 ):
     """Copy ``model_dir`` to a new version directory with a route graph built from the model's own dataset,
-    listed and hashed in its manifest. Returns (directory, graph, build seconds)."""
+    listed and hashed in its manifest (``default_route``, when given, becomes its ``planning.route``).
+    ``spec`` configures a point-maze graph (None: the defaults); a cube model's graph has its own
+    (``ManipulationSpec``) and refuses one. Returns (directory, graph, build seconds)."""
     from compdiffuser import data as datasets
     from compdiffuser.checkpoint import read_manifest, sha256_file, verify_files
 
     manifest = read_manifest(model_dir)
     verify_files(model_dir, manifest)
     d = manifest.data
-    if d.env == "cube-single":
-        from compdiffuser import cube
-
-        path = dataset or cube.default_dataset_path(d.seed)
-        if not Path(path).exists():
-            print(f"dataset {path} missing; generating it (cube-single play, seed {d.seed}: about 20 min on 2 cores)")
-            cube.generate(
-                d.seed, Path(path), cube.PlayRecipe(episodes=d.episodes or cube.EPISODES), with_validation=False
-            )
-        indices = list(d.state_indices)
-        episodes = [e[:, indices] for e in datasets.split_episodes(datasets.load(path), "observations")]
-    elif d.env == "pointmaze":
-        path = dataset or datasets.default_dataset_path(d.maze, d.kind, d.seed)
-        if not Path(path).exists():
-            print(f"dataset {path} missing; generating it (maze {d.maze}, {d.kind}, seed {d.seed})", file=sys.stderr)
-            datasets.save(path, datasets.generate(d.maze, d.kind, seed=d.seed, episodes=d.episodes))
-        episodes = datasets.split_episodes(datasets.load(path), "observations")
-    else:
+    if d.env not in ("pointmaze", "cube-single"):
         raise SystemExit(f"--model: expected a point-maze or cube-single model, got env {d.env!r}")
-    if d.episodes is not None and len(episodes) != d.episodes:
-        raise SystemExit(f"{path}: {len(episodes)} episodes, the model was trained on {d.episodes}")
-    began = time.perf_counter()
-    if d.env == "cube-single":
-        graph = build_manipulation_graph(episodes, d.state_fields, ManipulationSpec())
-    else:
-        graph = build_graph(episodes, spec)
-    seconds = time.perf_counter() - began
+    if d.env == "cube-single" and spec is not None:
+        raise SystemExit(
+            "--kind/--every/--centres/--link-radius/--attach-radius: these configure a point-maze graph; "
+            f"{model_dir} is a cube-single model, whose manipulation graph takes none of them"
+        )
     target = (models_dir or model_dir.parent) / version
     if target.exists():
         raise SystemExit(f"{target}: exists; choose another --version")
+    path = dataset or datasets.dataset_path_for(d)
+    states = datasets.split_episodes(datasets.ensure_dataset(d, path), "observations")
+    if d.episodes is not None and len(states) != d.episodes:
+        raise SystemExit(f"{path}: {len(states)} episodes, the model was trained on {d.episodes}")
+    began = time.perf_counter()
+    if d.env == "cube-single":
+        indices = list(d.state_indices)
+        graph = build_manipulation_graph([e[:, indices] for e in states], d.state_fields, ManipulationSpec())
+    else:
+        graph = build_graph(states, spec or GraphSpec())
+    seconds = time.perf_counter() - began
     shutil.copytree(model_dir, target)
     graph.save(target / ROUTES_FILE)
     manifest.version = version
     manifest.files[ROUTES_FILE] = sha256_file(target / ROUTES_FILE)
+    if default_route is not None:
+        manifest.planning.route = default_route
     (target / "manifest.json").write_text(manifest.model_dump_json(indent=2) + "\n")
-    write_card_section(target, graph, seconds, source=model_dir)
+    write_card_section(target, graph, seconds, source=model_dir, default_route=default_route)
     return target, graph, seconds
 
 
 CARD_SECTION = "## Route graph"
 
 
-def write_card_section(directory: Path, graph, seconds: float, source: Path) -> None:
-    """Put a "Route graph" section (what was built, from what, how long it took) before the card's
-    evaluation section, replacing an earlier one; the card's hash in the manifest follows."""
+def write_card_section(directory: Path, graph, seconds: float, source: Path, default_route: str | None = None) -> None:
+    """Put a "Route graph" section (what was built, from what, how long it took, the command that rebuilds
+    it) before the card's evaluation section, replacing an earlier one; the card's hash in the manifest follows."""
 
+    route_flag = f" --default-route {default_route}" if default_route is not None else ""
     spec = graph.spec
     if isinstance(graph, ManipulationGraph):
-        write_manipulation_section(directory, graph, seconds, source)
+        write_manipulation_section(directory, graph, seconds, source, route_flag)
         return
     if spec.kind == "dense":
         nodes = f"every {spec.every}th state of every episode (and its last)"
@@ -103,9 +100,9 @@ def write_card_section(directory: Path, graph, seconds: float, source: Path) -> 
         f"map): {graph.num_nodes:,} nodes, {graph.num_edges:,} directed edges. Nodes: {nodes}. Edges: {edges}. "
         f"Start and goal link to their {spec.attach_neighbours} nearest nodes within {spec.attach_radius:g} units. "
         f"The planner's weights are those of `{source}`. Rebuild: `python -m compdiffuser.build_routes --model "
-        f"{source} --version {directory.name} --kind {spec.kind}"
+        f"{source} --version {directory.name} --models-dir {directory.parent} --kind {spec.kind}"
         + (f" --every {spec.every}" if spec.kind == "dense" else f" --centres {spec.centres}")
-        + "`\n\n"
+        + f" --link-radius {spec.link_radius:g} --attach-radius {spec.attach_radius:g}{route_flag}`\n\n"
     )
     _put_section(directory, section)
 
@@ -128,7 +125,9 @@ def _put_section(directory: Path, section: str) -> None:
     write_text_file(directory, CARD, card)
 
 
-def write_manipulation_section(directory: Path, graph: ManipulationGraph, seconds: float, source: Path) -> None:
+def write_manipulation_section(
+    directory: Path, graph: ManipulationGraph, seconds: float, source: Path, route_flag: str = ""
+) -> None:
     spec = graph.spec
     size = (directory / ROUTES_FILE).stat().st_size
     section = (
@@ -143,7 +142,7 @@ def write_manipulation_section(directory: Path, graph: ManipulationGraph, second
         f"{spec.attach_radius * 100:g} cm; the goal is every state with the cube within {spec.goal_radius * 100:g} cm "
         f"of the goal's. The planner's and inverse dynamics' weights are those of `{source}`. Rebuild: "
         f"`python -m compdiffuser.build_routes --model {source} --version {directory.name} "
-        f"--models-dir {directory.parent}`\n\n"
+        f"--models-dir {directory.parent}{route_flag}`\n\n"
     )
     _put_section(directory, section)
 
@@ -159,11 +158,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="default: data/pointmaze-<maze>-<kind>-seed<s>.npz or data/cube-single-play-seed<s>.npz",
     )
-    parser.add_argument("--kind", choices=GRAPH_KINDS, default="dense")
-    parser.add_argument("--every", type=int, default=GraphSpec.every, help="dense: env steps between nodes")
-    parser.add_argument("--centres", type=int, default=GraphSpec.centres, help="sparse: k-means centres")
-    parser.add_argument("--link-radius", type=float, default=GraphSpec.link_radius)
-    parser.add_argument(
+    maze = parser.add_argument_group("point-maze graphs (a cube model's graph takes none of these)")
+    maze.add_argument("--kind", choices=GRAPH_KINDS, default=None, help="default: dense")
+    maze.add_argument("--every", type=int, default=None, help=f"dense: env steps between nodes ({GraphSpec.every})")
+    maze.add_argument("--centres", type=int, default=None, help=f"sparse: k-means centres ({GraphSpec.centres})")
+    maze.add_argument("--link-radius", type=float, default=None, help=f"default {GraphSpec.link_radius:g}")
+    maze.add_argument(
         "--attach-radius",
         type=float,
         default=None,
@@ -171,17 +171,22 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--default-route", choices=("off", "segments", "direct"), default=None)
     args = parser.parse_args(argv)
-    attach = args.attach_radius if args.attach_radius is not None else (2.0 if args.kind == "dense" else 4.0)
-    spec = GraphSpec(
-        kind=args.kind, every=args.every, centres=args.centres, link_radius=args.link_radius, attach_radius=attach
+    given = {
+        name: value
+        for name in ("kind", "every", "centres", "link_radius", "attach_radius")
+        if (value := getattr(args, name)) is not None
+    }
+    spec = None
+    if given:
+        kind = given.pop("kind", "dense")
+        attach = given.pop("attach_radius", 2.0 if kind == "dense" else 4.0)
+        try:
+            spec = GraphSpec(kind=kind, attach_radius=attach, **given)
+        except ValueError as error:
+            parser.error(str(error))
+    target, graph, seconds = build_for_model(
+        args.model, args.version, spec, args.dataset, args.models_dir, default_route=args.default_route
     )
-    target, graph, seconds = build_for_model(args.model, args.version, spec, args.dataset, args.models_dir)
-    if args.default_route is not None:
-        from compdiffuser.checkpoint import read_manifest
-
-        manifest = read_manifest(target)
-        manifest.planning.route = args.default_route
-        (target / "manifest.json").write_text(manifest.model_dump_json(indent=2) + "\n")
     size = (target / ROUTES_FILE).stat().st_size
     print(
         f"{target}: {graph.num_nodes} nodes, {graph.num_edges} edges, built in {seconds:.1f} s, "

@@ -25,20 +25,18 @@ only.
 
 from __future__ import annotations
 
-import itertools
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from safetensors import SafetensorError, safe_open
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import save_file
 from scipy.sparse import coo_matrix, csr_matrix, hstack, vstack
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from compdiffuser import cube
-from compdiffuser.routes import GraphRoute, RouteError
+from compdiffuser.routes import GraphRoute, RouteError, check_graph_tensors, cross_episode_links, read_graph_file
 
 MANIPULATION_ROUTES_FORMAT = "compdiffuser-manipulation-routes-1"
 REST_HEIGHT = 0.025  # metres: the cube's centre rests at 0.02
@@ -173,7 +171,8 @@ class ManipulationGraph:
         frames = [start[None]]
         cost = [0.0]
         previous = start
-        costs = [approach_cost] + [float(self.matrix[a, b]) for a, b in itertools.pairwise(path)]
+        edges = np.asarray(self.matrix[path[:-1], path[1:]]).ravel() if len(path) > 1 else np.zeros(0)
+        costs = [approach_cost, *edges.tolist()]
         for node, edge in zip(path, costs, strict=True):
             steps = max(1, round(edge))
             target = self.nodes[node].astype(np.float64)
@@ -221,15 +220,10 @@ class ManipulationGraph:
 
     @classmethod
     def load(cls, path: Path, state_dim: int, fields) -> ManipulationGraph:
-        """Read and check a graph file; ``ValueError`` saying what is wrong."""
-        try:
-            tensors = load_file(str(path))
-            with safe_open(str(path), "np") as handle:
-                metadata = handle.metadata() or {}
-        except (SafetensorError, OSError) as error:
-            raise ValueError(f"not a readable safetensors file: {error}") from None
-        if metadata.get("format") != MANIPULATION_ROUTES_FORMAT:
-            raise ValueError(f"expected metadata format {MANIPULATION_ROUTES_FORMAT!r}, got {metadata.get('format')!r}")
+        """Read and check a graph file: its format, the state fields it was built for (first: a graph for
+        other fields says so rather than that its nodes have another width), then its tensors; ``ValueError``
+        saying what is wrong."""
+        tensors, metadata = read_graph_file(path, MANIPULATION_ROUTES_FORMAT)
         try:
             spec = ManipulationSpec(**json.loads(metadata["spec"]))
             stored_fields = tuple(json.loads(metadata["fields"]))
@@ -237,20 +231,7 @@ class ManipulationGraph:
             raise ValueError(f"invalid build spec in the metadata: {error}") from None
         if tuple(fields) != stored_fields:
             raise ValueError(f"built for state fields {list(stored_fields)}, the model plans {list(fields)}")
-        expected = {"nodes", "indptr", "indices", "costs"}
-        if set(tensors) != expected:
-            raise ValueError(f"expected tensors {sorted(expected)}, got {sorted(tensors)}")
-        nodes, indptr, indices, costs = (tensors[k] for k in ("nodes", "indptr", "indices", "costs"))
-        n = len(nodes)
-        if nodes.ndim != 2 or nodes.shape[1] != state_dim or n < 1 or not np.all(np.isfinite(nodes)):
-            raise ValueError(f"nodes: expected finite (N >= 1, {state_dim}), got {nodes.shape}")
-        if indptr.shape != (n + 1,) or indptr[0] != 0 or np.any(np.diff(indptr) < 0) or indptr[-1] != len(indices):
-            raise ValueError(f"indptr: expected a non-decreasing ({n + 1},) from 0 to {len(indices)}")
-        if costs.shape != indices.shape or np.any(indices < 0) or np.any(indices >= n):
-            raise ValueError(f"indices/costs: expected equal lengths and node indices in [0, {n})")
-        if not np.all(np.isfinite(costs)) or np.any(costs <= 0):
-            raise ValueError("costs: expected finite positive values")
-        return cls(nodes, indptr, indices, costs, spec, stored_fields)
+        return cls(*check_graph_tensors(tensors, state_dim), spec, stored_fields)
 
 
 def features(states: np.ndarray, columns: dict, spec: ManipulationSpec) -> np.ndarray:
@@ -282,23 +263,16 @@ def build_manipulation_graph(episodes: list[np.ndarray], fields, spec: Manipulat
     same = episode[1:] == episode[:-1]
     rows = np.flatnonzero(same)
     forward = (rows, rows + 1, (step[rows + 1] - step[rows]).astype(np.float64))
-    points = features(nodes, columns, spec)
-    tree = cKDTree(points)
-    distances, neighbours = tree.query(points, k=min(spec.max_links + 5, n), distance_upper_bound=spec.link_radius)
-    link_rows, link_cols, link_costs = [], [], []
-    for column in range(1, neighbours.shape[1]):  # column 0 is the node itself
-        valid = np.isfinite(distances[:, column])
-        valid &= episode[np.minimum(neighbours[:, column], n - 1)] != episode
-        link_rows.append(np.flatnonzero(valid))
-        link_cols.append(neighbours[valid, column])
-        link_costs.append(distances[valid, column] / spec.link_speed + 1.0)
-    link_rows, link_cols, link_costs = map(np.concatenate, (link_rows, link_cols, link_costs))
-    order = np.lexsort((link_costs, link_rows))
-    link_rows, link_cols, link_costs = link_rows[order], link_cols[order], link_costs[order]
-    rank = np.arange(len(link_rows)) - np.searchsorted(link_rows, link_rows)
-    keep = rank < spec.max_links
-    rows = np.concatenate([forward[0], link_rows[keep]])
-    cols = np.concatenate([forward[1], link_cols[keep]])
-    costs = np.concatenate([forward[2], link_costs[keep]])
+    link_rows, link_cols, link_costs = cross_episode_links(
+        features(nodes, columns, spec),
+        episode,
+        spec.link_radius,
+        spec.max_links,
+        spec.link_speed,
+        candidates=spec.max_links + 5,
+    )
+    rows = np.concatenate([forward[0], link_rows])
+    cols = np.concatenate([forward[1], link_cols])
+    costs = np.concatenate([forward[2], link_costs])
     matrix = coo_matrix((costs, (rows, cols)), shape=(n, n)).tocsr()  # no duplicates: links join episodes
     return ManipulationGraph(nodes.astype(np.float16), matrix.indptr, matrix.indices, matrix.data, spec, fields)

@@ -11,9 +11,11 @@ import math
 from dataclasses import dataclass
 from itertools import pairwise
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.special import erf
 from torch import nn
 
 from compdiffuser.runtime import SHORTCUTS
@@ -454,6 +456,31 @@ class InverseDynamics(nn.Module):
     def forward(self, state: torch.Tensor, next_state: torch.Tensor) -> torch.Tensor:
         """state, next_state: (..., state_dim) normalized -> (..., action_dim) raw; callers clip to [-1, 1]."""
         return self.net(torch.cat([state, next_state], dim=-1))
+
+    def to_numpy(self) -> NumpyInverseDynamics:
+        """A frozen float64 NumPy copy of this network (see ``NumpyInverseDynamics``)."""
+        return NumpyInverseDynamics(self)
+
+
+class NumpyInverseDynamics:
+    """The same MLP as an ``InverseDynamics`` in float64 NumPy, frozen at copy time: a few hundred
+    microseconds per call on the caller's thread, so that a controller's closed-loop action never waits behind
+    a plan on the service's one PyTorch thread. Agrees with ``forward`` to float32 rounding (tested)."""
+
+    def __init__(self, module: InverseDynamics):
+        linears = [m for m in module.net if isinstance(m, nn.Linear)]
+        self.layers = [
+            (m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy()) for m in linears
+        ]
+
+    def __call__(self, state: np.ndarray, next_state: np.ndarray) -> np.ndarray:
+        """state, next_state: (..., state_dim) normalized -> (..., action_dim) raw, float64; callers clip."""
+        x = np.concatenate([state, next_state], axis=-1)
+        for weight, bias in self.layers[:-1]:
+            x = x @ weight.T + bias
+            x = 0.5 * x * (1.0 + erf(x / np.sqrt(2.0)))  # exact GELU, as nn.GELU()
+        weight, bias = self.layers[-1]
+        return x @ weight.T + bias
 
 
 def count_parameters(module: nn.Module) -> int:

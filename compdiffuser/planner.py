@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.special import erf
 
 from compdiffuser.architectures import architecture
 from compdiffuser.checkpoint import (
@@ -45,7 +44,7 @@ from compdiffuser.diffusion import DDIMSampler, NoiseSchedule
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.manip_routes import ManipulationGraph
 from compdiffuser.mazes import get_maze
-from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser
+from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser, NumpyInverseDynamics
 from compdiffuser.obstacles import ClearanceField
 from compdiffuser.routes import ROUTES_FILE, GraphRoute, RouteGraph, interpolate_at, retime, waypoints_along
 from compdiffuser.runtime import PLANNING_THREADS, resolve_device
@@ -182,7 +181,7 @@ class Planner:
         self._clearance: ClearanceField | None = None
         # the dataset's waypoint graph, if the model directory has one (a manipulation graph for cube models)
         self.routes: RouteGraph | ManipulationGraph | None = None
-        self._numpy_invdyn: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self._numpy_invdyn: NumpyInverseDynamics | None = None  # made on the first Act
 
     # ---------------------------------------------------------------- loading
     @classmethod
@@ -497,24 +496,10 @@ class Planner:
             rows.append(array)
         if len(rows[0]) != len(rows[1]):
             raise PlanArgumentError("targets", f"{len(rows[0])} rows (one per state)", f"{len(rows[1])} rows")
-        x = np.concatenate([self.normalizer.normalize(r) for r in rows], axis=1)
-        for weight, bias in self._act_layers[:-1]:
-            x = x @ weight.T + bias
-            x = 0.5 * x * (1.0 + erf(x / np.sqrt(2.0)))  # exact GELU, as nn.GELU()
-        weight, bias = self._act_layers[-1]
-        return np.clip(x @ weight.T + bias, -1.0, 1.0).astype(np.float32)
-
-    @property
-    def _act_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """The inverse dynamics' linear layers as float64 NumPy arrays: ``act`` runs in NumPy on the caller's
-        thread (a few hundred microseconds), so that a controller's Act never waits behind a plan on the
-        service's one PyTorch thread."""
         if self._numpy_invdyn is None:
-            linears = [m for m in self.invdyn.net if isinstance(m, torch.nn.Linear)]
-            self._numpy_invdyn = [
-                (m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy()) for m in linears
-            ]
-        return self._numpy_invdyn
+            self._numpy_invdyn = self.invdyn.to_numpy()
+        raw = self._numpy_invdyn(*(self.normalizer.normalize(r) for r in rows))
+        return np.clip(raw, -1.0, 1.0).astype(np.float32)
 
     @torch.inference_mode()
     def plan_batch(

@@ -187,37 +187,49 @@ class RouteGraph:
     def load(cls, path: Path, state_dim: int) -> RouteGraph:
         """Read and check a graph file; raises ``ValueError`` saying what is wrong (the planner turns it into
         a ``ModelLoadError`` naming the file)."""
-        try:
-            tensors = load_file(str(path))
-            with safe_open(str(path), "np") as handle:
-                metadata = handle.metadata() or {}
-        except (SafetensorError, OSError) as error:
-            raise ValueError(f"not a readable safetensors file: {error}") from None
-        if metadata.get("format") != ROUTES_FORMAT:
-            raise ValueError(f"expected metadata format {ROUTES_FORMAT!r}, got {metadata.get('format')!r}")
+        tensors, metadata = read_graph_file(path, ROUTES_FORMAT)
         try:
             spec = GraphSpec(**json.loads(metadata["spec"]))
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"invalid build spec in the metadata: {error}") from None
-        expected = {"nodes", "indptr", "indices", "costs"}
-        if set(tensors) != expected:
-            raise ValueError(f"expected tensors {sorted(expected)}, got {sorted(tensors)}")
-        nodes, indptr, indices, costs = (tensors[k] for k in ("nodes", "indptr", "indices", "costs"))
-        n = len(nodes)
-        problems = []
-        if indptr.dtype != np.int32 or indices.dtype != np.int32 or costs.dtype != np.float32:
-            problems.append("expected int32 indptr and indices and float32 costs")
-        elif nodes.ndim != 2 or nodes.shape[1] != state_dim or n < 1 or not np.all(np.isfinite(nodes)):
-            problems.append(f"nodes: expected finite (N >= 1, {state_dim}), got {nodes.shape}")
-        elif indptr.shape != (n + 1,) or indptr[0] != 0 or np.any(np.diff(indptr) < 0) or indptr[-1] != len(indices):
-            problems.append(f"indptr: expected a non-decreasing ({n + 1},) from 0 to {len(indices)}")
-        elif costs.shape != indices.shape or np.any(indices < 0) or np.any(indices >= n):
-            problems.append(f"indices/costs: expected equal lengths and node indices in [0, {n})")
-        elif not np.all(np.isfinite(costs)) or np.any(costs <= 0):
-            problems.append("costs: expected finite positive values")
-        if problems:
-            raise ValueError("; ".join(problems))
-        return cls(nodes, indptr, indices, costs, spec)
+        return cls(*check_graph_tensors(tensors, state_dim), spec)
+
+
+def read_graph_file(path: Path, expected_format: str) -> tuple[dict[str, np.ndarray], dict]:
+    """A graph file's tensors and metadata, with the format named in the metadata checked (the tensors are
+    checked by ``check_graph_tensors``, once the caller has checked what its metadata says). ``ValueError``."""
+    try:
+        tensors = load_file(str(path))
+        with safe_open(str(path), "np") as handle:
+            metadata = handle.metadata() or {}
+    except (SafetensorError, OSError) as error:
+        raise ValueError(f"not a readable safetensors file: {error}") from None
+    if metadata.get("format") != expected_format:
+        raise ValueError(f"expected metadata format {expected_format!r}, got {metadata.get('format')!r}")
+    return tensors, metadata
+
+
+def check_graph_tensors(tensors: dict[str, np.ndarray], state_dim: int) -> tuple[np.ndarray, ...]:
+    """(nodes, indptr, indices, costs), checked: these four tensors and nothing else, finite (N, state_dim)
+    nodes and a well-formed CSR of positive costs. ``ValueError`` naming the tensor that is wrong."""
+    expected = {"nodes", "indptr", "indices", "costs"}
+    if set(tensors) != expected:
+        raise ValueError(f"expected tensors {sorted(expected)}, got {sorted(tensors)}")
+    nodes, indptr, indices, costs = (tensors[k] for k in ("nodes", "indptr", "indices", "costs"))
+    n = len(nodes)
+    if indptr.dtype != np.int32 or indices.dtype != np.int32 or costs.dtype != np.float32:
+        raise ValueError(
+            f"indptr/indices/costs: expected int32, int32, float32, got {indptr.dtype}, {indices.dtype}, {costs.dtype}"
+        )
+    if nodes.ndim != 2 or nodes.shape[1] != state_dim or n < 1 or not np.all(np.isfinite(nodes)):
+        raise ValueError(f"nodes: expected finite (N >= 1, {state_dim}), got {nodes.shape}")
+    if indptr.shape != (n + 1,) or indptr[0] != 0 or np.any(np.diff(indptr) < 0) or indptr[-1] != len(indices):
+        raise ValueError(f"indptr: expected a non-decreasing ({n + 1},) from 0 to {len(indices)}")
+    if costs.shape != indices.shape or np.any(indices < 0) or np.any(indices >= n):
+        raise ValueError(f"indices/costs: expected equal lengths and node indices in [0, {n})")
+    if not np.all(np.isfinite(costs)) or np.any(costs <= 0):
+        raise ValueError("costs: expected finite positive values")
+    return nodes, indptr, indices, costs
 
 
 # ---------------------------------------------------------------------- building
@@ -248,28 +260,40 @@ def build_dense(episodes: list[np.ndarray], spec: GraphSpec) -> RouteGraph:
         costs += [gaps, gaps]
         offset += len(picks)
     nodes, owner = np.concatenate(nodes).astype(np.float64), np.concatenate(owner)
-    tree = cKDTree(nodes)
-    k = spec.max_links + 1
-    distances, neighbours = tree.query(nodes, k=min(k + 8, len(nodes)), distance_upper_bound=spec.link_radius)
-    link_rows, link_cols, link_costs = [], [], []
-    for column in range(1, neighbours.shape[1]):  # column 0 is the node itself
-        valid = np.isfinite(distances[:, column])
-        valid &= owner[np.minimum(neighbours[:, column], len(nodes) - 1)] != owner
-        link_rows.append(np.nonzero(valid)[0])
-        link_cols.append(neighbours[valid, column])
-        link_costs.append(distances[valid, column] / spec.link_speed + 1.0)
-    link_rows, link_cols, link_costs = map(np.concatenate, (link_rows, link_cols, link_costs))
-    # at most max_links other-episode links per node, nearest first (the query returns them sorted)
-    order = np.lexsort((link_costs, link_rows))
-    link_rows, link_cols, link_costs = link_rows[order], link_cols[order], link_costs[order]
-    rank = np.arange(len(link_rows)) - np.searchsorted(link_rows, link_rows)
-    keep = rank < spec.max_links
-    link_rows, link_cols, link_costs = link_rows[keep], link_cols[keep], link_costs[keep]
+    link_rows, link_cols, link_costs = cross_episode_links(
+        nodes, owner, spec.link_radius, spec.max_links, spec.link_speed, candidates=spec.max_links + 9
+    )
     rows = np.concatenate([*rows, link_rows, link_cols])  # links go both ways
     cols = np.concatenate([*cols, link_cols, link_rows])
     costs = np.concatenate([*costs, link_costs, link_costs])
     m = _min_csr(rows, cols, costs, len(nodes))
     return RouteGraph(nodes, m.indptr, m.indices, m.data, spec)
+
+
+def cross_episode_links(
+    points: np.ndarray, owner: np.ndarray, radius: float, max_links: int, speed: float, candidates: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Directed links (rows, cols, costs) from each point to at most ``max_links`` of its nearest points of
+    other episodes (``owner``) within ``radius``, nearest first, cost distance / ``speed`` + 1 env steps. The
+    ``candidates`` nearest points are looked at (the point itself and its own episode's neighbours among them)."""
+    n = len(points)
+    distances, neighbours = cKDTree(points).query(points, k=min(candidates, n), distance_upper_bound=radius)
+    distances, neighbours = distances.reshape(n, -1), neighbours.reshape(n, -1)
+    rows, cols, costs = [], [], []
+    for column in range(1, neighbours.shape[1]):  # column 0 is the point itself
+        valid = np.isfinite(distances[:, column])
+        valid &= owner[np.minimum(neighbours[:, column], n - 1)] != owner
+        rows.append(np.flatnonzero(valid))
+        cols.append(neighbours[valid, column])
+        costs.append(distances[valid, column] / speed + 1.0)
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    rows, cols, costs = map(np.concatenate, (rows, cols, costs))
+    order = np.lexsort((costs, rows))
+    rows, cols, costs = rows[order], cols[order], costs[order]
+    rank = np.arange(len(rows)) - np.searchsorted(rows, rows)
+    keep = rank < max_links
+    return rows[keep], cols[keep], costs[keep]
 
 
 def kmeans(points: np.ndarray, k: int, seed: int, iterations: int = 30, sample: int = 200_000) -> np.ndarray:

@@ -78,20 +78,6 @@ def _unprefixed(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torc
     return {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
 
 
-def _dataset_name(config: TrainConfig) -> str:
-    d = config.data
-    return "cube-single-play" if d.env == "cube-single" else f"pointmaze-{d.maze}-{d.kind}"
-
-
-def _default_dataset_path(config: TrainConfig) -> Path:
-    d = config.data
-    if d.env == "cube-single":
-        from compdiffuser import cube
-
-        return cube.default_dataset_path(d.seed)
-    return datasets.default_dataset_path(d.maze, d.kind, d.seed)
-
-
 def _generate_command(config: TrainConfig) -> str:
     d = config.data
     episodes = f" --episodes {d.episodes}" if d.episodes is not None else ""
@@ -117,7 +103,7 @@ class Trainer:
         self.config_text = config_text  # the TOML as written, exported beside the model
         # Processes on one machine share its CPUs: each takes its part unless the config says otherwise.
         torch.set_num_threads(config.threads or max(1, available_cpus() // self.parallel.local_world_size))
-        self.dataset_path = config.data.path or _default_dataset_path(config)
+        self.dataset_path = config.data.path or datasets.dataset_path_for(config.data)
         arrays = self._dataset()
         observations = datasets.split_episodes(arrays, "observations")
         self.observation_dim = arrays["observations"].shape[1]
@@ -164,22 +150,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ data
     def _dataset(self) -> dict[str, np.ndarray]:
-        path = Path(self.dataset_path)
-        if not path.exists():
-            d = self.config.data
-            print(
-                f"dataset {path} missing; generating it ({_dataset_name(self.config)}, seed {d.seed})", file=sys.stderr
-            )
-            if d.env == "cube-single":
-                from compdiffuser import cube
-
-                cube.generate(
-                    d.seed, path, cube.PlayRecipe(episodes=d.episodes or cube.EPISODES), with_validation=False
-                )
-            else:
-                arrays = datasets.generate(d.maze, d.kind, seed=d.seed, episodes=d.episodes, progress=self.progress)
-                datasets.save(path, arrays)
-        return datasets.load(path)
+        return datasets.ensure_dataset(self.config.data, self.dataset_path, progress=self.progress)
 
     # ------------------------------------------------------------------ checkpoint
     def save_state(self) -> None:
@@ -402,7 +373,7 @@ class Trainer:
             f"# {cfg.name} {version or cfg.version}\n\n"
             + unfinished
             + self.architecture.description
-            + f" for OGBench {_dataset_name(cfg)}, with an inverse-dynamics head.\n\n"
+            + f" for OGBench {datasets.dataset_name(cfg.data)}, with an inverse-dynamics head.\n\n"
             "## Training\n\n"
             f"- data: {self.episodes} episodes regenerated with `{_generate_command(cfg)}`\n"
             + (

@@ -179,6 +179,9 @@ def test_client_evaluate_drives_cube_episodes_with_the_model(cube_model, tmp_pat
     assert len(report["episodes"]) == 2 and all(e["steps"] <= 200 for e in report["episodes"])
     assert all(e["replans"] >= 3 for e in report["episodes"] if not e["success"])  # every 50 steps over 200
     assert sorted(p.name for p in (tmp_path / "figures").iterdir())[0] == "tiny-cube-task1.png"
+    # the defaults it ran under are written into the command (--replan-every was given: not repeated)
+    assert report["command"].endswith("--control track --route off --max-replans 20 --replan-drift 0")
+    assert report["command"].count("--replan-every") == 1
     assert "on cube-single-play: mode" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         evaluate.main(["--model", str(directory), "--control", "waypoints", "--episodes-per-task", "1"])

@@ -37,6 +37,7 @@ def test_evaluate_report_figures_and_card(model_dir, tmp_path):
     assert set(report["success_by_task"]) == {"1", "2", "3", "4", "5"}
     assert 0.0 <= report["success_mean"] <= 100.0 and report["plan_latency_p50_s"] > 0
     assert report["command"].startswith("python -m client.evaluate --model")
+    assert report["command"].endswith("--no-progress --control waypoints --route off")  # the defaults it ran under
     # One figure per task (seed 0, episode 0), plus the first failure of a task whose first episode succeeded.
     outcome = {(e["seed"], e["task"]): e["success"] for e in report["episodes"]}
     expected = [f"tiny-task{t}.png" for t in range(1, 6)]

@@ -155,3 +155,13 @@ def test_the_shipped_cube_model_solves_a_task_with_its_route_and_act():
     )
     assert result.success and result.success_step < 200, result.steps
     assert result.settings["control"] == "track" and result.settings["route"] == "direct"
+
+
+def test_build_routes_refuses_maze_graph_flags_for_a_cube_model(tmp_path):
+    from compdiffuser import build_routes
+
+    with pytest.raises(SystemExit, match="configure a point-maze graph"):
+        build_routes.main(
+            ["--model", "models/cube-single-play/v2", "--version", "v9", "--models-dir", str(tmp_path), "--every", "8"]
+        )
+    assert not (tmp_path / "v9").exists()  # refused before anything was written (or the dataset was read)
