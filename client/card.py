@@ -91,7 +91,7 @@ def evaluation_section(reports: list[dict]) -> str:
 
 def _reproducing(report: dict) -> str:
     """The report's command, made to reproduce it today: cube route runs from before drift replanning became
-    the route default (client.cube_episodes.default_replan) ran without it, so they need ``--replan-drift 0``."""
+    the route default (client.cube_episodes.replan_for) ran without it, so they need ``--replan-drift 0``."""
     command = report["command"].replace(" --resume", "")  # reports before the command dropped it themselves
     routed = report.get("env") == "cube-single" and report.get("route", "off") != "off"
     if routed and not report.get("replan_drift") and "--replan-drift" not in command:

@@ -73,20 +73,15 @@ class CubeEpisodeResult(EpisodeResult):
 ROUTE_DRIFT = 0.03  # metres: a routed plan is redone when the cube strays this far from it (measured: 96.7 -> 99.3 %)
 
 
-def default_replan(routed: bool) -> CubeReplan:
-    """The replanning a cube episode gets unless told otherwise: a composed plan every 16 steps; a route (which
-    plans the whole task) only when it runs out or the cube strays ``ROUTE_DRIFT`` from it (replanning a route
-    every 16 steps re-attaches it mid-grasp: 4 of 10 against 10 of 10, docs/MANIPULATION.md)."""
-    return CubeReplan(every=CUBE_MAX_STEPS, drift=ROUTE_DRIFT) if routed else CubeReplan()
-
-
 def replan_for(
     routed: bool, every: int | None = None, max_replans: int | None = None, drift: float | None = None
 ) -> CubeReplan:
-    """``default_replan(routed)`` with the given settings in place of its own (None keeps the default; a drift
-    of 0 turns drift replanning off): what ``client.evaluate``'s flags ask for (and, with none, what the demo
-    and every episode of ``client.evaluate.run_model_episode`` get)."""
-    base = default_replan(routed)
+    """The replanning a cube episode gets: by default a composed plan every 16 steps, and a route (which plans
+    the whole task) only when it runs out or the cube strays ``ROUTE_DRIFT`` from it (replanning a route every
+    16 steps re-attaches it mid-grasp: 4 of 10 against 10 of 10, docs/MANIPULATION.md). A setting given
+    replaces its default (a drift of 0 turns drift replanning off): ``client.evaluate``'s flags; the demo and
+    ``client.evaluate.run_model_episode`` give none."""
+    base = CubeReplan(every=CUBE_MAX_STEPS, drift=ROUTE_DRIFT) if routed else CubeReplan()
     return CubeReplan(
         every=base.every if every is None else every,
         max_replans=base.max_replans if max_replans is None else max_replans,

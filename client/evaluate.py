@@ -483,16 +483,16 @@ def _journal(args: argparse.Namespace, facts: ModelFacts, replan: ReplanPolicy |
         "denoise_steps": args.denoise_steps,
         "replan": None if replan is None else asdict(replan),
         "obstacle_guidance": args.obstacle_guidance,
-        "route": args.route or facts.default_route,  # as run (the report's command spells it out too)
+        "route": args.route,
     }
     return Journal(args.json.with_name(args.json.name + ".partial.jsonl"), header, args.resume)
 
 
-def _resolved_command(argv: list[str], args: argparse.Namespace, facts: ModelFacts, replan) -> str:
+def _resolved_command(argv: list[str], args: argparse.Namespace, replan) -> str:
     """The command line as given, with the episode settings it left to defaults appended as flags (the
     control, the route, and a cube model's replanning), so that it reproduces the report after a default
     changes."""
-    added = {"--control": args.control, "--route": args.route or facts.default_route}
+    added = {"--control": args.control, "--route": args.route}
     if isinstance(replan, CubeReplan):
         added |= {
             "--replan-every": replan.every,
@@ -523,6 +523,7 @@ def main(argv: list[str] | None = None) -> int:
         route=args.route,
     )
     planner, facts, resolved = _planner(args, options)
+    args.route = args.route or facts.default_route  # as run: the journal header and the report's command say it
     replan = None
     if facts.is_cube:
         try:
@@ -534,8 +535,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(
                 f"--control: expected one of {list(CUBE_CONTROLS)} for a cube-single model, got {args.control!r}"
             )
-        routed = (args.route or facts.default_route) != "off"
-        replan = replan_for(routed, args.replan_every, args.max_replans, args.replan_drift)
+        replan = replan_for(args.route != "off", args.replan_every, args.max_replans, args.replan_drift)
     else:
         args.control = args.control or "waypoints"
         if args.control not in CONTROLS:
@@ -567,7 +567,7 @@ def main(argv: list[str] | None = None) -> int:
         # A monolithic model has no condition to guide (method.md §6.1): no weight, rather than the manifest's.
         report["guidance_weight"] = resolved.guidance_weight if planner.architecture.guided else None
         report["compute_dtype"] = args.compute_dtype
-    report["command"] = _resolved_command(argv if argv is not None else sys.argv[1:], args, facts, replan)
+    report["command"] = _resolved_command(argv if argv is not None else sys.argv[1:], args, replan)
     print_report(report)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -76,10 +76,16 @@ def write_card_section(directory: Path, graph, seconds: float, source: Path, def
     """Put a "Route graph" section (what was built, from what, how long it took, the command that rebuilds
     it) before the card's evaluation section, replacing an earlier one; the card's hash in the manifest follows."""
 
-    route_flag = f" --default-route {default_route}" if default_route is not None else ""
     spec = graph.spec
+    rebuild = f"python -m compdiffuser.build_routes --model {source} --version {directory.name}"
+    rebuild += f" --models-dir {directory.parent}"
+    if not isinstance(graph, ManipulationGraph):  # a manipulation graph's spec is fixed: no graph flags
+        nodes_flag = f"--every {spec.every}" if spec.kind == "dense" else f"--centres {spec.centres}"
+        rebuild += f" --kind {spec.kind} {nodes_flag} --link-radius {spec.link_radius:g}"
+        rebuild += f" --attach-radius {spec.attach_radius:g}"
+    rebuild += "" if default_route is None else f" --default-route {default_route}"
     if isinstance(graph, ManipulationGraph):
-        write_manipulation_section(directory, graph, seconds, source, route_flag)
+        write_manipulation_section(directory, graph, seconds, source, rebuild)
         return
     if spec.kind == "dense":
         nodes = f"every {spec.every}th state of every episode (and its last)"
@@ -99,10 +105,7 @@ def write_card_section(directory: Path, graph, seconds: float, source: Path, def
         f"`{ROUTES_FILE}` ({size / 1e6:.2f} MB, built in {seconds:.1f} s from the training dataset, without the wall "
         f"map): {graph.num_nodes:,} nodes, {graph.num_edges:,} directed edges. Nodes: {nodes}. Edges: {edges}. "
         f"Start and goal link to their {spec.attach_neighbours} nearest nodes within {spec.attach_radius:g} units. "
-        f"The planner's weights are those of `{source}`. Rebuild: `python -m compdiffuser.build_routes --model "
-        f"{source} --version {directory.name} --models-dir {directory.parent} --kind {spec.kind}"
-        + (f" --every {spec.every}" if spec.kind == "dense" else f" --centres {spec.centres}")
-        + f" --link-radius {spec.link_radius:g} --attach-radius {spec.attach_radius:g}{route_flag}`\n\n"
+        f"The planner's weights are those of `{source}`. Rebuild: `{rebuild}`\n\n"
     )
     _put_section(directory, section)
 
@@ -126,7 +129,7 @@ def _put_section(directory: Path, section: str) -> None:
 
 
 def write_manipulation_section(
-    directory: Path, graph: ManipulationGraph, seconds: float, source: Path, route_flag: str = ""
+    directory: Path, graph: ManipulationGraph, seconds: float, source: Path, rebuild: str
 ) -> None:
     spec = graph.spec
     size = (directory / ROUTES_FILE).stat().st_size
@@ -141,8 +144,7 @@ def write_manipulation_section(
         f"(2 and 4 times that where none is so close) with the gripper open above them, or to states within "
         f"{spec.attach_radius * 100:g} cm; the goal is every state with the cube within {spec.goal_radius * 100:g} cm "
         f"of the goal's. The planner's and inverse dynamics' weights are those of `{source}`. Rebuild: "
-        f"`python -m compdiffuser.build_routes --model {source} --version {directory.name} "
-        f"--models-dir {directory.parent}{route_flag}`\n\n"
+        f"`{rebuild}`\n\n"
     )
     _put_section(directory, section)
 

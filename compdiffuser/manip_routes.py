@@ -30,13 +30,19 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from safetensors.numpy import save_file
 from scipy.sparse import coo_matrix, csr_matrix, hstack, vstack
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from compdiffuser import cube
-from compdiffuser.routes import GraphRoute, RouteError, check_graph_tensors, cross_episode_links, read_graph_file
+from compdiffuser.routes import (
+    GraphRoute,
+    RouteError,
+    check_graph_tensors,
+    cross_episode_links,
+    read_graph_file,
+    write_graph_file,
+)
 
 MANIPULATION_ROUTES_FORMAT = "compdiffuser-manipulation-routes-1"
 REST_HEIGHT = 0.025  # metres: the cube's centre rests at 0.02
@@ -202,21 +208,15 @@ class ManipulationGraph:
         return shifted
 
     # ------------------------------------------------------------------ storage
-    def tensors(self) -> dict[str, np.ndarray]:
-        return {
-            "nodes": self.nodes.astype(np.float16),
-            "indptr": self.matrix.indptr.astype(np.int32),
-            "indices": self.matrix.indices.astype(np.int32),
-            "costs": self.matrix.data.astype(np.float32),
-        }
-
     def save(self, path: Path) -> None:
-        metadata = {
-            "format": MANIPULATION_ROUTES_FORMAT,
-            "spec": json.dumps(asdict(self.spec)),
-            "fields": json.dumps(list(self.fields)),
-        }
-        save_file(self.tensors(), str(path), metadata=metadata)
+        write_graph_file(
+            path,
+            MANIPULATION_ROUTES_FORMAT,
+            self.nodes.astype(np.float16),
+            self.matrix,
+            spec=json.dumps(asdict(self.spec)),
+            fields=json.dumps(list(self.fields)),
+        )
 
     @classmethod
     def load(cls, path: Path, state_dim: int, fields) -> ManipulationGraph:

@@ -170,18 +170,8 @@ class RouteGraph:
         return GraphRoute(points, cost, path)
 
     # ------------------------------------------------------------------ storage
-    def tensors(self) -> dict[str, np.ndarray]:
-        m = self.matrix
-        return {
-            "nodes": self.nodes,
-            "indptr": m.indptr.astype(np.int32),
-            "indices": m.indices.astype(np.int32),
-            "costs": m.data.astype(np.float32),
-        }
-
     def save(self, path: Path) -> None:
-        metadata = {"format": ROUTES_FORMAT, "spec": json.dumps(self.spec.__dict__)}
-        save_file(self.tensors(), str(path), metadata=metadata)
+        write_graph_file(path, ROUTES_FORMAT, self.nodes, self.matrix, spec=json.dumps(self.spec.__dict__))
 
     @classmethod
     def load(cls, path: Path, state_dim: int) -> RouteGraph:
@@ -193,6 +183,18 @@ class RouteGraph:
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"invalid build spec in the metadata: {error}") from None
         return cls(*check_graph_tensors(tensors, state_dim), spec)
+
+
+def write_graph_file(path: Path, format_name: str, nodes: np.ndarray, matrix: csr_matrix, **metadata: str) -> None:
+    """Write a graph as ``read_graph_file`` and ``check_graph_tensors`` read it: nodes as given, the CSR's
+    indptr and indices as int32 and its costs as float32, ``format_name`` and ``metadata`` in the header."""
+    tensors = {
+        "nodes": nodes,
+        "indptr": matrix.indptr.astype(np.int32),
+        "indices": matrix.indices.astype(np.int32),
+        "costs": matrix.data.astype(np.float32),
+    }
+    save_file(tensors, str(path), metadata={"format": format_name, **metadata})
 
 
 def read_graph_file(path: Path, expected_format: str) -> tuple[dict[str, np.ndarray], dict]:
