@@ -15,6 +15,8 @@ from server.errors import StartupError
 from server.logs import configure
 from server.settings import parse_settings
 
+SIGNAL_POLL_S = 0.2  # how long a signal delivered to another thread may wait for its handler (see main)
+
 
 def _settings_error(error: ValidationError) -> str:
     """One line for invalid settings: each field, what was wrong, what was given."""
@@ -62,7 +64,12 @@ def main(argv: list[str] | None = None) -> int:
         partial = settings.ports_file.with_name(settings.ports_file.name + ".tmp")
         partial.write_text(json.dumps(ports) + "\n")
         os.replace(partial, settings.ports_file)
-    server.wait()
+    # The main thread waits in short slices, not in one blocking wait: the kernel may hand a process-wide
+    # signal to any thread (a gRPC or PyTorch one), and CPython runs the Python handler only once the main
+    # thread next executes bytecode — a main thread asleep in one long wait would never run it, and a
+    # SIGTERM or SIGHUP delivered that way would be lost (tests/test_operators.py sends them to each thread).
+    while not server.wait(timeout=SIGNAL_POLL_S):
+        pass
     return 0
 
 

@@ -171,6 +171,6 @@ class PlanningServer:
         log.info("stopped")
         self._stopped.set()
 
-    def wait(self) -> None:
-        """Block until ``stop()`` has finished."""
-        self._stopped.wait()
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until ``stop()`` has finished (True) or ``timeout`` seconds have passed (False)."""
+        return self._stopped.wait(timeout)

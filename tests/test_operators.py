@@ -3,6 +3,7 @@ server started with a models directory or pin it cannot use fails fast with one 
 
 from __future__ import annotations
 
+import ctypes
 import os
 import shutil
 import signal
@@ -68,6 +69,38 @@ def test_a_version_being_copied_is_never_half_loaded(tmp_path):
             time.sleep(0.1)
         assert versions_served(client) == ["tiny/v2"]
         assert client.plan(START, GOAL, denoise_steps=1).version == "v2"
+
+
+def _signal_a_thread(pid: int, tid: int, signum: int) -> None:
+    """Send ``signum`` to one thread of another process (glibc's tgkill), as the kernel may on a plain kill."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.tgkill(pid, tid, signum) != 0:
+        raise OSError(ctypes.get_errno(), f"tgkill({pid}, {tid}, {signum})")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread signals via tgkill (Linux)")
+def test_signals_delivered_to_any_thread_are_handled(tmp_path):
+    """The kernel hands a process-wide signal to any thread that does not block it; the server must act
+    on it whichever thread gets it (a main thread asleep in one long wait never ran the handler: SIGHUP
+    was lost and SIGTERM waited for SIGKILL)."""
+    models = tmp_path / "models"
+    build_model_dir(models, name="tiny", version="v1")
+    complete = build_model_dir(tmp_path / "staging", name="tiny", version="v2", seed=3)
+    with (
+        ServerProcess(models, metrics_port=None) as server,
+        PlannerClient(server.target, model="tiny", retries=0, timeout=60) as client,
+    ):
+        threads = sorted(int(t) for t in os.listdir(f"/proc/{server.pid}/task") if int(t) != server.pid)
+        assert threads, "the server runs its gRPC and compute work on threads besides the main one"
+        shutil.copytree(complete, models / "tiny" / "v2")
+        _signal_a_thread(server.pid, threads[-1], signal.SIGHUP)
+        deadline = time.monotonic() + 30
+        while versions_served(client) != ["tiny/v2"] and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert versions_served(client) == ["tiny/v2"]
+
+        _signal_a_thread(server.pid, threads[0], signal.SIGTERM)
+        assert server.process.wait(timeout=30) == 0, server.log_tail()
 
 
 def run_server(*args: str, timeout: float = 60, prefix: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
