@@ -164,7 +164,10 @@ class _PlanRecord:
         began = time.perf_counter()
         options = dataclasses.replace(self.options, num_chunks=chunks)
         result = self.planner.plan(position, self.goal, options, seed=self.seed + len(self.plans))
-        self.seconds.append(time.perf_counter() - began)
+        # A planner that computes several episodes' plans together (client.lockstep) says so: the wall time
+        # here would include its batch mates' simulation, so its pass's compute time is the plan's latency.
+        timed_by_planner = getattr(self.planner, "reports_compute_time", False)
+        self.seconds.append(result.timings["compute_s"] if timed_by_planner else time.perf_counter() - began)
         if not self.plans:
             self.settings.update(
                 mode=result.mode,

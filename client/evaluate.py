@@ -33,6 +33,7 @@ from tqdm import tqdm
 from client.client import PlannerClient
 from client.cube_episodes import CUBE_CONTROLS, CubeReplan, check_fields, replan_for, run_cube_episode
 from client.episodes import CONTROLS, REPLAN_POLICIES, PlannerLike, ReplanPolicy, episode_seed, run_episode
+from client.lockstep import run_lockstep
 from client.plots import plot_cube_episode, plot_plan
 from compdiffuser import cube
 from compdiffuser.errors import PlanArgumentError
@@ -157,45 +158,70 @@ def evaluate(
     figures: Path | None = None,
     progress: bool = True,
     journal: Journal | None = None,
+    batch_episodes: int = 1,
 ) -> dict:
     """Run ``episodes_per_task`` episodes of every task under every seed, planning with ``options``;
-    returns the report (``print_report`` shows it). Episodes already in ``journal`` are kept, not run."""
+    returns the report (``print_report`` shows it). Episodes already in ``journal`` are kept, not run.
+    ``batch_episodes`` > 1 (an in-process maze model only) runs that many episodes side by side with their
+    plans computed in batched passes (``client.lockstep``); the report's plan latencies are then those
+    passes' compute times."""
     tasks = list(tasks or range(1, facts.task_count + 1))
     if not set(tasks) <= set(range(1, facts.task_count + 1)):
         raise SystemExit(f"--tasks: expected task ids 1..{facts.task_count}, got {tasks}")
+    if batch_episodes < 1:
+        raise SystemExit(f"--batch-episodes: expected at least 1, got {batch_episodes}")
+    if batch_episodes > 1 and (facts.is_cube or not hasattr(planner, "plan_batch")):
+        raise SystemExit("--batch-episodes: only for an in-process maze model (without --target)")
     options = options or PlanOptions()
     entries = journal.entries if journal is not None else []
     done = {(e["record"]["seed"], e["record"]["task"], e["record"]["episode"]): e for e in entries}
     runs = _Runs(facts, figures, control, seeds[0])
-    env = facts.make_env()
-    total = len(seeds) * len(tasks) * episodes_per_task
+    order = [(seed, task, episode) for seed in seeds for task in tasks for episode in range(episodes_per_task)]
+    todo = [key for key in order if key not in done]
+    position = {key: i for i, key in enumerate(order)}
+    cursor = 0  # episodes of ``order`` before it are in ``runs``, in that order (so figures are the same)
     desc = f"{facts.name} {options.mode or 'default mode'}"
-    try:
-        with tqdm(total=total, desc=desc, unit="ep", disable=not progress) as bar:
-            for seed in seeds:
-                for task in tasks:
-                    for episode in range(episodes_per_task):
-                        if (seed, task, episode) in done:  # resumed from the journal: kept, not run again
-                            runs.keep(done[(seed, task, episode)])
-                        else:
-                            result = run_model_episode(
-                                planner,
-                                facts,
-                                task,
-                                episode_seed(seed, task, episode),
-                                options,
-                                control=control,
-                                replan=replan,
-                                env=env,
-                            )
-                            entry = runs.add(seed, task, episode, result)
-                            if journal is not None:
-                                journal.append(entry)
-                        bar.update(1)
-                        bar.set_postfix(success=f"{np.mean([r['success'] for r in runs.records]):.0%}")
-    finally:
-        env.close()
-    return _report(facts, runs, seeds, tasks, episodes_per_task, control)
+
+    with tqdm(total=len(order), desc=desc, unit="ep", disable=not progress) as bar:
+
+        def keep_until(limit: int) -> None:  # resumed from the journal: kept, not run again
+            nonlocal cursor
+            for key in order[cursor:limit]:
+                runs.keep(done[key])
+                bar.update(1)
+            cursor = max(cursor, limit)
+
+        def on_result(index: int, result) -> None:
+            nonlocal cursor
+            seed, task, episode = key = todo[index]
+            keep_until(position[key])
+            entry = runs.add(seed, task, episode, result)
+            if journal is not None:
+                journal.append(entry)
+            cursor += 1
+            bar.update(1)
+            bar.set_postfix(success=f"{np.mean([r['success'] for r in runs.records]):.0%}")
+
+        def run_one(source, key, env=None):
+            seed, task, episode = key
+            return run_model_episode(
+                source, facts, task, episode_seed(seed, task, episode), options, control=control, replan=replan, env=env
+            )
+
+        if batch_episodes == 1:
+            env = facts.make_env()
+            try:
+                for index, key in enumerate(todo):
+                    on_result(index, run_one(planner, key, env))
+            finally:
+                env.close()
+        else:
+            run_lockstep(planner, todo, run_one, on_result, batch_episodes)
+        keep_until(len(order))
+    report = _report(facts, runs, seeds, tasks, episodes_per_task, control)
+    if batch_episodes > 1:
+        report["batch_episodes"] = batch_episodes
+    return report
 
 
 def run_model_episode(
@@ -333,6 +359,11 @@ def print_report(report: dict) -> None:
     print(
         f"plan latency p50 {report['plan_latency_p50_s']:.3f} s, p95 {report['plan_latency_p95_s']:.3f} s "
         f"over {report['plans']} plans"
+        + (
+            f" (compute time of batched passes of up to {report['batch_episodes']} episodes' plans)"
+            if report.get("batch_episodes", 1) > 1
+            else ""
+        )
     )
     steps = report.get("success_steps_mean")
     print(
@@ -437,6 +468,15 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="keep the finished episodes of a stopped run with the same settings (from --json's .partial.jsonl)",
     )
+    parser.add_argument(
+        "--batch-episodes",
+        type=int,
+        default=1,
+        metavar="K",
+        help="run K episodes side by side and compute their plans in batched passes (in-process maze models; "
+        "2-3x faster for the autoregressive modes on few cores; outcomes equal in distribution, not bit for bit, "
+        "and plan latencies are the passes' compute times; client.lockstep)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     return parser
 
@@ -485,6 +525,8 @@ def _journal(args: argparse.Namespace, facts: ModelFacts, replan: ReplanPolicy |
         "obstacle_guidance": args.obstacle_guidance,
         "route": args.route,
     }
+    if args.batch_episodes > 1:  # absent at 1, so that journals from before the option still resume
+        header["batch_episodes"] = args.batch_episodes
     return Journal(args.json.with_name(args.json.name + ".partial.jsonl"), header, args.resume)
 
 
@@ -561,6 +603,7 @@ def main(argv: list[str] | None = None) -> int:
         figures=args.figures,
         progress=not args.no_progress,
         journal=journal,
+        batch_episodes=args.batch_episodes,
         **episode,
     )
     if not args.target:

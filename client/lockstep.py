@@ -1,0 +1,209 @@
+"""Several episodes side by side, their plans computed together: faster evaluations of the modes that
+make small network calls.
+
+An autoregressive plan denoises one chunk at a time, 10 candidate rows per call, which uses a small part of
+the CPU (docs/BENCHMARKS.md: 7-19 % of the matmul peak, against about 40 % for 80 rows). ``run_lockstep``
+runs ``workers`` episodes at once, each on its own thread with its own env, and computes their plans on the
+calling thread (the one thread that runs PyTorch, as in the server: ``compdiffuser.runtime``): once every
+running episode is waiting for a plan, their problems go into ``Planner.plan_batch`` together, one pass per
+distinct set of settings (replans of a plain plan use fewer chunks).
+
+Deterministic: episodes are dealt to workers round-robin in the order given, and each pass holds the next
+plan of every worker that still has episodes, in worker order, so that the same call computes the same
+batches. Each plan's noise comes from its own seed, as in a plan alone; what batching changes is float32
+rounding (``Planner.plan_batch``), so an episode's outcome equals the one-at-a-time run's in distribution,
+not bit for bit. The time an episode waits for a plan includes its batch mates' simulation: plan latencies
+measured this way are not one plan's latency (``client.evaluate`` reports them as such).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+from compdiffuser.errors import PlanArgumentError
+from compdiffuser.types import PlanOptions
+
+
+class _Abandoned(Exception):
+    """Raised in a worker waiting for a plan once another worker has failed."""
+
+
+@dataclass
+class _Request:
+    start: Any
+    goal: Any
+    options: Any
+    seed: int | None
+
+
+class _WorkerPlanner:
+    """What one episode sees: ``plan`` with ``Planner.plan``'s signature, answered by the batch."""
+
+    reports_compute_time = True  # client.episodes records the pass's compute time, not the wait
+
+    def __init__(self, lockstep: _Lockstep, worker: int):
+        self._lockstep, self._worker = lockstep, worker
+
+    def plan(self, start, goal, options: PlanOptions | None = None, *, seed: int | None = None, **overrides):
+        options = PlanOptions.of(options, **overrides)
+        return self._lockstep.request(self._worker, _Request(start, goal, options, seed))
+
+
+class _Lockstep:
+    def __init__(self, planner, workers: int):
+        self.planner = planner
+        self.cond = threading.Condition()
+        self.live = workers  # workers that still have episodes to run
+        self.waiting: dict[int, _Request] = {}
+        self.answers: dict[int, Any] = {}
+        self.finished: list[tuple[int, Any]] = []  # (job index, result) not yet handed to on_result
+        self.error: BaseException | None = None
+        self.passes = 0
+        self.batched_problems = 0
+
+    # ---------------------------------------------------------------- worker side
+    def request(self, worker: int, request: _Request):
+        with self.cond:
+            if self.error is not None:
+                raise _Abandoned()
+            self.waiting[worker] = request
+            self.cond.notify_all()
+            while worker not in self.answers:
+                if self.error is not None:
+                    raise _Abandoned()
+                self.cond.wait()
+            answer = self.answers.pop(worker)
+        if isinstance(answer, BaseException):
+            raise answer
+        return answer
+
+    def work(self, worker: int, jobs: list[tuple[int, Any]], run_one: Callable[[Any, Any], Any]) -> None:
+        planner = _WorkerPlanner(self, worker)
+        try:
+            for index, job in jobs:
+                result = run_one(planner, job)
+                with self.cond:
+                    self.finished.append((index, result))
+                    self.cond.notify_all()
+        except _Abandoned:
+            pass
+        except BaseException as error:  # handed to the calling thread, which raises it
+            with self.cond:
+                self.error = self.error or error
+                self.cond.notify_all()
+        finally:
+            with self.cond:
+                self.live -= 1
+                self.cond.notify_all()
+
+    # ---------------------------------------------------------------- compute side
+    def compute(self, requests: dict[int, _Request]) -> dict[int, Any]:
+        """One pass per distinct settings over the waiting workers' problems, in worker order. A request
+        that fails validation gets its own error; so does each problem of a pass that the route graph
+        refuses (the pass is retried one problem at a time)."""
+        answers: dict[int, Any] = {}
+        groups: dict[Any, list[tuple[int, Any]]] = {}
+        for worker in sorted(requests):
+            request = requests[worker]
+            try:
+                settings = self.planner.settings(request.options)
+                problem = self.planner.problem(request.start, request.goal, request.seed)
+            except PlanArgumentError as error:
+                answers[worker] = error
+                continue
+            groups.setdefault(settings, []).append((worker, problem))
+        for settings, members in groups.items():
+            try:
+                plans = self.planner.plan_batch([problem for _, problem in members], settings)
+            except PlanArgumentError:
+                plans = []
+                for _, problem in members:
+                    try:
+                        plans.append(self.planner.plan_batch([problem], settings)[0])
+                    except PlanArgumentError as error:
+                        plans.append(error)
+            self.passes += 1
+            self.batched_problems += len(members)
+            answers.update((worker, plan) for (worker, _), plan in zip(members, plans, strict=True))
+        return answers
+
+
+def run_lockstep(
+    planner,
+    jobs: Iterable[Any],
+    run_one: Callable[[Any, Any], Any],
+    on_result: Callable[[int, Any], None],
+    workers: int,
+    idle_timeout: float = 600.0,
+) -> dict[str, int]:
+    """Run ``run_one(plan_source, job)`` for every job, ``workers`` at a time, with every plan computed on
+    this thread in batches (module docstring). ``on_result(index, result)`` is called on this thread, in
+    the jobs' order, as results come in. A job that raises stops the others at their next plan and the
+    error is raised here. Returns the passes made and the problems they held."""
+    if workers < 1:
+        raise ValueError(f"workers: expected at least 1, got {workers}")
+    jobs = list(enumerate(jobs))
+    workers = max(1, min(workers, len(jobs)))
+    if not jobs:
+        return {"passes": 0, "problems": 0}
+    lockstep = _Lockstep(planner, workers)
+    threads = [
+        threading.Thread(target=lockstep.work, args=(w, jobs[w::workers], run_one), name=f"episode-{w}", daemon=True)
+        for w in range(workers)
+    ]
+    for thread in threads:
+        thread.start()
+    pending: dict[int, Any] = {}
+    next_index = 0
+    cond = lockstep.cond
+    try:
+        while True:
+            with cond:
+                ready = lambda: (  # noqa: E731
+                    lockstep.error is not None
+                    or lockstep.finished
+                    or lockstep.live == 0
+                    or (lockstep.waiting and len(lockstep.waiting) == lockstep.live)
+                )
+                if not cond.wait_for(ready, timeout=idle_timeout):
+                    raise TimeoutError(f"no episode made progress for {idle_timeout:.0f} s")
+                if lockstep.error is not None:
+                    raise lockstep.error
+                finished, lockstep.finished = lockstep.finished, []
+                batch = {}
+                if lockstep.waiting and len(lockstep.waiting) == lockstep.live:
+                    batch, lockstep.waiting = lockstep.waiting, {}
+                done = lockstep.live == 0 and not batch
+            if batch:  # every running episode waits: compute outside the lock (workers only wait)
+                try:
+                    answers = lockstep.compute(batch)
+                except BaseException as error:
+                    with cond:
+                        lockstep.error = error
+                        cond.notify_all()
+                    raise
+                with cond:
+                    lockstep.answers.update(answers)
+                    cond.notify_all()
+            for index, result in finished:
+                pending[index] = result
+            while next_index in pending:
+                on_result(next_index, pending.pop(next_index))
+                next_index += 1
+            if done and next_index == len(jobs):
+                break
+            if done and not finished:  # every worker gone, yet results are missing: a worker died
+                raise RuntimeError(f"episodes stopped after {next_index} of {len(jobs)} results")
+    finally:
+        with cond:
+            if lockstep.error is None and lockstep.live:
+                lockstep.error = _Abandoned()
+            cond.notify_all()
+        deadline = time.monotonic() + 30
+        for thread in threads:
+            thread.join(timeout=max(0.0, deadline - time.monotonic()))
+    return {"passes": lockstep.passes, "problems": lockstep.batched_problems}
