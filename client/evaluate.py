@@ -16,6 +16,13 @@ A long evaluation (plain composition on giant takes an hour or more per mode) ca
 with ``--json OUT.json``, every finished episode is appended to ``OUT.json.partial.jsonl``; run the same
 command again with ``--resume`` and the episodes already in it are kept, not run again. The journal is
 removed once the report is written; a journal written with other settings is refused.
+
+``--batch-episodes K`` (an in-process maze model) runs K episodes side by side, each on its own thread and
+env, and computes their plans together on the main thread (``client.lockstep``): the autoregressive modes,
+whose calls are small, run 1.8x faster with K = 8 on giant (8 plans in 20.4 s against 4.6 s for one, 2
+cores). The same command gives the same report; against K = 1 the outcomes are equal in distribution, not
+bit for bit (float32 rounding of batched kernels), and the plan latencies are the passes' compute times, so
+time single plans with ``bench.plan_latency``.
 """
 
 from __future__ import annotations
