@@ -78,13 +78,13 @@ def evaluation_section(reports: list[dict]) -> str:
         if r.get("replan_drift"):
             control += f", and at {r['replan_drift'] * 100:g} cm of cube drift"
         batched = r.get("batch_episodes", 1)
-        p50 = f"{r['plan_latency_p50_s']:.3f}" + (f" (passes of ≤ {batched} plans)" if batched > 1 else "")
+        passes = f" (passes of ≤ {batched} plans)" if batched > 1 else ""  # compute time of batched passes
+        p50, p95 = (f"{r[f'plan_latency_{q}_s']:.3f}{passes}" for q in ("p50", "p95"))
         lines.append(
             f"| {sampling[0]} | {route} | {control} | {sampling[1]} | {sampling[2]} | {sampling[3]} | "
             f"{sampling[4]} | {r.get('obstacle_guidance', 0.0):g} | "
             f"{len(r['seeds'])} × {r['episodes_per_task']} | {r['success_mean']:.1f} ± {r['success_std']:.1f} | "
-            f"{tasks} | {'—' if steps is None else f'{steps:.0f}'} | {p50} | "
-            f"{r['plan_latency_p95_s']:.3f} |"
+            f"{tasks} | {'—' if steps is None else f'{steps:.0f}'} | {p50} | {p95} |"
         )
     lines += ["", "Commands (seeds as listed; each report's JSON is committed under `results/`):", ""]
     lines += [f"- `{command}`" for command in map(_reproducing, reports)]

@@ -20,14 +20,15 @@ removed once the report is written; a journal written with other settings is ref
 ``--batch-episodes K`` (an in-process maze model) runs K episodes side by side, each on its own thread and
 env, and computes their plans together on the main thread (``client.lockstep``): the autoregressive modes,
 whose calls are small, run 1.8x faster with K = 8 on giant (8 plans in 20.4 s against 4.6 s for one, 2
-cores). The same command gives the same report; against K = 1 the outcomes are equal in distribution, not
-bit for bit (float32 rounding of batched kernels), and the plan latencies are the passes' compute times, so
-time single plans with ``bench.plan_latency``.
+cores). The same command gives the same report (a resumed one batches its remaining episodes differently);
+against K = 1 the outcomes are equal in distribution, not bit for bit (float32 rounding of batched kernels),
+and the plan latencies are the passes' compute times, so time single plans with ``bench.plan_latency``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shlex
 import sys
@@ -176,9 +177,9 @@ def evaluate(
     if not set(tasks) <= set(range(1, facts.task_count + 1)):
         raise SystemExit(f"--tasks: expected task ids 1..{facts.task_count}, got {tasks}")
     if batch_episodes < 1:
-        raise SystemExit(f"--batch-episodes: expected at least 1, got {batch_episodes}")
+        raise ValueError(f"batch_episodes: expected at least 1, got {batch_episodes}")
     if batch_episodes > 1 and (facts.is_cube or not hasattr(planner, "plan_batch")):
-        raise SystemExit("--batch-episodes: only for an in-process maze model (without --target)")
+        raise ValueError("batch_episodes: only for an in-process maze model (a Planner, not a PlannerClient)")
     options = options or PlanOptions()
     entries = journal.entries if journal is not None else []
     done = {(e["record"]["seed"], e["record"]["task"], e["record"]["episode"]): e for e in entries}
@@ -198,37 +199,71 @@ def evaluate(
                 bar.update(1)
             cursor = max(cursor, limit)
 
-        def on_result(index: int, result) -> None:
-            nonlocal cursor
-            seed, task, episode = key = todo[index]
-            keep_until(position[key])
-            entry = runs.add(seed, task, episode, result)
+        def record(index: int, result) -> dict:  # the journal's entry, written as soon as an episode ends
+            entry = _entry(*todo[index], result)
             if journal is not None:
                 journal.append(entry)
+            return entry
+
+        def add(index: int, entry: dict, result) -> None:  # in ``order``: records and figures as run one by one
+            nonlocal cursor
+            keep_until(position[todo[index]])
+            runs.add(entry, result)
             cursor += 1
             bar.update(1)
             bar.set_postfix(success=f"{np.mean([r['success'] for r in runs.records]):.0%}")
 
-        def run_one(source, key, env=None):
+        def run_one(source, key, env):
             seed, task, episode = key
             return run_model_episode(
                 source, facts, task, episode_seed(seed, task, episode), options, control=control, replan=replan, env=env
             )
 
         if batch_episodes == 1:
-            env = facts.make_env()
-            try:
+            with _env(facts) as env:
                 for index, key in enumerate(todo):
-                    on_result(index, run_one(planner, key, env))
-            finally:
-                env.close()
+                    result = run_one(planner, key, env)
+                    add(index, record(index, result), result)
         else:
-            run_lockstep(planner, todo, run_one, on_result, batch_episodes)
+            entries: dict[int, dict] = {}
+            run_lockstep(
+                planner,
+                todo,
+                run_one,
+                lambda index, result: add(index, entries.pop(index), result),
+                batch_episodes,
+                resource=lambda: _env(facts),  # one env per worker: an OGBench env leaks a file descriptor
+                on_finished=lambda index, result: entries.__setitem__(index, record(index, result)),
+            )
         keep_until(len(order))
     report = _report(facts, runs, seeds, tasks, episodes_per_task, control)
     if batch_episodes > 1:
         report["batch_episodes"] = batch_episodes
     return report
+
+
+@contextlib.contextmanager
+def _env(facts: ModelFacts):
+    env = facts.make_env()
+    try:
+        yield env
+    finally:
+        env.close()
+
+
+def _entry(seed: int, task: int, episode: int, result) -> dict:
+    """An episode's journal entry and report record."""
+    record = {
+        "seed": seed,
+        "task": task,
+        "episode": episode,
+        "reset_seed": result.seed,
+        "success": result.success,
+        "success_step": result.success_step,
+        "replans": result.replans,
+        "steps": result.steps,
+    }
+    return {"record": record, "plan_seconds": list(result.plan_seconds), "settings": result.settings}
 
 
 def run_model_episode(
@@ -282,24 +317,14 @@ class _Runs:
         if not entry["record"]["success"]:
             self.failures_drawn.add(entry["record"]["task"])
 
-    def add(self, seed: int, task: int, episode: int, result) -> dict:
-        record = {
-            "seed": seed,
-            "task": task,
-            "episode": episode,
-            "reset_seed": result.seed,
-            "success": result.success,
-            "success_step": result.success_step,
-            "replans": result.replans,
-            "steps": result.steps,
-        }
-        entry = {"record": record, "plan_seconds": list(result.plan_seconds), "settings": result.settings}
+    def add(self, entry: dict, result) -> None:
+        """A finished episode: its entry (``_entry``) and, for its figure, the result."""
+        seed, task, episode = (entry["record"][k] for k in ("seed", "task", "episode"))
         first_episode = seed == self.first_seed and episode == 0
         first_failure = not result.success and task not in self.failures_drawn
         if self.figures is not None and (first_episode or first_failure):
             self._draw(task, result, "" if first_episode else "-first-failure")
         self.keep(json.loads(json.dumps(entry)))  # as a resumed run will read it back
-        return entry
 
     def _draw(self, task: int, result, suffix: str) -> None:
         outcome = "success" if result.success else "failure"
@@ -481,7 +506,7 @@ def _parser() -> argparse.ArgumentParser:
         default=1,
         metavar="K",
         help="run K episodes side by side and compute their plans in batched passes (in-process maze models; "
-        "2-3x faster for the autoregressive modes on few cores; outcomes equal in distribution, not bit for bit, "
+        "giant autoregressive: 1.8x faster with K=8 on 2 cores; outcomes equal in distribution, not bit for bit, "
         "and plan latencies are the passes' compute times; client.lockstep)",
     )
     parser.add_argument("--no-progress", action="store_true")
@@ -559,6 +584,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.resume and args.json is None:
         parser.error("--resume: needs --json OUT.json (the journal is OUT.json.partial.jsonl)")
+    if args.batch_episodes < 1:
+        parser.error(f"--batch-episodes: expected at least 1, got {args.batch_episodes}")
+    if args.batch_episodes > 1 and (args.target or args.replay is not None):
+        parser.error("--batch-episodes: only for an in-process evaluation (not with --target or --replay)")
     if args.obstacle_guidance is not None and not 0 <= args.obstacle_guidance <= 1:
         parser.error(f"--obstacle-guidance: expected a number in [0, 1], got {args.obstacle_guidance}")
 
@@ -574,6 +603,8 @@ def main(argv: list[str] | None = None) -> int:
     planner, facts, resolved = _planner(args, options)
     args.route = args.route or facts.default_route  # as run: the journal header and the report's command say it
     replan = None
+    if facts.is_cube and args.batch_episodes > 1:
+        parser.error("--batch-episodes: only for maze models (a cube episode also calls Act between plans)")
     if facts.is_cube:
         try:
             check_fields(facts.state_indices, facts.state_fields)

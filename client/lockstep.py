@@ -9,15 +9,17 @@ running episode is waiting for a plan, their problems go into ``Planner.plan_bat
 distinct set of settings (replans of a plain plan use fewer chunks).
 
 Deterministic: episodes are dealt to workers round-robin in the order given, and each pass holds the next
-plan of every worker that still has episodes, in worker order, so that the same call computes the same
-batches. Each plan's noise comes from its own seed, as in a plan alone; what batching changes is float32
+plan of every worker that still has episodes, in worker order, so that the same jobs give the same
+batches (a resumed evaluation runs fewer jobs, so its batches, and its rounding, differ from an uninterrupted
+run's). Each plan's noise comes from its own seed, as in a plan alone; what batching changes is float32
 rounding (``Planner.plan_batch``), so an episode's outcome equals the one-at-a-time run's in distribution,
-not bit for bit. The time an episode waits for a plan includes its batch mates' simulation: plan latencies
-measured this way are not one plan's latency (``client.evaluate`` reports them as such).
+not bit for bit. The time an episode waits for a plan includes its batch mates' simulation, so the plan's
+latency is its pass's compute time (``PlanResult.timings``), which ``client.evaluate`` reports.
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -28,8 +30,9 @@ from compdiffuser.errors import PlanArgumentError
 from compdiffuser.types import PlanOptions
 
 
-class _Abandoned(Exception):
-    """Raised in a worker waiting for a plan once another worker has failed."""
+class _Abandoned(BaseException):
+    """Raised in a worker waiting for a plan once another worker (or the caller) has failed; a
+    ``BaseException`` so that an episode's own ``except Exception`` does not take it for its failure."""
 
 
 @dataclass
@@ -41,7 +44,8 @@ class _Request:
 
 
 class _WorkerPlanner:
-    """What one episode sees: ``plan`` with ``Planner.plan``'s signature, answered by the batch."""
+    """What one episode sees: ``plan(start, goal, options, seed=..., **overrides)`` as in ``Planner.plan``
+    (without its ``return_chunks`` and ``on_step``), answered by the batch."""
 
     reports_compute_time = True  # client.episodes records the pass's compute time, not the wait
 
@@ -81,14 +85,18 @@ class _Lockstep:
             raise answer
         return answer
 
-    def work(self, worker: int, jobs: list[tuple[int, Any]], run_one: Callable[[Any, Any], Any]) -> None:
+    def work(self, worker: int, jobs: list[tuple[int, Any]], run_one: Callable, resource: Callable) -> None:
         planner = _WorkerPlanner(self, worker)
         try:
-            for index, job in jobs:
-                result = run_one(planner, job)
-                with self.cond:
-                    self.finished.append((index, result))
-                    self.cond.notify_all()
+            with resource() as held:
+                for index, job in jobs:
+                    with self.cond:
+                        if self.error is not None:
+                            return
+                    result = run_one(planner, job, held)
+                    with self.cond:
+                        self.finished.append((index, result))
+                        self.cond.notify_all()
         except _Abandoned:
             pass
         except BaseException as error:  # handed to the calling thread, which raises it
@@ -117,16 +125,17 @@ class _Lockstep:
                 continue
             groups.setdefault(settings, []).append((worker, problem))
         for settings, members in groups.items():
+            self.passes += 1
             try:
                 plans = self.planner.plan_batch([problem for _, problem in members], settings)
             except PlanArgumentError:
                 plans = []
                 for _, problem in members:
+                    self.passes += 1
                     try:
                         plans.append(self.planner.plan_batch([problem], settings)[0])
                     except PlanArgumentError as error:
                         plans.append(error)
-            self.passes += 1
             self.batched_problems += len(members)
             answers.update((worker, plan) for (worker, _), plan in zip(members, plans, strict=True))
         return answers
@@ -135,24 +144,32 @@ class _Lockstep:
 def run_lockstep(
     planner,
     jobs: Iterable[Any],
-    run_one: Callable[[Any, Any], Any],
+    run_one: Callable[[Any, Any, Any], Any],
     on_result: Callable[[int, Any], None],
     workers: int,
+    *,
+    resource: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
+    on_finished: Callable[[int, Any], None] | None = None,
     idle_timeout: float = 600.0,
 ) -> dict[str, int]:
-    """Run ``run_one(plan_source, job)`` for every job, ``workers`` at a time, with every plan computed on
-    this thread in batches (module docstring). ``on_result(index, result)`` is called on this thread, in
-    the jobs' order, as results come in. A job that raises stops the others at their next plan and the
-    error is raised here. Returns the passes made and the problems they held."""
+    """Run ``run_one(plan_source, job, held)`` for every job, ``workers`` at a time, with every plan computed
+    on this thread in batches (module docstring). Each worker enters ``resource()`` once and passes what it
+    yields as ``held`` to each of its jobs (an env per worker). On this thread: ``on_finished(index, result)``
+    as each job finishes, in any order (a journal), and ``on_result(index, result)`` in the jobs' order.
+    A job that raises stops the others before their next plan or job; the results finished by then are
+    handed to ``on_finished`` and the error is raised here. Returns the ``plan_batch`` calls made and the
+    problems they held."""
     if workers < 1:
         raise ValueError(f"workers: expected at least 1, got {workers}")
     jobs = list(enumerate(jobs))
-    workers = max(1, min(workers, len(jobs)))
     if not jobs:
         return {"passes": 0, "problems": 0}
+    workers = min(workers, len(jobs))
     lockstep = _Lockstep(planner, workers)
     threads = [
-        threading.Thread(target=lockstep.work, args=(w, jobs[w::workers], run_one), name=f"episode-{w}", daemon=True)
+        threading.Thread(
+            target=lockstep.work, args=(w, jobs[w::workers], run_one, resource), name=f"episode-{w}", daemon=True
+        )
         for w in range(workers)
     ]
     for thread in threads:
@@ -160,48 +177,48 @@ def run_lockstep(
     pending: dict[int, Any] = {}
     next_index = 0
     cond = lockstep.cond
+
+    def ready() -> bool:
+        return bool(
+            lockstep.error is not None
+            or lockstep.finished
+            or lockstep.live == 0
+            or (lockstep.waiting and len(lockstep.waiting) == lockstep.live)
+        )
+
     try:
         while True:
             with cond:
-                ready = lambda: (  # noqa: E731
-                    lockstep.error is not None
-                    or lockstep.finished
-                    or lockstep.live == 0
-                    or (lockstep.waiting and len(lockstep.waiting) == lockstep.live)
-                )
                 if not cond.wait_for(ready, timeout=idle_timeout):
                     raise TimeoutError(f"no episode made progress for {idle_timeout:.0f} s")
-                if lockstep.error is not None:
-                    raise lockstep.error
                 finished, lockstep.finished = lockstep.finished, []
+                error = lockstep.error
                 batch = {}
-                if lockstep.waiting and len(lockstep.waiting) == lockstep.live:
+                if error is None and lockstep.waiting and len(lockstep.waiting) == lockstep.live:
                     batch, lockstep.waiting = lockstep.waiting, {}
                 done = lockstep.live == 0 and not batch
-            if batch:  # every running episode waits: compute outside the lock (workers only wait)
-                try:
-                    answers = lockstep.compute(batch)
-                except BaseException as error:
-                    with cond:
-                        lockstep.error = error
-                        cond.notify_all()
-                    raise
+            for index, result in finished:
+                if on_finished is not None:
+                    on_finished(index, result)
+                pending[index] = result
+            if error is not None:
+                raise error
+            if batch:  # every running episode waits for this thread: compute outside the lock
+                answers = lockstep.compute(batch)
                 with cond:
                     lockstep.answers.update(answers)
                     cond.notify_all()
-            for index, result in finished:
-                pending[index] = result
             while next_index in pending:
                 on_result(next_index, pending.pop(next_index))
                 next_index += 1
             if done and next_index == len(jobs):
                 break
-            if done and not finished:  # every worker gone, yet results are missing: a worker died
+            if done and not finished:  # every worker gone, yet results are missing: cannot happen
                 raise RuntimeError(f"episodes stopped after {next_index} of {len(jobs)} results")
     finally:
         with cond:
-            if lockstep.error is None and lockstep.live:
-                lockstep.error = _Abandoned()
+            if lockstep.live:  # stop the workers at their next plan or job, whatever ended this loop
+                lockstep.error = lockstep.error or _Abandoned()
             cond.notify_all()
         deadline = time.monotonic() + 30
         for thread in threads:

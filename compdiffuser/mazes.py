@@ -8,6 +8,7 @@ silently different maze.
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -208,12 +209,18 @@ def make_env(maze: str, *, terminate_at_goal: bool = True, max_episode_steps: in
     return gymnasium.make(spec.env_id, **kwargs)
 
 
+_GLOBAL_NUMPY = threading.RLock()  # one seeded block at a time: episodes may reset on several threads
+
+
 @contextlib.contextmanager
 def seeded_global_numpy(seed: int) -> Iterator[None]:
-    """OGBench's maze env draws reset noise from NumPy's *global* RNG; seed it for a block, restore it after."""
-    saved = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        yield
-    finally:
-        np.random.set_state(saved)
+    """OGBench's maze env draws reset noise from NumPy's *global* RNG; seed it for a block, restore it after.
+    The block holds a process-wide lock: two threads resetting at once (``client.lockstep``) would otherwise
+    draw from each other's seeds."""
+    with _GLOBAL_NUMPY:
+        saved = np.random.get_state()
+        np.random.seed(seed)
+        try:
+            yield
+        finally:
+            np.random.set_state(saved)

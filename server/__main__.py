@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     # The main thread waits in short slices, not in one blocking wait: the kernel may hand a process-wide
     # signal to any thread (a gRPC or PyTorch one), and CPython runs the Python handler only once the main
     # thread next executes bytecode — a main thread asleep in one long wait would never run it, and a
-    # SIGTERM or SIGHUP delivered that way would be lost (tests/test_operators.py sends them to each thread).
+    # SIGTERM or SIGHUP delivered that way would be lost (tests/test_operators.py sends them to a non-main thread).
     while not server.wait(timeout=SIGNAL_POLL_S):
         pass
     return 0

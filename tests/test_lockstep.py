@@ -1,15 +1,19 @@
 """Episodes side by side with their plans batched (client.lockstep), on a tiny real model and real MuJoCo
 episodes: the same plans as one at a time (to float32 rounding), deterministic, errors where they belong."""
 
+import contextlib
 import json
+import sys
 import threading
 
 import numpy as np
 import pytest
 
 from client import evaluate
+from client.episodes import run_episode
 from client.lockstep import run_lockstep
 from compdiffuser.errors import PlanArgumentError
+from compdiffuser.mazes import make_env
 from compdiffuser.planner import Planner
 
 START, GOAL = [1.0, 1.0], [6.0, 6.0]
@@ -27,7 +31,7 @@ def counting(planner: Planner) -> list[tuple[int, object, str]]:
     return passes
 
 
-def two_plans(source, job):
+def two_plans(source, job, held=None):
     """An episode in miniature: a plan, then a replan with fewer chunks from its midpoint."""
     offset, seed = job
     start = np.asarray(START) + offset
@@ -79,22 +83,30 @@ def test_results_come_in_job_order_and_runs_repeat_exactly(model_dir):
 def test_a_failing_episode_stops_the_others_and_is_raised(model_dir):
     planner = Planner.load(model_dir)
 
-    def sometimes_fails(source, job):
+    def sometimes_fails(source, job, held):
         if job == 2:
             raise ValueError("episode 2 broke")
         return two_plans(source, (0.0, job))
 
-    seen = []
+    seen, finished = [], []
     with pytest.raises(ValueError, match="episode 2 broke"):
-        run_lockstep(planner, range(6), sometimes_fails, lambda i, r: seen.append(i), workers=3)
-    assert 2 not in seen and all(i < 2 for i in seen)  # results after the failed one are never reported
+        run_lockstep(
+            planner,
+            range(6),
+            sometimes_fails,
+            lambda i, r: seen.append(i),
+            workers=3,
+            on_finished=lambda i, r: finished.append(i),
+        )
+    assert 2 not in seen and all(i < 2 for i in seen)  # in order: nothing after the failed one
+    assert set(seen) <= set(finished) and 2 not in finished  # every finished episode reached on_finished
     assert not [t for t in threading.enumerate() if t.name.startswith("episode-")]  # no worker left behind
 
 
 def test_a_bad_request_gets_its_own_error_and_its_batch_mates_their_plans(model_dir):
     planner = Planner.load(model_dir)
 
-    def one_plan(source, job):
+    def one_plan(source, job, held):
         start = [1.0, 1.0, 1.0] if job == 1 else START  # job 1: a state of the wrong size
         try:
             return source.plan(start, GOAL, num_chunks=2, denoise_steps=1, num_candidates=1, seed=job)
@@ -107,7 +119,7 @@ def test_a_bad_request_gets_its_own_error_and_its_batch_mates_their_plans(model_
     assert results[0].trajectory.shape[1] == 2 and results[2].trajectory.shape[1] == 2
 
 
-def test_evaluate_with_batched_episodes(model_dir, tmp_path):
+def test_evaluate_with_batched_episodes(model_dir, tmp_path, capsys):
     args = ["--model", str(model_dir), "--num-candidates", "2", "--denoise-steps", "2", "--seeds", "0", "1"]
     args += ["--tasks", "1", "3", "--episodes-per-task", "2", "--max-replans", "3", "--no-progress"]
     reports = {}
@@ -124,8 +136,13 @@ def test_evaluate_with_batched_episodes(model_dir, tmp_path):
     assert three["plan_latency_p50_s"] > 0
     assert "--batch-episodes 3" in three["command"]
 
-    with pytest.raises(SystemExit, match="at least 1"):
-        evaluate.main([*args, "--batch-episodes", "0"])
+    for bad, why in (
+        (["--batch-episodes", "0"], "expected at least 1, got 0"),
+        (["--batch-episodes", "2", "--target", "localhost:1"], "in-process"),
+    ):
+        with pytest.raises(SystemExit):
+            evaluate.main([*args, *bad])
+        assert why in capsys.readouterr().err
 
 
 def test_a_stopped_batched_evaluation_resumes(model_dir, tmp_path, monkeypatch):
@@ -157,4 +174,40 @@ def test_a_stopped_batched_evaluation_resumes(model_dir, tmp_path, monkeypatch):
     report = json.loads(out.read_text())
     order = [(e["seed"], e["task"], e["episode"]) for e in report["episodes"]]
     assert order == [(s, t, e) for s in (0, 1) for t in (1, 3) for e in (0, 1)]
-    assert report["episodes"][: len(kept)] == [k["record"] for k in kept]
+    # The journal holds episodes as they finished (any order); the report, in order, has them unchanged.
+    by_key = {(e["seed"], e["task"], e["episode"]): e for e in report["episodes"]}
+    assert all(by_key[k["record"]["seed"], k["record"]["task"], k["record"]["episode"]] == k["record"] for k in kept)
+
+
+def test_episodes_on_several_threads_reset_exactly_as_one_at_a_time(model_dir):
+    """OGBench draws an episode's start and goal noise from NumPy's global RNG; episodes resetting on
+    several threads at once must each get their own seed's noise (compdiffuser.mazes.seeded_global_numpy)."""
+    planner = Planner.load(model_dir)
+    jobs = [(task, 1000 + 17 * task + i) for task in (1, 2, 3) for i in range(3)]
+
+    def episode(source, job, env):
+        task, seed = job
+        return run_episode(source, "medium", task, seed, num_candidates=1, denoise_steps=1, env=env, max_steps=5)
+
+    with contextlib.ExitStack() as stack:
+        env = stack.enter_context(env_for("medium"))
+        alone = [episode(planner, job, env) for job in jobs]
+    together = {}
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as possible: resets overlap, as they may on a busy machine
+    try:
+        run_lockstep(planner, jobs, episode, together.__setitem__, workers=9, resource=lambda: env_for("medium"))
+    finally:
+        sys.setswitchinterval(interval)
+    for i, result in enumerate(alone):
+        np.testing.assert_array_equal(result.start, together[i].start)
+        np.testing.assert_array_equal(result.goal, together[i].goal)
+
+
+@contextlib.contextmanager
+def env_for(maze: str):
+    env = make_env(maze)
+    try:
+        yield env
+    finally:
+        env.close()

@@ -78,6 +78,20 @@ def _signal_a_thread(pid: int, tid: int, signum: int) -> None:
         raise OSError(ctypes.get_errno(), f"tgkill({pid}, {tid}, {signum})")
 
 
+def _threads_taking(pid: int, *signums: int) -> list[int]:
+    """The process's threads other than its main one that block none of ``signums``, oldest first (the
+    long-lived ones: a gRPC poller or a compute thread, not a short-lived worker)."""
+    taking = []
+    for tid in sorted(int(t) for t in os.listdir(f"/proc/{pid}/task")):
+        if tid == pid:
+            continue
+        status = Path(f"/proc/{pid}/task/{tid}/status").read_text()
+        blocked = int(next(line.split()[1] for line in status.splitlines() if line.startswith("SigBlk:")), 16)
+        if not any(blocked >> (signum - 1) & 1 for signum in signums):
+            taking.append(tid)
+    return taking
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread signals via tgkill (Linux)")
 def test_signals_delivered_to_any_thread_are_handled(tmp_path):
     """The kernel hands a process-wide signal to any thread that does not block it; the server must act
@@ -90,16 +104,16 @@ def test_signals_delivered_to_any_thread_are_handled(tmp_path):
         ServerProcess(models, metrics_port=None) as server,
         PlannerClient(server.target, model="tiny", retries=0, timeout=60) as client,
     ):
-        threads = sorted(int(t) for t in os.listdir(f"/proc/{server.pid}/task") if int(t) != server.pid)
+        threads = _threads_taking(server.pid, signal.SIGHUP, signal.SIGTERM)
         assert threads, "the server runs its gRPC and compute work on threads besides the main one"
         shutil.copytree(complete, models / "tiny" / "v2")
-        _signal_a_thread(server.pid, threads[-1], signal.SIGHUP)
+        _signal_a_thread(server.pid, threads[0], signal.SIGHUP)
         deadline = time.monotonic() + 30
         while versions_served(client) != ["tiny/v2"] and time.monotonic() < deadline:
             time.sleep(0.1)
         assert versions_served(client) == ["tiny/v2"]
 
-        _signal_a_thread(server.pid, threads[0], signal.SIGTERM)
+        _signal_a_thread(server.pid, threads[0], signal.SIGTERM)  # one thread: a second SIGTERM exits at once
         assert server.process.wait(timeout=30) == 0, server.log_tail()
 
 
