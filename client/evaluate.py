@@ -19,8 +19,8 @@ removed once the report is written; a journal written with other settings is ref
 
 ``--batch-episodes K`` (an in-process maze model) runs K episodes side by side, each on its own thread and
 env, and computes their plans together on the main thread (``client.lockstep``): the autoregressive modes,
-whose calls are small, run 1.8x faster with K = 8 on giant (8 plans in 20.4 s against 4.6 s for one, 2
-cores). The same command gives the same report (a resumed one batches its remaining episodes differently);
+whose calls are small, gain most (``python -m bench.batched_episodes``: giant's 8 first plans in one pass
+give 2.2x the plans per second of one; results/bench/batched_episodes.txt). The same command gives the same report (a resumed one batches its remaining episodes differently);
 against K = 1 the outcomes are equal in distribution, not bit for bit (float32 rounding of batched kernels),
 and the plan latencies are the passes' compute times, so time single plans with ``bench.plan_latency``.
 """
@@ -506,7 +506,7 @@ def _parser() -> argparse.ArgumentParser:
         default=1,
         metavar="K",
         help="run K episodes side by side and compute their plans in batched passes (in-process maze models; "
-        "giant autoregressive: 1.8x faster with K=8 on 2 cores; outcomes equal in distribution, not bit for bit, "
+        "see python -m bench.batched_episodes for the gain; outcomes equal in distribution, not bit for bit, "
         "and plan latencies are the passes' compute times; client.lockstep)",
     )
     parser.add_argument("--no-progress", action="store_true")
