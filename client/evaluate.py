@@ -20,7 +20,8 @@ removed once the report is written; a journal written with other settings is ref
 ``--batch-episodes K`` (an in-process maze model) runs K episodes side by side, each on its own thread and
 env, and computes their plans together on the main thread (``client.lockstep``): the autoregressive modes,
 whose calls are small, gain most (``python -m bench.batched_episodes``: giant's 8 first plans in one pass
-give 2.2x the plans per second of one; results/bench/batched_episodes.txt). The same command gives the same report (a resumed one batches its remaining episodes differently);
+give 2.2x the plans per second of one; results/bench/batched_episodes.txt). The same command gives the
+same report (a resumed one batches its remaining episodes differently);
 against K = 1 the outcomes are equal in distribution, not bit for bit (float32 rounding of batched kernels),
 and the plan latencies are the passes' compute times, so time single plans with ``bench.plan_latency``.
 """
