@@ -7,6 +7,7 @@ import pytest
 from conftest import build_model_dir
 
 from bench import (
+    batched_episodes,
     denoiser_parts,
     forward_backends,
     plan_latency,
@@ -202,3 +203,14 @@ def test_fairness_runs_both_scenes(tmp_path):
     report = json.loads(out.read_text())
     assert report["flood"]["flooder"]["shed"] > 0 and not report["flood"]["polite_errors"]
     assert report["greedy"]["greedy"].startswith("DEADLINE_EXCEEDED") and not report["greedy"]["polite_errors"]
+
+
+def test_batched_episodes_runs_one_and_k_plans_in_one_pass(tmp_path, capsys):
+    model = build_model_dir(tmp_path / "models")
+    out = tmp_path / "batched.json"
+    args = ["--model", str(model), "--mode", "autoregressive", "-k", "3", "--repeats", "2", "--json", str(out)]
+    assert batched_episodes.main(args) == 0
+    report = json.loads(out.read_text())
+    assert set(report["seconds"]) == {"1", "3"} and all(len(s) == 2 for s in report["seconds"].values())
+    assert report["rates"]["3"] > 0 and report["rates"]["1"] > 0 and "autoregressive" in report["settings"]
+    assert "headline: 3 plans in one pass give" in capsys.readouterr().out
