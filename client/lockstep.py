@@ -110,11 +110,12 @@ class _Lockstep:
 
     # ---------------------------------------------------------------- compute side
     def compute(self, requests: dict[int, _Request]) -> dict[int, Any]:
-        """One pass per distinct settings over the waiting workers' problems, in worker order. A request
-        that fails validation gets its own error; so does each problem of a pass that the route graph
-        refuses (the pass is retried one problem at a time)."""
+        """One pass per distinct ``Planner.batch_key`` over the waiting workers' problems, in worker order
+        (plain composition: plans with different chunk counts share a pass). A request that fails validation
+        gets its own error; so does each problem of a pass that the route graph refuses (the pass is retried
+        one problem at a time)."""
         answers: dict[int, Any] = {}
-        groups: dict[Any, list[tuple[int, Any]]] = {}
+        groups: dict[Any, list[tuple[int, Any, Any]]] = {}
         for worker in sorted(requests):
             request = requests[worker]
             try:
@@ -123,21 +124,21 @@ class _Lockstep:
             except PlanArgumentError as error:
                 answers[worker] = error
                 continue
-            groups.setdefault(settings, []).append((worker, problem))
-        for settings, members in groups.items():
+            groups.setdefault(self.planner.batch_key(settings), []).append((worker, problem, settings))
+        for members in groups.values():
             self.passes += 1
             try:
-                plans = self.planner.plan_batch([problem for _, problem in members], settings)
+                plans = self.planner.plan_batch([problem for _, problem, _ in members], [s for *_, s in members])
             except PlanArgumentError:
                 plans = []
-                for _, problem in members:
+                for _, problem, settings in members:
                     self.passes += 1
                     try:
                         plans.append(self.planner.plan_batch([problem], settings)[0])
                     except PlanArgumentError as error:
                         plans.append(error)
             self.batched_problems += len(members)
-            answers.update((worker, plan) for (worker, _), plan in zip(members, plans, strict=True))
+            answers.update((worker, plan) for (worker, _, _), plan in zip(members, plans, strict=True))
         return answers
 
 

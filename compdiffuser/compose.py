@@ -18,7 +18,7 @@ goals), which is how the service batches requests.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 
@@ -40,25 +40,44 @@ DDIM update, e.g. ``compdiffuser.obstacles`` guidance."""
 def _chunk_conditions(
     chunks: list[torch.Tensor], k: int, overlap: int, start_level: int, end_level: int, use_overlaps: bool
 ) -> ChunkConditions:
-    """Conditions of chunk k: inpainted start (k = 0) or the previous chunk's tail, inpainted goal
-    (k = n-1) or the next chunk's head. With ``use_overlaps=False`` middle sides stay unconditioned."""
-    n = len(chunks)
+    """Conditions of chunk k: inpainted start (k = 0) or the previous chunk's tail, inpainted goal (the
+    row's last chunk) or the next chunk's head. With ``use_overlaps=False`` middle sides stay unconditioned.
+
+    Rows may have different chunk counts (``compose``): they are sorted by count, most first, so chunk k
+    holds the first rows of chunk k - 1 and the rows of chunk k beyond chunk k + 1's are at their last."""
     rows, horizon, dim = chunks[k].shape
-    first, last = k == 0, k == n - 1
-    zeros = chunks[k].new_zeros(rows, overlap, dim)
+    next_rows = chunks[k + 1].shape[0] if k + 1 < len(chunks) else 0
+    first = k == 0
     device = chunks[k].device
-    start_overlap = zeros if first else chunks[k - 1][:, horizon - overlap :]
-    end_overlap = zeros if last else chunks[k + 1][:, :overlap]
+    zeros = chunks[k].new_zeros(rows, overlap, dim)
+    start_overlap = zeros if first else chunks[k - 1][:rows, horizon - overlap :]
+    if next_rows == rows:
+        end_overlap = chunks[k + 1][:, :overlap]
+    elif next_rows == 0:
+        end_overlap = zeros
+    else:
+        end_overlap = torch.cat([chunks[k + 1][:, :overlap], zeros[next_rows:]])
+    last = torch.arange(rows, device=device) >= next_rows
     return ChunkConditions(
         start_overlap=start_overlap,
         start_t=torch.full((rows,), start_level, dtype=torch.long, device=device),
         use_start=torch.full((rows,), use_overlaps and not first, device=device),
         end_overlap=end_overlap,
         end_t=torch.full((rows,), end_level, dtype=torch.long, device=device),
-        use_end=torch.full((rows,), use_overlaps and not last, device=device),
+        use_end=~last if use_overlaps else torch.zeros(rows, dtype=torch.bool, device=device),
         start_inpainted=torch.full((rows,), first, device=device),
-        end_inpainted=torch.full((rows,), last, device=device),
+        end_inpainted=last,
     )
+
+
+def chunk_counts(num_chunks: int | Sequence[int] | torch.Tensor, rows: int) -> torch.Tensor:
+    """Every row's chunk count (rows,) from one count for all rows or one per row, checked."""
+    counts = torch.as_tensor(num_chunks, dtype=torch.long).flatten()
+    if counts.numel() == 1:
+        counts = counts.expand(rows)
+    if counts.numel() != rows or bool((counts < 1).any()):
+        raise ValueError(f"num_chunks: expected a count >= 1, or one per row ({rows}), got {num_chunks!r}")
+    return counts
 
 
 def compose(
@@ -66,7 +85,7 @@ def compose(
     sampler: DDIMSampler,
     starts: torch.Tensor,
     goals: torch.Tensor,
-    num_chunks: int,
+    num_chunks: int | Sequence[int] | torch.Tensor,
     mode: Mode | str,
     denoise_steps: int,
     noise: torch.Tensor,
@@ -74,27 +93,38 @@ def compose(
     on_step: StepHook | None = None,
     refine_x0: X0Refiner | None = None,
 ) -> torch.Tensor:
-    """Sample ``num_chunks`` mutually conditioned chunks for every row.
+    """Sample mutually conditioned chunks for every row: ``num_chunks`` for all rows, or one count per row
+    (rows with different counts share every network call, so problems that differ only in their chunk
+    count batch into one pass; a row's result is what it would be alone, up to float rounding).
 
-    starts, goals: (rows, dim) normalized; noise: (num_chunks, rows, horizon, dim) initial samples.
-    ``refine_x0``, if given, corrects every x0 estimate before its DDIM update.
-    Returns (num_chunks, rows, horizon, dim) normalized, with the start and goal written exactly at the
-    first frame of chunk 0 and the last frame of chunk n-1.
+    starts, goals: (rows, dim) normalized; noise: (max count, rows, horizon, dim) initial samples (a row
+    uses the first entries of its count). ``refine_x0``, if given, corrects every x0 estimate before its DDIM
+    update. Returns (max count, rows, horizon, dim) normalized, with the start written exactly at the first
+    frame of chunk 0 and the goal at the last frame of each row's last chunk; a row's chunks beyond its count
+    are zero.
     """
     if mode not in _MODE_STEPS:
         raise ValueError(f"mode: expected one of {[m.value for m in MODES]}, got {mode!r}")
-    n = num_chunks
-    if noise.shape[:2] != (n, starts.shape[0]):
-        raise ValueError(f"noise: expected shape ({n}, {starts.shape[0]}, H, D), got {tuple(noise.shape)}")
+    rows = starts.shape[0]
+    counts = chunk_counts(num_chunks, rows)
+    n = int(counts.max()) if rows else 1
+    if noise.shape[:2] != (n, rows):
+        raise ValueError(f"noise: expected shape ({n}, {rows}, H, D), got {tuple(noise.shape)}")
+    ragged = bool((counts != n).any())
+    order = None
+    if ragged:  # most chunks first: chunk k then holds a prefix of the rows
+        order = torch.sort(counts, descending=True, stable=True).indices
+        counts, starts, goals, noise = counts[order], starts[order], goals[order], noise[:, order]
+    sizes = [int((counts > k).sum()) for k in range(n)] + [0]  # rows that have chunk k
     overlap = model.overlap
-    chunks = [noise[k].clone() for k in range(n)]
+    chunks = [noise[k, : sizes[k]].clone() for k in range(n)]
     schedule_pairs = sampler.timesteps(denoise_steps)
 
     def inpaint(k: int, x: torch.Tensor) -> torch.Tensor:
         if k == 0:
             x[:, 0] = starts
-        if k == n - 1:
-            x[:, -1] = goals
+        ending = slice(sizes[k + 1], sizes[k])  # the rows whose last chunk this is
+        x[ending, -1] = goals[ending]
         return x
 
     def update(indices: list[int], conditions: list[ChunkConditions], t: int, t_prev: int, guided: bool):
@@ -107,7 +137,7 @@ def compose(
             x0 = model(x_in, t_vec, cond).clamp(-1.0, 1.0)
         if refine_x0 is not None:
             x0 = refine_x0(x0)
-        updated = sampler.step(x_in, x0, t, t_prev).split(starts.shape[0])
+        updated = sampler.step(x_in, x0, t, t_prev).split([sizes[k] for k in indices])
         for k, x in zip(indices, updated, strict=True):
             chunks[k] = x
 
@@ -117,10 +147,17 @@ def compose(
             on_step(index, len(schedule_pairs))
         step_all(chunks, overlap, update, t, t_prev)
 
-    out = torch.stack(chunks)
+    if not ragged:
+        out = torch.stack(chunks)
+        out[0, :, 0] = starts
+        out[-1, :, -1] = goals
+        return out
+    out = noise.new_zeros(noise.shape)
+    for k, chunk in enumerate(chunks):
+        out[k, : sizes[k]] = chunk
     out[0, :, 0] = starts
-    out[-1, :, -1] = goals
-    return out
+    out[counts - 1, torch.arange(rows), -1] = goals
+    return out[:, torch.argsort(order)]
 
 
 # One denoising step of every chunk, per mode: (chunks, overlap, update, t, t_prev). ``update(indices,
@@ -145,11 +182,16 @@ def _step_backward_autoregressive(chunks, overlap, update, t, t_prev) -> None:
 
 def _step_gsc(chunks, overlap, update, t, t_prev) -> None:
     n = len(chunks)
-    if n > 2:  # average the overlapping frames' estimates (GSC), then denoise unconditioned
-        for k in range(n - 1):
-            mean = 0.5 * (chunks[k][:, -overlap:] + chunks[k + 1][:, :overlap])
-            chunks[k][:, -overlap:] = mean
-            chunks[k + 1][:, :overlap] = mean
+    # Average the overlapping frames' estimates (GSC; only for rows of more than 2 chunks, as the reference
+    # does), then denoise unconditioned. Rows are sorted by chunk count: those of chunk k + 1 are a prefix.
+    averaged = chunks[2].shape[0] if n > 2 else 0  # the rows with more than 2 chunks
+    for k in range(n - 1):
+        m = min(averaged, chunks[k + 1].shape[0])
+        if m == 0:
+            break
+        mean = 0.5 * (chunks[k][:m, -overlap:] + chunks[k + 1][:m, :overlap])
+        chunks[k][:m, -overlap:] = mean
+        chunks[k + 1][:m, :overlap] = mean
     update(list(range(n)), [_chunk_conditions(chunks, k, overlap, t, t, False) for k in range(n)], t, t_prev, False)
 
 

@@ -17,7 +17,7 @@ import logging
 import secrets
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -501,15 +501,27 @@ class Planner:
         raw = self._numpy_invdyn(*(self.normalizer.normalize(r) for r in rows))
         return np.clip(raw, -1.0, 1.0).astype(np.float32)
 
+    def batch_key(self, settings: PlanSettings) -> PlanSettings:
+        """What problems must share to be planned in one ``plan_batch`` pass. Plain composition with a chunk
+        model batches problems whose chunk counts and candidate counts differ (their chunks are rows of the
+        same network calls, ``compose``): a controller that replans with fewer chunks as it nears its goal
+        still shares a pass with the others. Everything else needs equal settings."""
+        if self.architecture.composes and settings.route == Route.OFF:
+            return replace(settings, num_chunks=0, num_candidates=0)
+        return settings
+
     @torch.inference_mode()
     def plan_batch(
         self,
         problems: list[Problem],
-        settings: PlanSettings,
+        settings: PlanSettings | Sequence[PlanSettings],
         return_chunks: bool = True,
         on_step: StepHook | None = None,
     ) -> list[PlanResult]:
         """Plan several validated problems in one batched sampling pass (their candidates side by side).
+
+        ``settings`` holds for every problem, or is one per problem; those must share their ``batch_key``
+        (``ValueError`` otherwise).
 
         Each problem's noise comes from its own seed, so its plan does not depend on its batch mates beyond
         float32 rounding (batched kernels sum in another order; the guided denoising steps amplify that to
@@ -519,12 +531,20 @@ class Planner:
         admission, one request at a time, so a batch never meets one).
         """
         PLANNING_THREADS.note()
+        per = [settings] * len(problems) if isinstance(settings, PlanSettings) else list(settings)
+        if len(per) != len(problems):
+            raise ValueError(f"settings: expected one per problem ({len(problems)}), got {len(per)}")
+        keys = {self.batch_key(s) for s in per}
+        if len(keys) > 1:
+            raise ValueError(f"settings: problems of one pass must share their batch_key, got {sorted(map(str, keys))}")
         timings: dict[str, float] = dict.fromkeys(TIMING_KEYS, 0.0)
         began = time.perf_counter()
-        if settings.route == Route.OFF:
-            chosen = self._plan_plain(problems, settings, on_step, timings)
+        if not problems:
+            return []
+        if per[0].route == Route.OFF:
+            chosen = self._plan_plain(problems, per, on_step, timings)
         else:
-            chosen = self._plan_routes(problems, settings, on_step, timings)
+            chosen = self._plan_routes(problems, per[0], on_step, timings)
         ranked = time.perf_counter()
 
         # Inverse dynamics on every consecutive frame pair of every plan, in one call (plans may differ in length).
@@ -557,7 +577,7 @@ class Planner:
                 guidance_weight=settings.guidance_weight,
                 batch_size=len(problems),
             )
-            for i, (problem, c) in enumerate(zip(problems, chosen, strict=True))
+            for i, (problem, c, settings) in enumerate(zip(problems, chosen, per, strict=True))
         ]
 
     def _sample(
@@ -567,9 +587,11 @@ class Planner:
         noise: torch.Tensor,
         settings: PlanSettings,
         on_step: StepHook | None,
+        counts: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """One denoising pass over rows of world-unit ``starts``/``goals`` (rows, D), the candidates already
-        repeated; returns world-unit chunks (n, rows, H, D) with the endpoints written exactly."""
+        repeated, with ``settings.num_chunks`` chunks or ``counts`` per row; returns world-unit chunks
+        (n, rows, H, D) with the endpoints written exactly."""
         device = self.device
         starts_n, goals_n = self.normalizer.normalize(starts).to(device), self.normalizer.normalize(goals).to(device)
         refine = self._obstacle_refiner(settings.obstacle_guidance) if settings.obstacle_guidance > 0 else None
@@ -578,7 +600,7 @@ class Planner:
             self.sampler,
             starts_n,
             goals_n,
-            settings.num_chunks,
+            settings.num_chunks if counts is None else counts,
             settings.mode,
             settings.denoise_steps,
             noise.to(device),
@@ -589,28 +611,45 @@ class Planner:
         world = self.normalizer.unnormalize(samples.cpu())
         # The normalize/unnormalize round trip moves the endpoints by float rounding; put them back exactly.
         world[0, :, 0] = starts
-        world[-1, :, -1] = goals
+        if counts is None:
+            world[-1, :, -1] = goals
+        else:
+            world[counts - 1, torch.arange(len(counts)), -1] = goals
         return world
 
-    def _plan_plain(self, problems, settings: PlanSettings, on_step, timings: dict) -> list[_Chosen]:
-        """Plain composition (the method as published): n chunks from start to goal, ranked by junctions."""
-        n, c, dim = settings.num_chunks, settings.num_candidates, self.state_dim
+    def _plan_plain(self, problems, per: list[PlanSettings], on_step, timings: dict) -> list[_Chosen]:
+        """Plain composition (the method as published): n chunks from start to goal, ranked by junctions.
+        Problems may differ in chunks and candidates (``per``: their settings; ``batch_key`` equal)."""
+        settings, dim = per[0], self.state_dim
+        ns, cs = [s.num_chunks for s in per], [s.num_candidates for s in per]
         began = time.perf_counter()
         starts = torch.as_tensor(np.stack([p.start for p in problems]), dtype=torch.float32)
         goals = torch.as_tensor(np.stack([p.goal for p in problems]), dtype=torch.float32)
+        repeats = torch.as_tensor(cs)
         monolithic = not self.architecture.composes  # one sample: no junctions to rank or blend
-        if monolithic:
-            horizon = self.plan_length(n)
-            noise = torch.cat([self._noise(p.seed, (c, horizon, dim)) for p in problems])
+        counts = None
+        if monolithic:  # batch_key: every problem has the same settings
+            horizon = self.plan_length(settings.num_chunks)
+            noise = torch.cat([self._noise(p.seed, (c, horizon, dim)) for p, c in zip(problems, cs, strict=True)])
         else:
-            horizon = self.geometry.horizon
-            noise = torch.cat([self._noise(p.seed, (n, c, horizon, dim)) for p in problems], dim=1)
-        samples = self._sample(starts.repeat_interleave(c, 0), goals.repeat_interleave(c, 0), noise, settings, on_step)
+            horizon, top = self.geometry.horizon, max(ns)
+            noise = torch.cat(
+                [
+                    torch.cat([self._noise(p.seed, (n, c, horizon, dim)), torch.zeros(top - n, c, horizon, dim)])
+                    for p, n, c in zip(problems, ns, cs, strict=True)
+                ],
+                dim=1,
+            )
+            if len(set(ns)) > 1:
+                counts = torch.as_tensor(ns).repeat_interleave(repeats)
+        world = self._sample(
+            starts.repeat_interleave(repeats, 0), goals.repeat_interleave(repeats, 0), noise, settings, on_step, counts
+        )
         timings["sample_s"] = time.perf_counter() - began
-        world = samples.view(samples.shape[0], len(problems), c, horizon, dim)
-        chosen = []
-        for index in range(len(problems)):
-            chunks = world[:, index]  # (n, candidates, H, D)
+        chosen, first = [], 0
+        for n, c in zip(ns, cs, strict=True):
+            chunks = world[: 1 if monolithic else n, first : first + c]  # (n, candidates, H, D)
+            first += c
             scores = torch.zeros(c) if monolithic else junction_scores(chunks, self.geometry.overlap)
             if settings.obstacle_guidance > 0:  # map-aware ranking looks at every candidate's merged plan
                 merged = chunks[0] if monolithic else self._merge(chunks)

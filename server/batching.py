@@ -2,8 +2,9 @@
 
 Admitted requests wait in one bounded queue (overflow is refused at once). One compute thread takes the
 oldest request, waits up to the batch window for more requests with the same model version and settings
-(at most ``max_batch`` requests and ``max_batch_candidates`` candidates in all; the wait ends as soon as
-as many are in as were answered with those settings since their last batch, so a lone caller never
+(``Planner.batch_key``: plain composition also batches requests that differ only in chunk and candidate
+counts; at most ``max_batch`` requests and ``max_batch_candidates`` candidates in all; the wait ends as soon
+as as many are in as were answered with those settings since their last batch, so a lone caller never
 waits), and plans them in one batched denoising pass; each request keeps its own seed, result and error.
 A caller who leaves — cancels or runs out of deadline — is withdrawn at once if still queued (its slot is
 freed), and between denoising steps a running batch drops such requests and stops computing when none is
@@ -65,7 +66,9 @@ class PendingPlan:
         return self.future.done()
 
     def key(self) -> tuple:
-        return (id(self.model), self.settings)
+        """Requests with equal keys can share one pass: the same model version and ``Planner.batch_key`` (plain
+        composition batches different chunk and candidate counts together)."""
+        return (id(self.model), self.model.planner.batch_key(self.settings))
 
     def leave(self, deadline_passed: bool) -> None:
         """The RPC ended on the caller's side (cancelled, or its deadline passed)."""
@@ -294,7 +297,7 @@ class Batcher:
         try:
             results = model.planner.plan_batch(
                 [p.problem for p in live],
-                settings,
+                [p.settings for p in live],
                 return_chunks=any(p.return_chunks for p in live),
                 on_step=between_steps,
             )

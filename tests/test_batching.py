@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 
+import numpy as np
 import pytest
 from conftest import build_model_dir
 
@@ -120,3 +121,45 @@ def test_the_window_closes_early_for_a_lone_caller_and_for_callers_who_are_all_b
         assert 0.2 < first.started - first.enqueued < 1.5  # ... and no longer (the window is 2 s)
     finally:
         batcher.stop()
+
+
+def test_requests_that_differ_in_chunks_share_a_batch_and_other_settings_do_not(tmp_path):
+    """A controller replanning with fewer chunks near its goal still batches with the others (plain
+    composition: ``Planner.batch_key``); another mode waits for its own batch. Each answer is its own plan."""
+    from server.batching import PendingPlan
+    from server.repository import ServedModel
+
+    model = ServedModel(Planner.load(build_model_dir(tmp_path)), tmp_path)
+    planner = model.planner
+    batcher = Batcher(ServiceMetrics(), queue_size=8, window_s=0.5, max_batch=8, max_batch_candidates=64)
+    shapes = [(3, "parallel", 2), (1, "parallel", 3), (2, "parallel", 2), (2, "gsc", 2)]  # chunks, mode, candidates
+    pending = [
+        PendingPlan(
+            model,
+            planner.problem([0.0, 0.0], [20.0, 20.0], seed),
+            planner.settings(num_chunks=n, mode=mode, num_candidates=c, denoise_steps=2),
+            return_chunks=False,
+            request_id=f"r{seed}",
+        )
+        for seed, (n, mode, c) in enumerate(shapes)
+    ]
+    try:
+        hold = threading.Event()
+        held = threading.Thread(target=batcher.run, args=(hold.wait,))  # all four are queued before a batch
+        held.start()
+        for p in pending:
+            batcher.submit(p)
+        hold.set()
+        held.join()
+        results = [p.future.result(timeout=30) for p in pending]
+    finally:
+        batcher.stop()
+    assert [p.batch_size for p in pending] == [3, 3, 3, 1]
+    for p, result in zip(pending, results, strict=True):
+        alone = planner.plan_batch([p.problem], p.settings)[0]
+        assert (result.num_chunks, result.mode, result.num_candidates) == (
+            p.settings.num_chunks,
+            p.settings.mode,
+            p.settings.num_candidates,
+        )
+        np.testing.assert_allclose(result.trajectory, alone.trajectory, atol=1e-3)

@@ -13,6 +13,7 @@ from compdiffuser.compose import (
     rank_candidates,
 )
 from compdiffuser.diffusion import DDIMSampler, NoiseSchedule
+from compdiffuser.types import Mode
 
 SAMPLER = DDIMSampler(NoiseSchedule())
 STEP = HORIZON - OVERLAP
@@ -178,3 +179,36 @@ def test_unknown_mode_and_bad_noise_are_refused():
             2,
             torch.zeros(2, 2, HORIZON, 2),
         )
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_rows_with_different_chunk_counts_compose_as_each_alone(mode):
+    """Problems that differ only in their chunk count share every network call; each row's chunks are the
+    ones it gets alone (float64: bit for bit up to batched-kernel rounding), its goal at its own last chunk."""
+    model = tiny_denoiser().double()
+    counts = [2, 5, 1, 3, 5, 3]  # unsorted on purpose: compose sorts and restores the rows
+    rows, top = len(counts), max(counts)
+    g = torch.Generator().manual_seed(3)
+    starts = (torch.rand(rows, 2, generator=g) - 0.5).double()
+    goals = (torch.rand(rows, 2, generator=g) - 0.5).double()
+    noise = torch.randn(top, rows, HORIZON, 2, generator=g).double()
+    spy = SpyDenoiser()
+    spy.inner = model
+    with torch.no_grad():
+        together = compose(spy, SAMPLER, starts, goals, counts, mode, 4, noise)
+        for r, n in enumerate(counts):
+            alone = compose(model, SAMPLER, starts[r : r + 1], goals[r : r + 1], n, mode, 4, noise[:n, r : r + 1])
+            torch.testing.assert_close(together[:n, r : r + 1], alone, rtol=0, atol=1e-9)
+            assert torch.all(together[n:, r] == 0)
+            assert torch.equal(together[n - 1, r, -1], goals[r]) and torch.equal(together[0, r, 0], starts[r])
+    # one call per step (parallel, GSC) or per chunk position and step (autoregressive), as for equal counts
+    per_step = 1 if Mode(mode) in (Mode.PARALLEL, Mode.GSC) else top
+    assert len(spy.calls) == 4 * per_step
+
+
+def test_chunk_counts_are_checked():
+    starts = torch.zeros(2, 2)
+    with pytest.raises(ValueError, match="num_chunks"):
+        compose(tiny_denoiser(), SAMPLER, starts, starts, [2, 0], "parallel", 2, torch.zeros(2, 2, HORIZON, 2))
+    with pytest.raises(ValueError, match="num_chunks"):
+        compose(tiny_denoiser(), SAMPLER, starts, starts, [2, 2, 2], "parallel", 2, torch.zeros(2, 2, HORIZON, 2))

@@ -53,13 +53,30 @@ def test_batched_plans_equal_single_ones_and_run_on_the_calling_thread(model_dir
         assert a1.seed == b1.seed and a2.seed == b2.seed
         np.testing.assert_allclose(a1.trajectory, b1.trajectory, atol=1e-3)
         np.testing.assert_allclose(a2.trajectory, b2.trajectory, atol=1e-3)
-    # 3 workers, 5 jobs of 2 plans: passes of 3, 3 (first plans, then replans: one settings each), then the
-    # last two jobs' plans; every pass on this thread, one settings per pass.
+    # 3 workers, 5 jobs of 2 plans: passes of 3, 3 (first plans, then replans), then the last two jobs' plans;
+    # every pass on this thread.
     assert [n for n, _, _ in passes] == [3, 3, 2, 2]
     assert {name for _, _, name in passes} == {threading.current_thread().name}
-    assert [s.num_chunks for _, s, _ in passes] == [3, 2, 3, 2]
+    assert [{s.num_chunks for s in settings} for _, settings, _ in passes] == [{3}, {2}, {3}, {2}]
     assert stats == {"passes": 4, "problems": 10}
     assert b1.batch_size > 1  # what the plan reports
+
+
+def test_plans_with_different_chunk_counts_share_a_pass(model_dir):
+    """Episodes out of step (one replanning with fewer chunks while another makes its first plan) still
+    have their plans computed together; a mode of its own gets its own pass."""
+    planner = Planner.load(model_dir)
+
+    def one_plan(source, job, held):
+        chunks, mode = job
+        return source.plan(START, GOAL, num_chunks=chunks, mode=mode, denoise_steps=2, num_candidates=2, seed=chunks)
+
+    passes = counting(planner)
+    results = {}
+    jobs = [(3, "parallel"), (1, "parallel"), (2, "parallel"), (2, "gsc")]
+    run_lockstep(planner, jobs, one_plan, results.__setitem__, workers=4)
+    assert sorted(n for n, _, _ in passes) == [1, 3]
+    assert [results[i].num_chunks for i in range(4)] == [3, 1, 2, 2]
 
 
 def test_results_come_in_job_order_and_runs_repeat_exactly(model_dir):

@@ -68,6 +68,55 @@ def test_batched_problems_match_single_plans(planner):
         assert result.seed == problem.seed
 
 
+@pytest.mark.parametrize("mode", ["parallel", "autoregressive", "gsc"])
+def test_problems_with_different_chunks_and_candidates_share_one_pass(planner, mode):
+    """The batcher's case of a controller replanning with fewer chunks: one pass, each plan as alone."""
+    shapes = [(3, 2), (1, 3), (2, 4), (3, 1)]  # (chunks, candidates)
+    per = [planner.settings(num_chunks=n, mode=mode, num_candidates=c, denoise_steps=3) for n, c in shapes]
+    assert len({planner.batch_key(s) for s in per}) == 1
+    problems = [planner.problem(START, GOAL, 5), planner.problem([4.0, 8.0], [12.0, 0.0], 6)] * 2
+    calls = []
+    network = planner._network
+
+    class Counting(torch.nn.Module):
+        overlap = network.overlap
+
+        def forward(self, x, t, cond):
+            calls.append(x.shape[0])
+            return network(x, t, cond)
+
+    planner._network = Counting()
+    try:
+        batched = planner.plan_batch(problems, per)
+    finally:
+        planner._network = network
+    assert len(calls) == 3 * (1 if mode != "autoregressive" else 3)  # steps × chunk positions, as for one plan
+    for problem, settings, result in zip(problems, per, batched, strict=True):
+        single = planner.plan(
+            problem.start,
+            problem.goal,
+            seed=problem.seed,
+            num_chunks=settings.num_chunks,
+            mode=mode,
+            num_candidates=settings.num_candidates,
+            denoise_steps=3,
+        )
+        assert (result.num_chunks, result.num_candidates) == (settings.num_chunks, settings.num_candidates)
+        assert result.trajectory.shape == single.trajectory.shape and result.candidate_scores.shape == (
+            settings.num_candidates,
+        )
+        np.testing.assert_allclose(result.trajectory, single.trajectory, atol=1e-3)  # float32 rounding only
+        np.testing.assert_allclose(result.actions, single.actions, atol=1e-3)
+
+
+def test_one_pass_refuses_settings_that_cannot_share_it(planner):
+    settings = [planner.settings(mode="parallel"), planner.settings(mode="gsc")]
+    with pytest.raises(ValueError, match="batch_key"):
+        planner.plan_batch([planner.problem(START, GOAL, 1)] * 2, settings)
+    with pytest.raises(ValueError, match="one per problem"):
+        planner.plan_batch([planner.problem(START, GOAL, 1)] * 2, settings[:1])
+
+
 @pytest.mark.parametrize(
     ("kwargs", "field", "fragment"),
     [
