@@ -214,3 +214,8 @@ def test_batched_episodes_runs_one_and_k_plans_in_one_pass(tmp_path, capsys):
     assert set(report["seconds"]) == {"1", "3"} and all(len(s) == 2 for s in report["seconds"].values())
     assert report["rates"]["3"] > 0 and report["rates"]["1"] > 0 and "autoregressive" in report["settings"]
     assert "headline: 3 plans in one pass give" in capsys.readouterr().out
+    args = ["--model", str(model), "--mode", "parallel", "-k", "4", "--chunk-counts", "3", "1", "--json", str(out)]
+    assert batched_episodes.main(args) == 0
+    report = json.loads(out.read_text())
+    assert report["chunk_counts"] == [3, 1, 3, 1] and set(report["rates"]) == {"per_count", "one_pass"}
+    assert "4 plans of 2 chunk counts in one pass give" in capsys.readouterr().out
