@@ -77,7 +77,7 @@ class Architecture:
         sampler: DDIMSampler,
         starts: torch.Tensor,
         goals: torch.Tensor,
-        num_chunks: int,
+        num_chunks: int | torch.Tensor,
         mode: Mode,
         denoise_steps: int,
         noise: torch.Tensor,
@@ -85,7 +85,8 @@ class Architecture:
         on_step: StepHook | None,
         refine: X0Refiner | None,
     ) -> torch.Tensor:
-        """Normalized samples (chunks, rows, horizon, dim): ``num_chunks`` composed chunks, or one sample."""
+        """Normalized samples (chunks, rows, horizon, dim): ``num_chunks`` composed chunks (one count for every
+        row, or one per row: ``compose``), or one sample."""
         return self._sample(
             network, sampler, starts, goals, num_chunks, mode, denoise_steps, noise, guidance_weight, on_step, refine
         )
