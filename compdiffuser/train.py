@@ -444,6 +444,7 @@ def _train(trainer: Trainer, args: argparse.Namespace, config: TrainConfig, run_
         if main_process:
             directory = trainer.export(args.models_dir, version=args.snapshot)
             say(f"exported {directory} (planner step {trainer.planner_step})")
+        trainer.parallel.barrier()  # as at the end of a run: every process tears the group down together
         return 0
     budget = args.time_budget_minutes * 60 if args.time_budget_minutes else None
     done = trainer.run(budget)

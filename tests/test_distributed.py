@@ -112,6 +112,9 @@ def _rank_worker(rank: int, world_size: int, config_path: str, rendezvous: str, 
         (Path(out) / f"rows-rank{rank}.json").write_text(json.dumps([[s.start, s.stop] for s in shares]))
         if rank == 0:
             torch.save(grads, Path(out) / "grads.pt")
+        # Both ranks tear gloo down together: a rank that destroyed its group while the other was still
+        # talking to it was seen to abort ("terminate called without an active exception", CI of session 15).
+        dist.barrier()
     finally:
         dist.destroy_process_group()
 
