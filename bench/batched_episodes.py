@@ -55,16 +55,12 @@ def main(argv: list[str] | None = None) -> int:
         for n in sorted({s.num_chunks for s in per}, reverse=True):
             one_pass([i for i in range(args.k) if per[i].num_chunks == n])
 
-    everything = list(range(args.k))
-    if args.chunk_counts:  # (label, plans, how)
-        ways = {"per_count": ("one pass per chunk count", args.k, per_count)}
+    # key: (label, plans, how); the first is the reference, the second the one pass of all K
+    every = (f"{args.k} plans in one pass", args.k, lambda: one_pass(list(range(args.k))))
+    if args.chunk_counts:
+        ways = {"per_count": ("one pass per chunk count", args.k, per_count), "one_pass": every}
     else:
-        ways = {"1": ("1 plan in one pass", 1, lambda: one_pass([0]))}
-    ways[str(args.k) if not args.chunk_counts else "one_pass"] = (
-        f"{args.k} plans in one pass",
-        args.k,
-        lambda: one_pass(everything),
-    )
+        ways = {"1": ("1 plan in one pass", 1, lambda: one_pass([0])), str(args.k): every}
     one_pass([0])  # warm-up
     seconds: dict[str, list[float]] = {key: [] for key in ways}
     for _ in range(args.repeats):  # interleaved, so that the machine's drift hits both alike

@@ -123,8 +123,9 @@ def compose(
     def inpaint(k: int, x: torch.Tensor) -> torch.Tensor:
         if k == 0:
             x[:, 0] = starts
-        ending = slice(sizes[k + 1], sizes[k])  # the rows whose last chunk this is
-        x[ending, -1] = goals[ending]
+        if sizes[k + 1] < sizes[k]:  # some rows end at this chunk
+            ending = slice(sizes[k + 1], sizes[k])
+            x[ending, -1] = goals[ending]
         return x
 
     def update(indices: list[int], conditions: list[ChunkConditions], t: int, t_prev: int, guided: bool):

@@ -418,7 +418,11 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = args.run_dir or Path("runs") / f"{config.name}-{config.version}"
     trainer = Trainer(config, run_dir, progress=not args.no_progress, config_text=args.config.read_text())
     try:
-        return _train(trainer, args, config, run_dir)
+        code = _train(trainer, args, config, run_dir)
+        # Every way out of a run (finished, stopped, snapshot) meets here: the others wait for rank 0's export,
+        # and all processes tear the group down together (one that left early was seen to abort gloo).
+        trainer.parallel.barrier()
+        return code
     finally:
         trainer.parallel.close()
 
@@ -444,7 +448,6 @@ def _train(trainer: Trainer, args: argparse.Namespace, config: TrainConfig, run_
         if main_process:
             directory = trainer.export(args.models_dir, version=args.snapshot)
             say(f"exported {directory} (planner step {trainer.planner_step})")
-        trainer.parallel.barrier()  # as at the end of a run: every process tears the group down together
         return 0
     budget = args.time_budget_minutes * 60 if args.time_budget_minutes else None
     done = trainer.run(budget)
@@ -460,7 +463,6 @@ def _train(trainer: Trainer, args: argparse.Namespace, config: TrainConfig, run_
     if main_process:
         directory = trainer.export(args.models_dir)
         say(f"exported {directory}")
-    trainer.parallel.barrier()  # the others wait for the export, so that the run ends when it is written
     return 0
 
 

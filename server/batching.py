@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 from compdiffuser.planner import PlanResult, PlanSettings, Problem
@@ -65,9 +66,11 @@ class PendingPlan:
     def done(self) -> bool:
         return self.future.done()
 
+    @cached_property
     def key(self) -> tuple:
         """Requests with equal keys can share one pass: the same model version and ``Planner.batch_key`` (plain
-        composition batches different chunk and candidate counts together)."""
+        composition batches different chunk and candidate counts together). Computed once: batch forming
+        compares it for every queued request on every wake-up."""
         return (id(self.model), self.model.planner.batch_key(self.settings))
 
     def leave(self, deadline_passed: bool) -> None:
@@ -223,7 +226,7 @@ class Batcher:
             batch = [self._queue.pop(first)]
             self._turns += 1
             self._turn[batch[0].caller] = self._turns
-            key = batch[0].key()
+            key = batch[0].key
             candidates = batch[0].settings.num_candidates
             closes = time.monotonic() + self.window_s
             # The window closes early once as many requests are in as were answered with these settings since
@@ -231,7 +234,7 @@ class Batcher:
             # and callers who were answered together stop waiting as soon as they are all back.
             expected = min(self.max_batch, max(1, self._answered.pop(key, 0)))
             while True:
-                for pending in [p for p in self._queue if p.key() == key]:
+                for pending in [p for p in self._queue if p.key == key]:
                     if len(batch) >= self.max_batch or candidates + pending.settings.num_candidates > (
                         self.max_batch_candidates
                     ):
@@ -314,7 +317,7 @@ class Batcher:
             self.metrics.plan_seconds.labels(model=model.name, mode=settings.mode).observe(seconds)
             pending.finish(result=result)
             answered += 1
-        key = live[0].key()
+        key = live[0].key
         with self._cond:
             if len(self._answered) >= MAX_REMEMBERED_KEYS and key not in self._answered:
                 self._answered.clear()  # many distinct settings: forget them (their next batches wait the window)
