@@ -8,7 +8,10 @@
 2. The two overlap encoders' share of that forward: the encoders alone against the whole forward, interleaved.
 3. Mish: PyTorch's kernel against ``compdiffuser.networks.Mish`` (and SiLU for scale) on 1-D tensors of
    growing size, interleaved, which places the crossover ``MISH_MIN_ELEMENTS`` rests on.
-The last line is the headline: the encoders' and Mish's shares at the largest row count.
+4. The layout: one forward with the shortcuts on, its trunks in 1-D (batch, channels, length) against the
+   channels-last (batch, channels, 1, length) layout, interleaved, and the operator shares of the latter.
+The last line is the headline: the encoders' and Mish's shares at the largest row count, and the layout's
+speed-up there.
 """
 
 from __future__ import annotations
@@ -82,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"no chunk models under {args.models}/")
     report: dict = {"threads": torch.get_num_threads(), "models": {}, "mish_us": {}}
     headline = {}
-    with torch.inference_mode(), inference_shortcuts(mish=False, skip_unused_encoders=False):
+    with torch.inference_mode(), inference_shortcuts(mish=False, skip_unused_encoders=False, channels_last=False):
         for planner in planners:
             net = planner.denoiser
             entry: dict = {}
@@ -113,12 +116,47 @@ def main(argv: list[str] | None = None) -> int:
                 f"{n:>10}{timed['mish'] * 1e6:>14.1f}{timed['ours'] * 1e6:>10.1f}{timed['silu'] * 1e6:>10.1f}"
                 f"{timed['mish'] / timed['ours']:>8.2f}x"
             )
+    print("\nthe trunks' layout, one forward with the other shortcuts on: 1-D against channels-last, median ms")
+    report["layout"] = {}
+    with torch.inference_mode():
+        for planner in planners:
+            net = planner.denoiser
+            report["layout"][planner.name] = {}
+            for rows in args.rows:
+                x, t, so, st, us, eo, et, ue, si, ei = inputs(net, rows)
+                cond = ChunkConditions(so, st, us, eo, et, ue, si, ei)
+
+                def forward(layout: bool, net=net, x=x, t=t, cond=cond):
+                    with inference_shortcuts(channels_last=layout):
+                        net(x, t, cond)
+
+                timed = interleaved(
+                    {"1-d": lambda: forward(False), "channels-last": lambda: forward(True)}, args.repeats
+                )
+                with profile() as prof:
+                    for _ in range(5):
+                        forward(True)
+                events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+                total = sum(e.self_cpu_time_total for e in events)
+                shares = {e.key: e.self_cpu_time_total / total for e in events[:6]}
+                speedup = timed["1-d"] / timed["channels-last"]
+                report["layout"][planner.name][rows] = {**{k: v * 1e3 for k, v in timed.items()}, "op_shares": shares}
+                print(
+                    f"{planner.name}, {rows} rows: 1-D {timed['1-d'] * 1e3:.1f} ms, channels-last "
+                    f"{timed['channels-last'] * 1e3:.1f} ms ({speedup:.2f}x)"
+                )
+                print("  channels-last: " + ", ".join(f"{k} {v:.0%}" for k, v in shares.items()))
+                if rows == max(args.rows):
+                    headline[planner.name] = (*headline[planner.name], speedup)
     write_report(args.json, report)
     print(
         "headline: at "
         + str(max(args.rows))
         + " rows, "
-        + "; ".join(f"{name}: encoders {e:.0%}, Mish {m:.0%} of the forward" for name, (e, m) in headline.items())
+        + "; ".join(
+            f"{name}: encoders {e:.0%}, Mish {m:.0%} of the forward, channels-last layout {x:.2f}x"
+            for name, (e, m, x) in headline.items()
+        )
     )
     return 0
 

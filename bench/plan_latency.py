@@ -74,8 +74,9 @@ def measure(configs: list[tuple[Planner, dict]], repeats: int) -> list[list[floa
 class WithShortcuts:
     """A planner whose plans run with the given inference shortcuts (compdiffuser.networks) on or off."""
 
-    def __init__(self, planner: Planner, mish: bool, skip_unused_encoders: bool):
-        self.planner, self.flags = planner, {"mish": mish, "skip_unused_encoders": skip_unused_encoders}
+    def __init__(self, planner: Planner, mish: bool, skip_unused_encoders: bool, channels_last: bool = True):
+        self.planner = planner
+        self.flags = {"mish": mish, "skip_unused_encoders": skip_unused_encoders, "channels_last": channels_last}
 
     def __getattr__(self, name: str):
         return getattr(self.planner, name)
@@ -131,26 +132,39 @@ def batch_flops(planner: Planner, problems: int) -> int:
 
 def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
     """Achieved FLOP/s against the matmul peak, per model and composition mode (the route off: the
-    diffusion plan; a route-direct default does no denoising), and for 8 default plans in one pass."""
+    diffusion plan; a route-direct default does no denoising), and for 8 default plans in one pass; before
+    (1-D convolutions over (batch, channels, length)) and after the channels-last layout, interleaved."""
     device = planners[0].device if planners else "cpu"
     peak = matmul_peak(device=str(device))  # a GPU run's utilisation is against the GPU's peak
     report["matmul_peak_flops"] = peak
     print(f"\n{machine_line(peak, str(device))}")
-    print("utilisation of the composed plans (route off, the model's candidates and steps; 8 batched: one pass)")
+    print(
+        "utilisation of the composed plans (route off, the model's candidates and steps; 8 batched: one pass), "
+        "before and after the channels-last layout (compdiffuser.runtime.InferenceShortcuts), interleaved"
+    )
+    print(
+        f"{'model':<28} {'plan':<16} {'GFLOP':>8} {'before p50':>11} {'util':>5} {'after p50':>10} {'util':>5} {'x':>6}"
+    )
     for planner in planners:
-        configs = [(planner, {"route": "off", "mode": mode}) for mode in planner.modes]
-        configs.append((planner, {"batch": 8, "route": "off"}))
-        times = measure(configs, repeats)
+        cases = [{"route": "off", "mode": mode} for mode in planner.modes] + [{"batch": 8, "route": "off"}]
+        configs = [(WithShortcuts(planner, True, True, layout), case) for case in cases for layout in (False, True)]
+        times = iter(measure(configs, repeats))
         rows = {}
-        for (_, settings), samples in zip(configs, times, strict=True):
-            p50 = statistics.median(samples)
+        for settings in cases:
+            before, after = statistics.median(next(times)), statistics.median(next(times))
             batched = "batch" in settings
             flops = batch_flops(planner, 8) if batched else plan_flops(planner, **settings)
             label = "8 batched" if batched else str(settings["mode"])
-            rows[label] = {"flops": flops, "p50_s": p50, "utilisation": flops / p50 / peak}
+            rows[label] = {
+                "flops": flops,
+                "p50_s": after,
+                "utilisation": flops / after / peak,
+                "before_p50_s": before,
+                "before_utilisation": flops / before / peak,
+            }
             print(
-                f"{planner.name:<28} {label:<24} {flops / 1e9:8.2f} GFLOP in {p50:.3f} s = "
-                f"{flops / p50 / 1e9:6.1f} GFLOP/s ({flops / p50 / peak:.0%} of peak)"
+                f"{planner.name:<28} {label:<16} {flops / 1e9:8.2f} {before:10.3f}s {flops / before / peak:5.0%} "
+                f"{after:9.3f}s {flops / after / peak:5.0%} {before / after:5.2f}x"
             )
         report["models"][planner.name]["utilisation"] = rows
 
@@ -205,13 +219,18 @@ def routes_section(planners: list[Planner], report: dict, repeats: int) -> None:
     )
 
 
-SHORTCUT_SETS = {"none": (False, False), "mish": (True, False), "mish + encoders": (True, True)}
+SHORTCUT_SETS = {
+    "none": (False, False, False),
+    "mish": (True, False, False),
+    "mish + encoders": (True, True, False),
+    "all (+ layout)": (True, True, True),
+}
 
 
 def shortcuts_section(planners: list[Planner], report: dict, repeats: int) -> None:
     print(
         "\ninference shortcuts (compdiffuser.runtime.InferenceShortcuts): none, our Mish, our Mish + skipping "
-        "unused overlap encoders; p50 s, interleaved"
+        "unused overlap encoders, all three with the channels-last layout; p50 s, interleaved"
     )
     print(f"{'model':<28} {'plan':<26}" + "".join(f"{k:>17}" for k in SHORTCUT_SETS) + f"{'all / none':>12}")
     for planner in planners:

@@ -6,7 +6,8 @@ Each config's planner and inverse-dynamics training steps are timed on synthetic
 shape (throughput does not depend on the values), in interleaved rounds so that machine noise hits every
 config alike; the table shows medians. The last line is the headline: how many times more samples per
 second the shipped medium recipe trains than the reference's 92.9M-parameter network (method.md §2.8).
-A row with the medium network at stride 1 shows what temporal striding saves on its own.
+A row with the medium network at stride 1 shows what temporal striding saves on its own, and one with the
+medium network's trunks in the 1-D layout what the channels-last layout (compdiffuser.runtime) saves.
 """
 
 from __future__ import annotations
@@ -27,18 +28,19 @@ from compdiffuser.networks import (
     InverseDynamics,
     count_parameters,
 )
-from compdiffuser.runtime import available_cpus
+from compdiffuser.runtime import available_cpus, inference_shortcuts
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 REFERENCE = "reference (method.md §2.8)"
 UNSTRIDED = "medium net at stride 1"
+ONE_D = "medium net, 1-D layout"  # the trunks' convolutions without the channels-last layout
 
 
 class Workload:
     """One config's planner and inverse-dynamics training step on synthetic data."""
 
-    def __init__(self, name: str, config: TrainConfig):
-        self.name, self.config = name, config
+    def __init__(self, name: str, config: TrainConfig, channels_last: bool = True):
+        self.name, self.config, self.channels_last = name, config, channels_last
         g = config.geometry
         self.architecture = architecture(config.architecture)
         # the planned state and action sizes of the config's env: a point (2, 2), or cube-single's fields and 5
@@ -72,6 +74,10 @@ class Workload:
         self.invdyn_optimizer.step()
 
     def measure(self, steps: int) -> None:
+        with inference_shortcuts(channels_last=self.channels_last):
+            self._measure(steps)
+
+    def _measure(self, steps: int) -> None:
         for step, batch, rates in (
             (self.planner_step, self.config.planner.batch_size, self.planner_rates),
             (self.invdyn_step, self.config.invdyn.batch_size, self.invdyn_rates),
@@ -120,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"no configs found in {CONFIG_DIR}")
     medium = next((w for w in workloads if w.architecture is CHUNK and w.config.data.maze == "medium"), workloads[0])
     workloads.append(Workload(UNSTRIDED, unstrided_config(medium.config)))
+    workloads.append(Workload(ONE_D, medium.config, channels_last=False))
     if not args.no_reference:
         workloads.append(Workload(REFERENCE, reference_config(medium.config)))
     for _ in range(args.repeats):
@@ -151,6 +158,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['planner_steps']:>9,} {r['planner_hours']:>7.2f} {r['invdyn_samples_per_s']:>10.0f}"
         )
     result = {"threads": threads, "repeats": args.repeats, "steps": args.steps, "rows": rows}
+    one_d = next(r for r in rows if r["config"] == ONE_D)
+    laid_out = next(r for r in rows if r["config"] == medium.name)
+    result["layout_ratio"] = laid_out["planner_samples_per_s"] / one_d["planner_samples_per_s"]
+    print(
+        f"channels-last layout: {medium.name} trains {result['layout_ratio']:.2f}x the planner samples/s of the "
+        "same network in the 1-D layout"
+    )
     if not args.no_reference:
         shipped = next(r for r in rows if r["config"] == medium.name)
         reference = rows[-1]

@@ -67,9 +67,11 @@ class Architecture:
         generator: torch.Generator,
         rows: slice,
         overlap: int,
+        device: torch.device | None = None,
     ) -> torch.Tensor:
-        """The training loss of one batch (``rows``: this process's share, ``compdiffuser.distributed``)."""
-        return self._loss(network, x0, schedule, generator, rows, overlap)
+        """The training loss of one batch (``rows``: this process's share, ``compdiffuser.distributed``;
+        ``device``: where the network runs, the draws staying on the CPU)."""
+        return self._loss(network, x0, schedule, generator, rows, overlap, device)
 
     def sample(
         self,
@@ -107,8 +109,8 @@ CHUNK = Architecture(
     composes=True,
     routes=True,
     _build=lambda state_dim, horizon, overlap, config: ChunkDenoiser(state_dim, horizon, overlap, config),
-    _loss=lambda net, x0, schedule, gen, rows, overlap: chunk_denoiser_loss(
-        net, x0, schedule, gen, rows=rows, overlap=overlap
+    _loss=lambda net, x0, schedule, gen, rows, overlap, device: chunk_denoiser_loss(
+        net, x0, schedule, gen, rows=rows, overlap=overlap, device=device
     ),
     _sample=compose,  # takes exactly Architecture.sample's arguments
 )
@@ -123,7 +125,9 @@ MONOLITHIC = Architecture(
     composes=False,
     routes=False,
     _build=lambda state_dim, horizon, overlap, config: MonolithicDenoiser(state_dim, horizon, config),
-    _loss=lambda net, x0, schedule, gen, rows, overlap: monolithic_loss(net, x0, schedule, gen, rows=rows),
+    _loss=lambda net, x0, schedule, gen, rows, overlap, device: monolithic_loss(
+        net, x0, schedule, gen, rows=rows, device=device
+    ),
     _sample=_one_sample,
 )
 ARCHITECTURES = {a.name: a for a in (CHUNK, MONOLITHIC)}

@@ -92,6 +92,11 @@ def sample_training_conditions(
     return x_in, conditions, weights
 
 
+def _mover(device: torch.device | None):
+    """``tensor -> tensor on device``; the tensor itself where no device is given or it is there already."""
+    return (lambda tensor: tensor) if device is None else (lambda tensor: tensor.to(device, non_blocking=True))
+
+
 def chunk_denoiser_loss(
     model: ChunkDenoiser,
     x0: torch.Tensor,
@@ -100,6 +105,7 @@ def chunk_denoiser_loss(
     probabilities: ConditionProbabilities = ConditionProbabilities(),
     rows: slice = slice(None),
     overlap: int | None = None,
+    device: torch.device | None = None,
 ) -> torch.Tensor:
     """Masked x0-prediction MSE of one batch of clean windows (batch, horizon, dim) (method.md §3.2).
 
@@ -107,6 +113,8 @@ def chunk_denoiser_loss(
     rows this process computes (data-parallel training): every draw is made for the whole batch, so each
     rank's share is exactly the single-process batch's rows, and the mean of equal shares' gradients is
     the whole batch's gradient. ``overlap``: the denoiser's, when ``model`` is a wrapper without it.
+    ``device``: where the network runs (a GPU): the draws stay on the CPU, from the CPU ``generator``, so a
+    run on a GPU draws exactly what a CPU run draws; only the network's inputs and the loss move.
     """
     batch = x0.shape[0]
     t = torch.randint(0, schedule.steps, (batch,), generator=generator)
@@ -114,8 +122,9 @@ def chunk_denoiser_loss(
     x_in, conditions, weights = sample_training_conditions(
         x0, x_t, t, model.overlap if overlap is None else overlap, schedule, generator, probabilities
     )
-    prediction = model(x_in[rows], t[rows], conditions.rows(rows))
-    return (weights[rows, :, None] * (prediction - x0[rows]) ** 2).mean()
+    on, conditions = _mover(device), conditions.rows(rows)
+    prediction = model(on(x_in[rows]), on(t[rows]), conditions if device is None else conditions.to(device))
+    return (on(weights[rows, :, None]) * (prediction - on(x0[rows])) ** 2).mean()
 
 
 def monolithic_loss(
@@ -124,16 +133,18 @@ def monolithic_loss(
     schedule: NoiseSchedule,
     generator: torch.Generator,
     rows: slice = slice(None),
+    device: torch.device | None = None,
 ) -> torch.Tensor:
     """Decision-Diffuser baseline loss: always inpaint both endpoints and mask them (method.md §6.1).
-    ``rows`` as in ``chunk_denoiser_loss``."""
+    ``rows`` and ``device`` as in ``chunk_denoiser_loss``."""
     batch = x0.shape[0]
     t = torch.randint(0, schedule.steps, (batch,), generator=generator)
     x_t = schedule.q_sample(x0, t, torch.randn(x0.shape, generator=generator))
     x_t[:, 0], x_t[:, -1] = x0[:, 0], x0[:, -1]
     weights = torch.ones(x0.shape[:2])
     weights[:, 0] = weights[:, -1] = 0.0
-    return (weights[rows, :, None] * (model(x_t[rows], t[rows]) - x0[rows]) ** 2).mean()
+    on = _mover(device)
+    return (on(weights[rows, :, None]) * (model(on(x_t[rows]), on(t[rows])) - on(x0[rows])) ** 2).mean()
 
 
 def guided_x0(model: ChunkDenoiser, x: torch.Tensor, t: torch.Tensor, cond: ChunkConditions, weight: float):

@@ -3,9 +3,10 @@ decisions every process must take together.
 
     torchrun --nproc-per-node 2 -m compdiffuser.train --config configs/pointmaze-medium-stitch.toml
 
-``torchrun`` sets ``WORLD_SIZE``, ``RANK`` and ``LOCAL_WORLD_SIZE``; without them (or with one process)
-training runs as a single process, exactly as before. The trainer keeps its tensors on the CPU, so the
-process group uses gloo (nccl needs the model on a GPU, which this trainer does not place it on).
+``torchrun`` sets ``WORLD_SIZE``, ``RANK``, ``LOCAL_RANK`` and ``LOCAL_WORLD_SIZE``; without them (or with one
+process) training runs as a single process, exactly as before. On the CPU (the default) the process group
+uses gloo; with ``--device cuda`` each process trains on the GPU of its local rank (``cuda:LOCAL_RANK``) and
+the group uses nccl, which needs one GPU per process (``device_for`` refuses fewer, naming ``--device``).
 
 Every process draws the same whole batch from the same generators (indices, noise levels, noise,
 conditions: cheap next to the network) and runs the network on its own equal share of the rows;
@@ -24,12 +25,49 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
+from compdiffuser.runtime import resolve_device
+
+CPU = torch.device("cpu")
+
+
+def device_for(name: str, local_rank: int, local_world_size: int, cuda_devices: int) -> tuple[torch.device, str]:
+    """The device one training process computes on, and the process group's backend.
+
+    ``name``: the ``--device`` setting (``compdiffuser.runtime.resolve_device``'s names). A single process
+    takes the device it names. Under ``torchrun`` with several processes on a node, ``cuda`` (or ``auto``
+    where there are GPUs) gives each process the GPU of its local rank, and an explicit ``cuda:N`` is refused
+    (every process would share one GPU, which nccl does not allow).
+    """
+    text = str(name).strip().lower()
+    if local_world_size <= 1:
+        device = resolve_device(text)
+        return device, ("nccl" if device.type == "cuda" else "gloo")
+    if text == "auto":
+        text = "cuda" if cuda_devices else "cpu"
+    if text == "cpu":
+        return torch.device("cpu"), "gloo"
+    if text.startswith("cuda:"):
+        raise ValueError(
+            f"--device: expected 'cuda' (each of the {local_world_size} processes on this node takes the GPU of "
+            f"its local rank) or 'cpu' under torchrun, got {name!r}"
+        )
+    if text != "cuda":
+        resolve_device(text)  # raises the setting's own error for an unknown name
+    if cuda_devices < local_world_size:
+        raise ValueError(
+            f"--device: 'cuda' with {local_world_size} processes on this node needs {local_world_size} GPUs "
+            f"(one per process, as nccl requires), but PyTorch sees {cuda_devices}; use fewer processes "
+            "(--nproc-per-node) or --device cpu"
+        )
+    return torch.device("cuda", local_rank), "nccl"
+
 
 @dataclass(frozen=True)
 class DataParallel:
     rank: int = 0
     world_size: int = 1
     local_world_size: int = 1
+    device: torch.device = CPU
 
     @property
     def enabled(self) -> bool:
@@ -40,15 +78,25 @@ class DataParallel:
         """Rank 0: the one process that writes checkpoints, logs, progress and the exported model."""
         return self.rank == 0
 
+    @property
+    def backend(self) -> str:
+        return "nccl" if self.device.type == "cuda" else "gloo"
+
     @classmethod
-    def from_environment(cls) -> DataParallel:
+    def from_environment(cls, device: str = "cpu") -> DataParallel:
+        """The processes ``torchrun`` started (or this one alone), each on its ``device_for`` device."""
         world_size = int(os.environ.get("WORLD_SIZE", "1"))
+        local = int(os.environ.get("LOCAL_WORLD_SIZE", str(world_size))) if world_size > 1 else 1
+        local_rank = int(os.environ.get("LOCAL_RANK", "0")) if world_size > 1 else 0
+        cuda_devices = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        placed, backend = device_for(device, local_rank, local, cuda_devices)
         if world_size <= 1:
-            return cls()
+            return cls(device=placed)
+        if placed.type == "cuda":
+            torch.cuda.set_device(placed)
         if not dist.is_initialized():
-            dist.init_process_group("gloo")
-        local = int(os.environ.get("LOCAL_WORLD_SIZE", str(world_size)))
-        return cls(dist.get_rank(), dist.get_world_size(), local)
+            dist.init_process_group(backend)
+        return cls(dist.get_rank(), dist.get_world_size(), local, placed)
 
     def share(self, batch_size: int, field: str) -> slice:
         """This process's rows of a global batch."""
@@ -62,13 +110,15 @@ class DataParallel:
 
     def wrap(self, module: torch.nn.Module) -> torch.nn.Module:
         """The module to train through: DistributedDataParallel around it, or the module itself."""
-        return DistributedDataParallel(module) if self.enabled else module
+        if not self.enabled:
+            return module
+        return DistributedDataParallel(module, device_ids=[self.device] if self.device.type == "cuda" else None)
 
     def any(self, flag: bool) -> bool:
         """True in every process when it is true in one (a stop request, a deadline): all stop at one step."""
         if not self.enabled:
             return flag
-        value = torch.tensor([1.0 if flag else 0.0])
+        value = torch.tensor([1.0 if flag else 0.0], device=self.device)  # nccl reduces GPU tensors only
         dist.all_reduce(value, op=dist.ReduceOp.MAX)
         return bool(value.item())
 
@@ -76,13 +126,13 @@ class DataParallel:
         """The mean of a number over the processes (each one's share of the batch has its own loss)."""
         if not self.enabled:
             return value
-        tensor = torch.tensor([value], dtype=torch.float64)
+        tensor = torch.tensor([value], dtype=torch.float64, device=self.device)
         dist.all_reduce(tensor)
         return float(tensor.item()) / self.world_size
 
     def barrier(self) -> None:
         if self.enabled:
-            dist.barrier()
+            dist.barrier(device_ids=[self.device.index] if self.device.type == "cuda" else None)
 
     def close(self) -> None:
         if self.enabled and dist.is_initialized():

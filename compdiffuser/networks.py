@@ -95,11 +95,47 @@ def mish_sigmoid_form(x: torch.Tensor) -> torch.Tensor:
     return s.mul_(torch.sub(2.0, s)).div_(denominator).mul_(x)
 
 
+class Conv1d(nn.Conv1d):
+    """``nn.Conv1d`` (the same parameters, so checkpoints are unchanged) that also takes the trunks'
+    channels-last layout: (batch, channels, 1, length), computed as a 2-D convolution of a 1 × k kernel."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 3:
+            return super().forward(x)
+        stride, padding, dilation = (1, self.stride[0]), (0, self.padding[0]), (1, self.dilation[0])
+        return F.conv2d(x, self.weight.unsqueeze(2), self.bias, stride, padding, dilation, self.groups)
+
+
+class ConvTranspose1d(nn.ConvTranspose1d):
+    """``nn.ConvTranspose1d`` that also takes the channels-last layout, as ``Conv1d``."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 3:
+            return super().forward(x)
+        stride, padding = (1, self.stride[0]), (0, self.padding[0])
+        output_padding, dilation = (0, self.output_padding[0]), (1, self.dilation[0])
+        weight = self.weight.unsqueeze(2)
+        return F.conv_transpose2d(x, weight, self.bias, stride, padding, output_padding, self.groups, dilation)
+
+
+def to_trunk_layout(h: torch.Tensor) -> torch.Tensor:
+    """(batch, channels, length) activations in the layout the trunk computes in: unchanged, or (with the
+    ``channels_last`` shortcut) (batch, channels, 1, length) in channels-last memory."""
+    if not SHORTCUTS.channels_last:
+        return h
+    return h.unsqueeze(2).contiguous(memory_format=torch.channels_last)
+
+
+def from_trunk_layout(h: torch.Tensor) -> torch.Tensor:
+    """Back to (batch, channels, length)."""
+    return h.squeeze(2) if h.dim() == 4 else h
+
+
 class ConvNormMish(nn.Sequential):
     """Conv1d (same padding) -> GroupNorm(8) -> Mish."""
 
     def __init__(self, cin: int, cout: int, kernel: int):
-        super().__init__(nn.Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(GROUPS, cout), Mish())
+        super().__init__(Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(GROUPS, cout), Mish())
 
 
 class ConditionedResBlock(nn.Module):
@@ -110,19 +146,20 @@ class ConditionedResBlock(nn.Module):
         self.block1 = ConvNormMish(cin, cout, kernel)
         self.block2 = ConvNormMish(cout, cout, kernel)
         self.cond = nn.Sequential(nn.Linear(cond_dim, cond_hidden), Mish(), nn.Linear(cond_hidden, cout))
-        self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+        self.residual = Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        h = self.block1(x) + self.cond(cond)[:, :, None]
+        c = self.cond(cond)
+        h = self.block1(x) + c.view(*c.shape, *(1,) * (x.dim() - 2))  # over the length (and the layout's 1)
         return self.block2(h) + self.residual(x)
 
 
 def _downsample(channels: int) -> nn.Module:
-    return nn.Conv1d(channels, channels, 3, stride=2, padding=1)
+    return Conv1d(channels, channels, 3, stride=2, padding=1)
 
 
 def _upsample(channels: int) -> nn.Module:
-    return nn.ConvTranspose1d(channels, channels, 4, stride=2, padding=1)
+    return ConvTranspose1d(channels, channels, 4, stride=2, padding=1)
 
 
 class TemporalUNet(nn.Module):
@@ -173,7 +210,7 @@ class TemporalUNet(nn.Module):
             )
         self.final = nn.Sequential(
             ConvNormMish(base_dim * dim_mults[0], base_dim * dim_mults[0], kernel),
-            nn.Conv1d(base_dim * dim_mults[0], state_dim, 1),
+            Conv1d(base_dim * dim_mults[0], state_dim, 1),
         )
         self.length_multiple = 2 ** (len(pairs) - 1)
 
@@ -181,7 +218,7 @@ class TemporalUNet(nn.Module):
         """x: (batch, horizon, state_dim), cond: (batch, cond_dim) -> (batch, horizon, state_dim)."""
         if x.shape[1] % self.length_multiple:
             raise ValueError(f"horizon: expected a multiple of {self.length_multiple}, got {x.shape[1]}")
-        h = self.features(x).transpose(1, 2)
+        h = to_trunk_layout(self.features(x).transpose(1, 2))
         skips = []
         for first, second, down in self.downs:
             h = second(first(h, cond), cond)
@@ -192,7 +229,7 @@ class TemporalUNet(nn.Module):
         for first, second, up in self.ups:
             h = torch.cat([h, skips.pop()], dim=1)
             h = up(second(first(h, cond), cond))
-        return self.final(h).transpose(1, 2)
+        return from_trunk_layout(self.final(h)).transpose(1, 2)
 
 
 def _time_mlp(embed_dim: int, hidden: int, out_dim: int, depth: int) -> nn.Sequential:
@@ -241,7 +278,7 @@ class OverlapEncoder(nn.Module):
                 length = (length - 1) // 2 + 1
         width = channels[-1]
         self.mid = nn.ModuleList([ConditionedResBlock(width, width, time_dim, 2 * time_dim, kernel) for _ in range(2)])
-        self.mid_out = nn.Sequential(ConvNormMish(width, width, 3), nn.Conv1d(width, width, 1))
+        self.mid_out = nn.Sequential(ConvNormMish(width, width, 3), Conv1d(width, width, 1))
         dims = [width * length, *mlp_dims, out_dim]
         head: list[nn.Module] = []
         for i, (din, dout) in enumerate(pairwise(dims)):
@@ -253,12 +290,12 @@ class OverlapEncoder(nn.Module):
     def forward(self, overlap: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """overlap: (batch, overlap, state_dim), t: (batch,) -> (batch, out_dim)."""
         temb = self.time(t)
-        h = self.features(overlap).transpose(1, 2)
+        h = to_trunk_layout(self.features(overlap).transpose(1, 2))
         for first, second, down in self.levels:
             h = down(second(first(h, temb), temb))
         for block in self.mid:
             h = block(h, temb)
-        h = self.mid_out(h)
+        h = from_trunk_layout(self.mid_out(h))
         return self.head(h.transpose(1, 2).flatten(1))  # time-major flattening
 
 
@@ -320,6 +357,10 @@ class ChunkConditions:
     def rows(self, index: slice) -> ChunkConditions:
         """The conditions of some rows (a data-parallel rank's share of a batch)."""
         return ChunkConditions(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+
+    def to(self, device: torch.device) -> ChunkConditions:
+        """The same conditions on ``device`` (the tensors themselves where they are there already)."""
+        return ChunkConditions(*(getattr(self, f).to(device) for f in self.__dataclass_fields__))
 
     def without_overlaps(self) -> ChunkConditions:
         """The classifier-free-guidance "unconditional" branch: overlap features off, inpainting kept."""

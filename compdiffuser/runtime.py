@@ -68,30 +68,38 @@ PLANNING_THREADS = _PlanningThreads()
 
 @dataclass
 class InferenceShortcuts:
-    """Inference-only ways of computing the same function faster, both on by default.
+    """Ways of computing the same function faster, all on by default; the first two are for inference only
+    (training needs what they skip), the layout serves training too (1.31x a giant training step).
 
     ``mish``: ``Mish`` in its sigmoid form instead of PyTorch's kernel. ``skip_unused_encoders``: an overlap
     encoder runs only on the rows that use its features (none in GSC, half of a guided batch) instead of on
-    every row with the unused ones zeroed afterwards.
+    every row with the unused ones zeroed afterwards. ``channels_last``: the convolution trunks (U-Net and
+    overlap encoders) hold their activations as (batch, channels, 1, length) in channels-last memory and run
+    2-D convolutions over them, which oneDNN computes faster on this CPU than PyTorch's 1-D
+    convolutions over (batch, channels, length) (``python -m bench.denoiser_parts``); the same weights and the
+    same function, to float rounding.
     """
 
     mish: bool = True
     skip_unused_encoders: bool = True
+    channels_last: bool = True
 
 
 SHORTCUTS = InferenceShortcuts()
 
 
 @contextlib.contextmanager
-def inference_shortcuts(mish: bool = True, skip_unused_encoders: bool = True) -> Iterator[None]:
+def inference_shortcuts(
+    mish: bool = True, skip_unused_encoders: bool = True, channels_last: bool = True
+) -> Iterator[None]:
     """Run the block with the given shortcuts on or off, for side-by-side timing (``bench.plan_latency``).
     The switch is process-wide (every thread), so it is for benchmarks, not for a serving process."""
-    previous = (SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders)
-    SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders = mish, skip_unused_encoders
+    previous = (SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders, SHORTCUTS.channels_last)
+    SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders, SHORTCUTS.channels_last = mish, skip_unused_encoders, channels_last
     try:
         yield
     finally:
-        SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders = previous
+        SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders, SHORTCUTS.channels_last = previous
 
 
 def matmul_peak(seconds: float = 1.0, size: int = 1024, device: str = "cpu") -> float:

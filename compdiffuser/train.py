@@ -57,7 +57,7 @@ def _optimizer_tensors(optimizer: torch.optim.Optimizer, prefix: str) -> tuple[d
     tensors = {}
     for index, slots in state["state"].items():
         for key, value in slots.items():
-            tensors[f"{prefix}.{index}.{key}"] = torch.as_tensor(value).clone()
+            tensors[f"{prefix}.{index}.{key}"] = torch.as_tensor(value).to("cpu", copy=True)
     return tensors, state["param_groups"]
 
 
@@ -71,7 +71,7 @@ def _restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict, prefix: 
 
 
 def _prefixed(module: torch.nn.Module, prefix: str) -> dict[str, torch.Tensor]:
-    return {f"{prefix}.{k}": v.detach().clone() for k, v in module.state_dict().items()}
+    return {f"{prefix}.{k}": v.detach().to("cpu", copy=True) for k, v in module.state_dict().items()}
 
 
 def _unprefixed(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
@@ -97,8 +97,15 @@ class Trainer:
         progress: bool = True,
         config_text: str | None = None,
         parallel: DataParallel | None = None,
+        device: str = "cpu",
     ):
-        self.parallel = DataParallel.from_environment() if parallel is None else parallel
+        """``device``: where the networks train (``cpu``, ``cuda``, ``cuda:N``, ``auto``; under torchrun each
+        process takes its local rank's GPU, ``compdiffuser.distributed.device_for``). Batches, noise and
+        conditions are drawn on the CPU from the same generators whatever the device, and checkpoints and
+        exports hold CPU tensors, so a run can be resumed or served on either. An explicit ``parallel``
+        brings its own device."""
+        self.parallel = DataParallel.from_environment(device) if parallel is None else parallel
+        self.device = self.parallel.device
         self.config, self.run_dir, self.progress = config, run_dir, progress and self.parallel.is_main
         self.config_text = config_text  # the TOML as written, exported beside the model
         # Processes on one machine share its CPUs: each takes its part unless the config says otherwise.
@@ -129,9 +136,10 @@ class Trainer:
         torch.manual_seed(config.seed)  # initial weights
         self.architecture = architecture(config.architecture)
         self.model = self.architecture.build(self.state_dim, g.horizon, g.overlap, self.architecture.config_of(config))
+        self.model.to(self.device)  # initialised on the CPU from the seed, so every device starts from these weights
         self.ema = copy.deepcopy(self.model).requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.planner.learning_rate)
-        self.invdyn = InverseDynamics(self.state_dim, self.action_dim, config.invdyn.network)
+        self.invdyn = InverseDynamics(self.state_dim, self.action_dim, config.invdyn.network).to(self.device)
         self.invdyn_optimizer = torch.optim.Adam(self.invdyn.parameters(), lr=config.invdyn.learning_rate)
         # What the training steps call: DistributedDataParallel wrappers under torchrun, else the modules.
         self._planner_net = self.parallel.wrap(self.model)
@@ -145,6 +153,7 @@ class Trainer:
         self.invdyn_step = 0
         self.seconds = {"planner": 0.0, "invdyn": 0.0}
         self.code_commits = [code_commit()]  # the commit each run (start, then every resume) trained with
+        self.hardware = [self._hardware()]  # and what it trained on
         self._stop_requested = False
         self.run_dir.mkdir(parents=True, exist_ok=True)
 
@@ -172,6 +181,7 @@ class Trainer:
             "invdyn_step": self.invdyn_step,
             "seconds": self.seconds,
             "code_commits": self.code_commits,
+            "hardware": self.hardware,
             "optim_groups": opt_groups,
             "invdyn_optim_groups": inv_groups,
             "config": self.config.model_dump(mode="json"),
@@ -205,6 +215,7 @@ class Trainer:
         self.seconds = meta["seconds"]
         earlier = meta.get("code_commits") or ["unrecorded"]  # checkpoints older than the field lack it
         self.code_commits = [*earlier, self.code_commits[-1]]
+        self.hardware = [*(meta.get("hardware") or ["unrecorded"]), self.hardware[-1]]
         return True
 
     def _log(self, phase: str, step: int, loss: float, samples_per_s: float) -> None:
@@ -229,11 +240,18 @@ class Trainer:
 
     def _planner_loss(self, x0: torch.Tensor) -> torch.Tensor:
         overlap = self.config.geometry.overlap
-        return self.architecture.loss(self._planner_net, x0, self.schedule, self.generator, self._planner_rows, overlap)
+        return self.architecture.loss(
+            self._planner_net, x0, self.schedule, self.generator, self._planner_rows, overlap, self._off_cpu
+        )
+
+    @property
+    def _off_cpu(self) -> torch.device | None:
+        """The training device where the networks' inputs must be moved to, None on the CPU."""
+        return None if self.device.type == "cpu" else self.device
 
     def _invdyn_loss(self) -> torch.Tensor:
         inputs, actions = self.pairs.sample(self.config.invdyn.batch_size, self.invdyn_generator)
-        inputs, actions = inputs[self._invdyn_rows], actions[self._invdyn_rows]
+        inputs, actions = inputs[self._invdyn_rows].to(self.device), actions[self._invdyn_rows].to(self.device)
         prediction = self._invdyn_net(inputs[:, : self.state_dim], inputs[:, self.state_dim :])
         return torch.nn.functional.mse_loss(prediction, actions)
 
@@ -357,8 +375,18 @@ class Trainer:
             "code_commit": " then ".join(dict.fromkeys(self.code_commits)),
         }
         extra = {"config.toml": self.config_text} if self.config_text else None
-        write_model_dir(directory, manifest_fields, self.ema, self.invdyn, self.model_card(version), extra)
+        planner, invdyn = (copy.deepcopy(m).cpu() for m in (self.ema, self.invdyn))  # CPU tensors in the files
+        write_model_dir(directory, manifest_fields, planner, invdyn, self.model_card(version), extra)
         return directory
+
+    def _hardware(self) -> str:
+        """What this run trains on, in the card's words: ``2 CPU threads`` or ``2 × NVIDIA H100 (nccl)``."""
+        processes = f"{self.parallel.world_size} × " if self.parallel.enabled else ""
+        if self.device.type == "cuda":
+            backend = f" ({self.parallel.backend})" if self.parallel.enabled else ""
+            return f"{processes}{torch.cuda.get_device_name(self.device)}{backend}"
+        threads = torch.get_num_threads()
+        return f"{processes}{threads} CPU thread{'s' if threads != 1 else ''}"
 
     def model_card(self, version: str | None = None) -> str:
         cfg = self.config
@@ -388,7 +416,7 @@ class Trainer:
             f"{cfg.planner.batch_size}, {self.seconds['planner'] / 60:.1f} min\n"
             f"- inverse dynamics: {count_parameters(self.invdyn):,} parameters, {self.invdyn_step:,} steps × batch "
             f"{cfg.invdyn.batch_size}, {self.seconds['invdyn'] / 60:.1f} min\n"
-            f"- total training time {hours:.2f} h on {torch.get_num_threads()} CPU threads; "
+            f"- total training time {hours:.2f} h on {' then '.join(dict.fromkeys(self.hardware))}; "
             f"training seed {cfg.seed}; code {' then '.join(dict.fromkeys(self.code_commits))}\n"
             "- reproduce: `python -m compdiffuser.train --config config.toml` with the config.toml beside "
             "this card (also in manifest.json under `training`)\n\n"
@@ -406,6 +434,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in the run dir")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument(
+        "--device",
+        default="cpu",
+        help="where the networks train: cpu (default), cuda, cuda:N or auto; under torchrun each process takes "
+        "the GPU of its local rank and the processes talk over nccl (gloo on the CPU)",
+    )
+    parser.add_argument(
         "--snapshot",
         metavar="VERSION",
         default=None,
@@ -416,7 +450,14 @@ def main(argv: list[str] | None = None) -> int:
 
     config = load_config(args.config)
     run_dir = args.run_dir or Path("runs") / f"{config.name}-{config.version}"
-    trainer = Trainer(config, run_dir, progress=not args.no_progress, config_text=args.config.read_text())
+    try:  # a device that is not there, or that torchrun's processes cannot share, fails before any work
+        parallel = DataParallel.from_environment(args.device)
+    except ValueError as error:
+        message = str(error)
+        parser.error(message if message.startswith("--device") else "--" + message.removeprefix("-"))
+    trainer = Trainer(
+        config, run_dir, progress=not args.no_progress, config_text=args.config.read_text(), parallel=parallel
+    )
     try:
         code = _train(trainer, args, config, run_dir)
         # Every way out of a run (finished, stopped, snapshot) meets here: the others wait for rank 0's export,
@@ -441,7 +482,10 @@ def _train(trainer: Trainer, args: argparse.Namespace, config: TrainConfig, run_
         )
     if trainer.parallel.enabled:
         threads = torch.get_num_threads()
-        say(f"data-parallel over {trainer.parallel.world_size} processes (gloo), {threads} threads each")
+        say(
+            f"data-parallel over {trainer.parallel.world_size} processes ({trainer.parallel.backend}, "
+            f"{trainer.device.type}), {threads} threads each"
+        )
     if args.snapshot is not None:
         if trainer.planner_step == 0:
             raise SystemExit(f"--snapshot: no checkpoint in {run_dir} to export")

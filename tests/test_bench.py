@@ -14,6 +14,7 @@ from bench import (
     scaling,
     service_overhead,
     throughput,
+    train_processes,
     train_throughput,
 )
 
@@ -34,7 +35,7 @@ def test_train_throughput_runs(tmp_path):
         == 0
     )
     rows = json.loads(out.read_text())["rows"]
-    assert [r["config"] for r in rows] == ["tiny", train_throughput.UNSTRIDED]
+    assert [r["config"] for r in rows] == ["tiny", train_throughput.UNSTRIDED, train_throughput.ONE_D]
     assert all(r["planner_samples_per_s"] > 0 for r in rows)
 
 
@@ -71,7 +72,8 @@ def test_plan_latency_runs(tmp_path):
     assert report["models"]["tiny"]["map_aware"]["on_p50_s"] > 0
     shortcuts = report["models"]["tiny"]["shortcuts"]
     assert set(shortcuts) == {"autoregressive plan (default)", "parallel plan", "8 problems batched"}
-    assert all(set(row) == {"none", "mish", "mish + encoders"} for row in shortcuts.values())
+    assert all(set(row) == {"none", "mish", "mish + encoders", "all (+ layout)"} for row in shortcuts.values())
+    assert all(row["before_p50_s"] > 0 and 0 < row["before_utilisation"] < 1 for row in utilisation.values())
 
 
 def test_plan_latency_runs_only_the_sections_asked_for(tmp_path):
@@ -219,3 +221,21 @@ def test_batched_episodes_runs_one_and_k_plans_in_one_pass(tmp_path, capsys):
     report = json.loads(out.read_text())
     assert report["chunk_counts"] == [3, 1, 3, 1] and set(report["rates"]) == {"per_count", "one_pass"}
     assert "4 plans of 2 chunk counts in one pass give" in capsys.readouterr().out
+
+
+def test_train_processes_runs_one_process_and_torchrun(tmp_path):
+    config = tmp_path / "tiny.toml"
+    config.write_text(
+        'name = "tiny"\nversion = "v1"\n[data]\nmaze = "medium"\n[geometry]\nhorizon = 16\noverlap = 6\nstride = 4\n'
+        "[denoiser]\nbase_dim = 8\ndim_mults = [1, 2]\ntime_dim = 8\noverlap_feature_dim = 8\ntoken_dim = 4\n"
+        "encoder_base_dim = 8\nencoder_dim_mults = [1, 2]\nencoder_time_dim = 8\nencoder_mlp_dims = [16]\n"
+        "[planner]\nsteps = 10\nbatch_size = 4\n[invdyn]\nbatch_size = 8\n[invdyn.network]\nhidden_dim = 8\n"
+    )
+    out = tmp_path / "processes.json"
+    argv = ["--config", str(config), "--steps", "2", "--repeats", "1", "--episodes", "20", "--json", str(out)]
+    assert train_processes.main(argv) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["processes"] for r in rows] == [1, 2]
+    assert all(r["planner_samples_per_s"] > 0 and r["invdyn_samples_per_s"] > 0 for r in rows)
+    with pytest.raises(SystemExit):
+        train_processes.main(["--config", str(config), "--processes", "2"])

@@ -190,3 +190,86 @@ def test_a_time_budget_stops_every_process_at_the_same_step(dataset, tmp_path):
     assert "stopped before the end" in stopped.stderr
     trainer = train.Trainer(load_config(config), tmp_path / "run", progress=False)
     assert trainer.load_state() and 0 < trainer.planner_step < 100_000
+
+
+# ---------------------------------------------------------------------------------------------- devices
+CUDA_DEVICES = torch.cuda.device_count() if torch.cuda.is_available() else 0
+
+
+def test_each_process_is_placed_on_its_device():
+    """Which device and backend every process of a run gets, for every count of GPUs (no GPU needed)."""
+    from compdiffuser.distributed import device_for
+
+    assert device_for("cpu", 0, 1, 0) == (torch.device("cpu"), "gloo")
+    assert device_for("cpu", 1, 2, 4) == (torch.device("cpu"), "gloo")  # GPUs present, CPU asked for
+    assert device_for("auto", 1, 2, 0) == (torch.device("cpu"), "gloo")
+    assert device_for("auto", 1, 2, 2) == (torch.device("cuda", 1), "nccl")
+    assert device_for("cuda", 0, 2, 2) == (torch.device("cuda", 0), "nccl")
+    assert device_for(" CUDA ", 3, 4, 8) == (torch.device("cuda", 3), "nccl")
+    with pytest.raises(ValueError, match=r"--device: 'cuda' with 2 processes on this node needs 2 GPUs .* sees 1"):
+        device_for("cuda", 1, 2, 1)
+    with pytest.raises(ValueError, match=r"--device: expected 'cuda' .* under torchrun, got 'cuda:1'"):
+        device_for("cuda:1", 0, 2, 2)
+    with pytest.raises(ValueError, match=r"device: expected 'cpu', 'cuda', 'cuda:N' or 'auto', got 'gpu'"):
+        device_for("gpu", 0, 2, 2)
+    assert DataParallel().backend == "gloo" and DataParallel(device=torch.device("cuda", 1)).backend == "nccl"
+
+
+@pytest.mark.skipif(CUDA_DEVICES > 0, reason="this machine has a GPU")
+def test_a_training_gpu_that_is_not_there_is_refused_before_any_work(dataset, tmp_path, capsys):
+    config = write_config(tmp_path, dataset)
+    with pytest.raises(SystemExit) as stopped:
+        train.main(["--config", str(config), "--run-dir", str(tmp_path / "run"), "--device", "cuda", "--no-progress"])
+    assert stopped.value.code == 2
+    assert "--device: 'cuda' asked for, but PyTorch sees 0 CUDA device(s)" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+    with pytest.raises(ValueError, match="device: 'cuda:0' asked for"):
+        train.Trainer(load_config(config), tmp_path / "lib", progress=False, device="cuda:0")
+
+
+def test_a_cpu_trainer_says_what_it_trained_on(dataset, tmp_path):
+    trainer = train.Trainer(load_config(write_config(tmp_path, dataset)), tmp_path / "run", progress=False)
+    assert trainer.device == torch.device("cpu") and trainer.hardware == ["1 CPU thread"]
+    trainer.planner_step = 1
+    trainer.save_state()
+    again = train.Trainer(load_config(write_config(tmp_path, dataset)), tmp_path / "run", progress=False)
+    assert again.load_state() and again.hardware == ["1 CPU thread", "1 CPU thread"]
+    assert "on 1 CPU thread;" in again.model_card()
+
+
+@pytest.mark.skipif(CUDA_DEVICES < 1, reason="needs a GPU PyTorch can see")
+@pytest.mark.parametrize("architecture", ["chunk", "monolithic"])
+def test_a_gpu_trainer_draws_what_the_cpu_draws(dataset, tmp_path, architecture):
+    """The same first gradients on the GPU as on the CPU (the draws stay on the CPU), a checkpoint of CPU
+    tensors that resumes on the CPU, and an export the CPU planner serves."""
+    from compdiffuser.planner import Planner
+
+    config = load_config(write_config(tmp_path, dataset, architecture=architecture))
+    gpu = train.Trainer(config, tmp_path / "gpu", progress=False, device="cuda")
+    assert next(gpu.model.parameters()).is_cuda and gpu.hardware[0] == torch.cuda.get_device_name(0)
+    on_gpu = first_step_gradients(gpu)
+    on_cpu = first_step_gradients(train.Trainer(config, tmp_path / "cpu", progress=False))
+    assert set(on_gpu) == set(on_cpu)
+    for name, grad in on_cpu.items():
+        torch.testing.assert_close(on_gpu[name].cpu(), grad, rtol=1e-3, atol=1e-5, msg=name)
+    gpu = train.Trainer(config, tmp_path / "gpu", progress=False, device="cuda")
+    assert gpu.run()
+    gpu.save_state()
+    resumed = train.Trainer(config, tmp_path / "gpu", progress=False)  # on the CPU
+    assert resumed.load_state() and resumed.planner_step == config.planner.steps
+    for key, value in gpu.ema.state_dict().items():
+        torch.testing.assert_close(resumed.ema.state_dict()[key], value.cpu(), rtol=0, atol=0, msg=key)
+    planner = Planner.load(gpu.export(tmp_path / "models"))
+    if architecture == "chunk":
+        assert planner.plan([1.0, 1.0], [5.0, 9.0], seed=0, num_chunks=2).trajectory.shape[1] == 2
+
+
+@pytest.mark.skipif(CUDA_DEVICES < 2, reason="nccl needs a GPU per process: two GPUs")
+def test_torchrun_trains_over_nccl_on_two_gpus(dataset, tmp_path):
+    straight = torchrun(write_config(tmp_path, dataset), tmp_path / "run", tmp_path / "models", "--device", "cuda")
+    assert "data-parallel over 2 processes (nccl, cuda)" in straight.stderr
+    assert straight.stderr.count("exported ") == 1
+    log = (tmp_path / "run" / train.LOG_FILE).read_text().splitlines()
+    planner_rows = [row.split(",") for row in log[1:] if row.startswith("planner,")]
+    assert [int(row[1]) for row in planner_rows] == [10, 20, 30, 40]
+    assert float(planner_rows[-1][2]) < float(planner_rows[0][2])

@@ -148,7 +148,9 @@ def test_mish_gradients_are_torchs_and_the_input_is_untouched():
     assert torch.equal(x.detach(), before)
 
 
-@pytest.mark.parametrize("shortcuts", [(True, False), (False, True), (True, True)])
+@pytest.mark.parametrize(
+    "shortcuts", [(True, False, False), (False, True, False), (False, False, True), (True, True, True)]
+)
 def test_inference_shortcuts_compute_the_same_function(shortcuts):
     model = tiny_denoiser().eval()
     rows = 64  # enough that the first blocks' activations take the fast Mish (MISH_MIN_ELEMENTS)
@@ -160,24 +162,55 @@ def test_inference_shortcuts_compute_the_same_function(shortcuts):
     cond.use_end[::3] = False
     cond.start_inpainted[::4] = True
     cond.use_start[::4] = False
-    seen = []
+    seen, layouts = [], []
     model.start_encoder.register_forward_pre_hook(lambda module, args: seen.append(args[0].shape[0]))
+    model.unet.final[0][0].register_forward_pre_hook(lambda module, args: layouts.append(args[0].dim()))
     with torch.inference_mode():
         with inference_shortcuts(*shortcuts):
             fast = model(x, t, cond)
         assert seen == [int(cond.use_start.sum()) if shortcuts[1] else rows]  # unused rows skipped, or not
-        with inference_shortcuts(False, False):
+        assert layouts == [4 if shortcuts[2] else 3]  # (batch, channels, 1, length) channels-last, or 1-D
+        with inference_shortcuts(False, False, False):
             exact = model(x, t, cond)
         none_used = cond.without_overlaps()
         with inference_shortcuts(*shortcuts):
             fast_none = model(x, t, none_used)
-        with inference_shortcuts(False, False):
+        with inference_shortcuts(False, False, False):
             exact_none = model(x, t, none_used)
     if shortcuts[0]:
         assert not torch.equal(fast, exact)  # our Mish did run (it rounds differently)
     assert (fast - exact).abs().max().item() < 1e-5
     assert (fast_none - exact_none).abs().max().item() < 1e-5
     assert model.training is False
+
+
+@pytest.mark.parametrize("kind", ["chunk", "monolithic"])
+def test_the_channels_last_layout_trains_the_same_function(kind):
+    """The layout is used in training too: the same loss and the same gradients, to float rounding, and
+    the same parameters (names and shapes: checkpoints do not change)."""
+    from compdiffuser.networks import MonolithicConfig, MonolithicDenoiser
+
+    torch.manual_seed(0)
+    if kind == "chunk":
+        model = tiny_denoiser().train()
+    else:
+        model = MonolithicDenoiser(2, HORIZON, MonolithicConfig(base_dim=8, dim_mults=(1, 2), time_dim=8)).train()
+    g = torch.Generator().manual_seed(1)
+    x, t = torch.randn(6, HORIZON, 2, generator=g), torch.randint(0, 512, (6,), generator=g)
+    results = []
+    for layout in (False, True):
+        model.zero_grad()
+        with inference_shortcuts(channels_last=layout):
+            out = model(x, t, conditions(6)) if kind == "chunk" else model(x, t)
+        out.square().mean().backward()
+        results.append((out.detach(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
+    (out_1d, grads_1d), (out_cl, grads_cl) = results
+    torch.testing.assert_close(out_cl, out_1d, rtol=1e-5, atol=1e-5)
+    assert set(grads_cl) == set(grads_1d) and len(grads_1d) > 10
+    for name, grad in grads_1d.items():
+        torch.testing.assert_close(grads_cl[name], grad, rtol=1e-4, atol=1e-5, msg=name)
+    conv = model.unet.downs[0][0].block1[0]
+    assert type(conv).__mro__[1] is torch.nn.Conv1d and conv.weight.dim() == 3  # checkpoints are unchanged
 
 
 def test_training_runs_every_encoder_row_with_gradients():
