@@ -143,7 +143,7 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
         "before and after the channels-last layout (compdiffuser.runtime.InferenceShortcuts), interleaved"
     )
     print(
-        f"{'model':<28} {'plan':<16} {'GFLOP':>8} {'before p50':>11} {'util':>5} {'after p50':>10} {'util':>5} {'x':>6}"
+        f"{'model':<28} {'plan':<24} {'GFLOP':>8} {'before p50':>11} {'util':>5} {'after p50':>10} {'util':>5} {'x':>6}"
     )
     for planner in planners:
         cases = [{"route": "off", "mode": mode} for mode in planner.modes] + [{"batch": 8, "route": "off"}]
@@ -163,7 +163,7 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
                 "before_utilisation": flops / before / peak,
             }
             print(
-                f"{planner.name:<28} {label:<16} {flops / 1e9:8.2f} {before:10.3f}s {flops / before / peak:5.0%} "
+                f"{planner.name:<28} {label:<24} {flops / 1e9:8.2f} {before:10.3f}s {flops / before / peak:5.0%} "
                 f"{after:9.3f}s {flops / after / peak:5.0%} {before / after:5.2f}x"
             )
         report["models"][planner.name]["utilisation"] = rows

@@ -89,32 +89,67 @@ class Mish(nn.Module):
 
 
 def mish_sigmoid_form(x: torch.Tensor) -> torch.Tensor:
-    """``Mish``'s inference formula at any size: ``x s (2 - s) / (1 + (1 - s)^2)``, s = sigmoid(x)."""
+    """``Mish``'s inference formula at any size: ``x s (2 - s) / (1 + (1 - s)^2)``, s = sigmoid(x).
+
+    With n = s (2 - s) the denominator is 2 - n, so six passes over two buffers do it; n keeps its relative
+    precision where s is tiny (very negative x) and 2 - n lies in [1, 2], so nothing cancels."""
     s = torch.sigmoid(x)
-    denominator = torch.sub(1.0, s).square_().add_(1.0)
-    return s.mul_(torch.sub(2.0, s)).div_(denominator).mul_(x)
+    buffer = torch.sub(2.0, s)
+    numerator = s.mul_(buffer)
+    denominator = torch.sub(2.0, numerator, out=buffer)
+    return numerator.div_(denominator).mul_(x)
+
+
+class _LaidOutWeight:
+    """A 1-D convolution's weight as the 1 × k 2-D kernel the channels-last layout convolves with.
+
+    Where autograd may need it (training) it is a view of the parameter, so gradients flow; elsewhere it is
+    a channels-last copy made once and reused until the parameter changes (a load, an optimiser step, a move
+    to another device), which saves oneDNN reordering the weight on every call (9 % of a 30-row forward)."""
+
+    def __init__(self):
+        self.key: tuple | None = None
+        self.weight: torch.Tensor | None = None
+
+    def __call__(self, weight: torch.Tensor) -> torch.Tensor:
+        if weight.requires_grad and torch.is_grad_enabled():
+            return weight.unsqueeze(2)
+        key = (weight.data_ptr(), weight._version, weight.device, weight.dtype)
+        if key != self.key:
+            with torch.inference_mode(False), torch.no_grad():  # a normal tensor, usable in any mode later
+                self.weight = weight.detach().unsqueeze(2).contiguous(memory_format=torch.channels_last)
+            self.key = key
+        return self.weight
 
 
 class Conv1d(nn.Conv1d):
     """``nn.Conv1d`` (the same parameters, so checkpoints are unchanged) that also takes the trunks'
     channels-last layout: (batch, channels, 1, length), computed as a 2-D convolution of a 1 × k kernel."""
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._laid_out = _LaidOutWeight()
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() == 3:
             return super().forward(x)
         stride, padding, dilation = (1, self.stride[0]), (0, self.padding[0]), (1, self.dilation[0])
-        return F.conv2d(x, self.weight.unsqueeze(2), self.bias, stride, padding, dilation, self.groups)
+        return F.conv2d(x, self._laid_out(self.weight), self.bias, stride, padding, dilation, self.groups)
 
 
 class ConvTranspose1d(nn.ConvTranspose1d):
     """``nn.ConvTranspose1d`` that also takes the channels-last layout, as ``Conv1d``."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._laid_out = _LaidOutWeight()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() == 3:
             return super().forward(x)
         stride, padding = (1, self.stride[0]), (0, self.padding[0])
         output_padding, dilation = (0, self.output_padding[0]), (1, self.dilation[0])
-        weight = self.weight.unsqueeze(2)
+        weight = self._laid_out(self.weight)
         return F.conv_transpose2d(x, weight, self.bias, stride, padding, output_padding, self.groups, dilation)
 
 

@@ -213,6 +213,32 @@ def test_the_channels_last_layout_trains_the_same_function(kind):
     assert type(conv).__mro__[1] is torch.nn.Conv1d and conv.weight.dim() == 3  # checkpoints are unchanged
 
 
+def test_the_laid_out_weights_follow_the_parameters():
+    """Inference reuses a channels-last copy of each convolution weight; a load or an optimiser step that
+    changes the parameters is seen at once, and a copy (the EMA's deepcopy) computes with its own weights."""
+    import copy
+
+    torch.manual_seed(0)
+    model, other = tiny_denoiser().eval(), tiny_denoiser().eval()
+    x, t, cond = torch.randn(3, HORIZON, 2), torch.full((3,), 40), conditions(3)
+    with torch.inference_mode():
+        first = model(x, t, cond)
+        assert torch.equal(model(x, t, cond), first)  # the cached kernels, reused
+    twin = copy.deepcopy(model)
+    model.load_state_dict(other.state_dict())  # in place: the cached kernels are stale now
+    with torch.inference_mode():
+        torch.testing.assert_close(model(x, t, cond), other(x, t, cond), rtol=0, atol=0)
+        torch.testing.assert_close(twin(x, t, cond), first, rtol=0, atol=0)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.01)
+    with torch.inference_mode():
+        moved = model(x, t, cond)
+    with inference_shortcuts(channels_last=False), torch.inference_mode():
+        torch.testing.assert_close(moved, model(x, t, cond), rtol=1e-5, atol=1e-5)
+    assert not torch.equal(moved, other(x, t, cond))
+
+
 def test_training_runs_every_encoder_row_with_gradients():
     model = tiny_denoiser().train()
     x, t, cond = torch.randn(4, HORIZON, 2), torch.full((4,), 40), conditions(4, use_start=False)
