@@ -136,7 +136,7 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
     (1-D convolutions over (batch, channels, length)) and after the channels-last layout, interleaved."""
     device = planners[0].device if planners else "cpu"
     peak = matmul_peak(device=str(device))  # a GPU run's utilisation is against the GPU's peak
-    report["matmul_peak_flops"] = peak
+    report["matmul_peak_flops"] = before_peak = peak
     print(f"\n{machine_line(peak, str(device))}")
     print(
         "utilisation of the composed plans (route off, the model's candidates and steps; 8 batched: one pass), "
@@ -149,6 +149,11 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
         cases = [{"route": "off", "mode": mode} for mode in planner.modes] + [{"batch": 8, "route": "off"}]
         configs = [(WithShortcuts(planner, True, True, layout), case) for case in cases for layout in (False, True)]
         times = iter(measure(configs, repeats))
+        # This VM's speed drifts over minutes: each model's rows are set against the mean of the peaks
+        # measured just before and just after them.
+        after_peak = matmul_peak(device=str(device))
+        peak, before_peak = (before_peak + after_peak) / 2, after_peak
+        print(f"{'':<28} (peak beside these rows: {peak / 1e9:.1f} GFLOP/s)")
         rows = {}
         for settings in cases:
             before, after = statistics.median(next(times)), statistics.median(next(times))
@@ -167,6 +172,7 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
                 f"{after:9.3f}s {flops / after / peak:5.0%} {before / after:5.2f}x"
             )
         report["models"][planner.name]["utilisation"] = rows
+        report["models"][planner.name]["utilisation_peak_flops"] = peak
 
 
 def bfloat16_section(planners: list[Planner], report: dict, repeats: int) -> None:
