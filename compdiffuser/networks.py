@@ -122,9 +122,10 @@ class _LaidOutWeight:
         return self.weight
 
 
-class Conv1d(nn.Conv1d):
-    """``nn.Conv1d`` (the same parameters, so checkpoints are unchanged) that also takes the trunks'
-    channels-last layout: (batch, channels, 1, length), computed as a 2-D convolution of a 1 × k kernel."""
+class _TakesTrunkLayout:
+    """What ``Conv1d`` and ``ConvTranspose1d`` add to the torch modules (the same parameters, so checkpoints
+    are unchanged): a (batch, channels, length) input goes through the module as ever; the trunks'
+    channels-last (batch, channels, 1, length) input through the 2-D operation of a 1 × k kernel."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -133,23 +134,19 @@ class Conv1d(nn.Conv1d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() == 3:
             return super().forward(x)
+        return self._forward_2d(x, self._laid_out(self.weight))
+
+
+class Conv1d(_TakesTrunkLayout, nn.Conv1d):
+    def _forward_2d(self, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
         stride, padding, dilation = (1, self.stride[0]), (0, self.padding[0]), (1, self.dilation[0])
-        return F.conv2d(x, self._laid_out(self.weight), self.bias, stride, padding, dilation, self.groups)
+        return F.conv2d(x, weight, self.bias, stride, padding, dilation, self.groups)
 
 
-class ConvTranspose1d(nn.ConvTranspose1d):
-    """``nn.ConvTranspose1d`` that also takes the channels-last layout, as ``Conv1d``."""
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._laid_out = _LaidOutWeight()
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dim() == 3:
-            return super().forward(x)
+class ConvTranspose1d(_TakesTrunkLayout, nn.ConvTranspose1d):
+    def _forward_2d(self, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
         stride, padding = (1, self.stride[0]), (0, self.padding[0])
         output_padding, dilation = (0, self.output_padding[0]), (1, self.dilation[0])
-        weight = self._laid_out(self.weight)
         return F.conv_transpose2d(x, weight, self.bias, stride, padding, output_padding, self.groups, dilation)
 
 

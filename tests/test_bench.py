@@ -18,15 +18,17 @@ from bench import (
     train_throughput,
 )
 
+TINY_TRAINING_CONFIG = (
+    'name = "tiny"\nversion = "v1"\n[data]\nmaze = "medium"\n[geometry]\nhorizon = 16\noverlap = 6\nstride = 4\n'
+    "[denoiser]\nbase_dim = 8\ndim_mults = [1, 2]\ntime_dim = 8\noverlap_feature_dim = 8\ntoken_dim = 4\n"
+    "encoder_base_dim = 8\nencoder_dim_mults = [1, 2]\nencoder_time_dim = 8\nencoder_mlp_dims = [16]\n"
+    "[planner]\nsteps = 10\nbatch_size = 4\n[invdyn]\nbatch_size = 8\n[invdyn.network]\nhidden_dim = 8\n"
+)
+
 
 def test_train_throughput_runs(tmp_path):
     config = tmp_path / "tiny.toml"
-    config.write_text(
-        'name = "tiny"\nversion = "v1"\n[data]\nmaze = "medium"\n[geometry]\nhorizon = 16\noverlap = 6\nstride = 4\n'
-        "[denoiser]\nbase_dim = 8\ndim_mults = [1, 2]\ntime_dim = 8\noverlap_feature_dim = 8\ntoken_dim = 4\n"
-        "encoder_base_dim = 8\nencoder_dim_mults = [1, 2]\nencoder_time_dim = 8\nencoder_mlp_dims = [16]\n"
-        "[planner]\nsteps = 10\nbatch_size = 4\n[invdyn]\nbatch_size = 8\n[invdyn.network]\nhidden_dim = 8\n"
-    )
+    config.write_text(TINY_TRAINING_CONFIG)
     out = tmp_path / "train.json"
     assert (
         train_throughput.main(
@@ -225,12 +227,7 @@ def test_batched_episodes_runs_one_and_k_plans_in_one_pass(tmp_path, capsys):
 
 def test_train_processes_runs_one_process_and_torchrun(tmp_path):
     config = tmp_path / "tiny.toml"
-    config.write_text(
-        'name = "tiny"\nversion = "v1"\n[data]\nmaze = "medium"\n[geometry]\nhorizon = 16\noverlap = 6\nstride = 4\n'
-        "[denoiser]\nbase_dim = 8\ndim_mults = [1, 2]\ntime_dim = 8\noverlap_feature_dim = 8\ntoken_dim = 4\n"
-        "encoder_base_dim = 8\nencoder_dim_mults = [1, 2]\nencoder_time_dim = 8\nencoder_mlp_dims = [16]\n"
-        "[planner]\nsteps = 10\nbatch_size = 4\n[invdyn]\nbatch_size = 8\n[invdyn.network]\nhidden_dim = 8\n"
-    )
+    config.write_text(TINY_TRAINING_CONFIG)
     out = tmp_path / "processes.json"
     argv = ["--config", str(config), "--steps", "2", "--repeats", "1", "--episodes", "20", "--json", str(out)]
     assert train_processes.main(argv) == 0

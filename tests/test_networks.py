@@ -210,7 +210,7 @@ def test_the_channels_last_layout_trains_the_same_function(kind):
     for name, grad in grads_1d.items():
         torch.testing.assert_close(grads_cl[name], grad, rtol=1e-4, atol=1e-5, msg=name)
     conv = model.unet.downs[0][0].block1[0]
-    assert type(conv).__mro__[1] is torch.nn.Conv1d and conv.weight.dim() == 3  # checkpoints are unchanged
+    assert isinstance(conv, torch.nn.Conv1d) and conv.weight.dim() == 3  # checkpoints are unchanged
 
 
 def test_the_laid_out_weights_follow_the_parameters():
