@@ -48,16 +48,22 @@ def interleaved(fns: dict, repeats: int) -> dict[str, float]:
     return {k: statistics.median(v) for k, v in times.items()}
 
 
+def op_shares(fn, calls: int = 5, top: int = 6) -> dict[str, float]:
+    """The ``top`` operators' shares of self CPU time (torch.profiler) over ``calls`` calls of ``fn``."""
+    with profile() as prof:
+        for _ in range(calls):
+            fn()
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in events)
+    return {e.key: e.self_cpu_time_total / total for e in events[:top]}
+
+
 def forward_parts(net: ChunkDenoiser, rows: int, repeats: int) -> dict:
     """Operator shares (profiler, self CPU) and the encoders' share of one forward at ``rows`` rows."""
     x, t, so, st, us, eo, et, ue, si, ei = inputs(net, rows)
     cond = ChunkConditions(so, st, us, eo, et, ue, si, ei)
     net(x, t, cond)
-    with profile() as prof:
-        for _ in range(5):
-            net(x, t, cond)
-    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
-    total = sum(e.self_cpu_time_total for e in events)
+    shares = op_shares(lambda: net(x, t, cond))
 
     def encoders():
         net.start_encoder(so, st)
@@ -65,7 +71,7 @@ def forward_parts(net: ChunkDenoiser, rows: int, repeats: int) -> dict:
 
     timed = interleaved({"forward": lambda: net(x, t, cond), "encoders": encoders}, repeats)
     return {
-        "op_shares": {e.key: e.self_cpu_time_total / total for e in events[:6]},
+        "op_shares": shares,
         "forward_s": timed["forward"],
         "encoders_share": timed["encoders"] / timed["forward"],
     }
@@ -133,12 +139,7 @@ def main(argv: list[str] | None = None) -> int:
                 timed = interleaved(
                     {"1-d": lambda: forward(False), "channels-last": lambda: forward(True)}, args.repeats
                 )
-                with profile() as prof:
-                    for _ in range(5):
-                        forward(True)
-                events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
-                total = sum(e.self_cpu_time_total for e in events)
-                shares = {e.key: e.self_cpu_time_total / total for e in events[:6]}
+                shares = op_shares(lambda: forward(True))
                 speedup = timed["1-d"] / timed["channels-last"]
                 report["layout"][planner.name][rows] = {**{k: v * 1e3 for k, v in timed.items()}, "op_shares": shares}
                 print(

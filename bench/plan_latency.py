@@ -136,7 +136,7 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
     (1-D convolutions over (batch, channels, length)) and after the channels-last layout, interleaved."""
     device = planners[0].device if planners else "cpu"
     peak = matmul_peak(device=str(device))  # a GPU run's utilisation is against the GPU's peak
-    report["matmul_peak_flops"] = before_peak = peak
+    report["matmul_peak_flops"] = peak_before_rows = peak
     print(f"\n{machine_line(peak, str(device))}")
     print(
         "utilisation of the composed plans (route off, the model's candidates and steps; 8 batched: one pass), "
@@ -151,8 +151,8 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
         times = iter(measure(configs, repeats))
         # This VM's speed drifts over minutes: each model's rows are set against the mean of the peaks
         # measured just before and just after them.
-        after_peak = matmul_peak(device=str(device))
-        peak, before_peak = (before_peak + after_peak) / 2, after_peak
+        peak_after_rows = matmul_peak(device=str(device))
+        peak, peak_before_rows = (peak_before_rows + peak_after_rows) / 2, peak_after_rows
         print(f"{'':<28} (peak beside these rows: {peak / 1e9:.1f} GFLOP/s)")
         rows = {}
         for settings in cases:

@@ -27,7 +27,8 @@ from pathlib import Path
 from bench import write_report
 from compdiffuser import data as datasets
 from compdiffuser.config import load_config
-from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
+from compdiffuser.distributed import threads_per_process
+from compdiffuser.runtime import machine_line, matmul_peak
 
 ROOT = Path(__file__).resolve().parent.parent
 RATE = re.compile(r"^(planner|invdyn): (\d+) steps, (\d+) samples/s", re.MULTILINE)
@@ -64,6 +65,14 @@ def bench_config(config_path: Path, steps: int, episodes: int, dataset: Path) ->
     return to_toml(fields)
 
 
+def torchrun_executable() -> str:
+    """The ``torchrun`` beside this Python (a virtual environment's), else the one on PATH."""
+    runner = shutil.which("torchrun", path=str(Path(sys.executable).parent)) or shutil.which("torchrun")
+    if runner is None:
+        raise SystemExit("torchrun (part of torch) is not on PATH")
+    return runner
+
+
 def run_layout(config: Path, processes: int, work: Path) -> dict[str, float]:
     """One fresh training run with ``processes`` processes; the trainer's samples/s per phase."""
     run_dir, models = work / f"run-{processes}", work / f"models-{processes}"
@@ -71,15 +80,11 @@ def run_layout(config: Path, processes: int, work: Path) -> dict[str, float]:
     shutil.rmtree(models, ignore_errors=True)
     module = ["-m", "compdiffuser.train", "--config", str(config), "--run-dir", str(run_dir)]
     module += ["--models-dir", str(models), "--no-progress", "--fresh"]
-    threads = max(1, available_cpus() // processes)
     if processes == 1:
         command = [sys.executable, *module]
     else:
-        runner = shutil.which("torchrun", path=str(Path(sys.executable).parent)) or shutil.which("torchrun")
-        if runner is None:
-            raise SystemExit("torchrun (part of torch) is not on PATH")
-        command = [runner, "--standalone", "--nproc-per-node", str(processes), *module]
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+        command = [torchrun_executable(), "--standalone", "--nproc-per-node", str(processes), *module]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads_per_process(processes))}
     result = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True)
     if result.returncode != 0:
         raise SystemExit(f"{' '.join(command)} failed ({result.returncode}):\n{result.stderr[-3000:]}")
@@ -124,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     for n in args.processes:
         planner = statistics.median(r["planner"] for r in runs[n])
         invdyn = statistics.median(r["invdyn"] for r in runs[n])
-        threads = max(1, available_cpus() // n)
+        threads = threads_per_process(n)
         rows.append(
             {"processes": n, "threads": threads, "planner_samples_per_s": planner, "invdyn_samples_per_s": invdyn}
         )

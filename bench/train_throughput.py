@@ -74,10 +74,6 @@ class Workload:
         self.invdyn_optimizer.step()
 
     def measure(self, steps: int) -> None:
-        with inference_shortcuts(channels_last=self.channels_last):
-            self._measure(steps)
-
-    def _measure(self, steps: int) -> None:
         for step, batch, rates in (
             (self.planner_step, self.config.planner.batch_size, self.planner_rates),
             (self.invdyn_step, self.config.invdyn.batch_size, self.invdyn_rates),
@@ -131,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         workloads.append(Workload(REFERENCE, reference_config(medium.config)))
     for _ in range(args.repeats):
         for workload in workloads:
-            workload.measure(1 if workload.name == REFERENCE else args.steps)
+            with inference_shortcuts(channels_last=workload.channels_last):
+                workload.measure(1 if workload.name == REFERENCE else args.steps)
 
     rows = []
     for w in workloads:
@@ -159,14 +156,13 @@ def main(argv: list[str] | None = None) -> int:
         )
     result = {"threads": threads, "repeats": args.repeats, "steps": args.steps, "rows": rows}
     one_d = next(r for r in rows if r["config"] == ONE_D)
-    laid_out = next(r for r in rows if r["config"] == medium.name)
-    result["layout_ratio"] = laid_out["planner_samples_per_s"] / one_d["planner_samples_per_s"]
+    shipped = next(r for r in rows if r["config"] == medium.name)
+    result["layout_ratio"] = shipped["planner_samples_per_s"] / one_d["planner_samples_per_s"]
     print(
         f"channels-last layout: {medium.name} trains {result['layout_ratio']:.2f}x the planner samples/s of the "
         "same network in the 1-D layout"
     )
     if not args.no_reference:
-        shipped = next(r for r in rows if r["config"] == medium.name)
         reference = rows[-1]
         ratio = shipped["planner_samples_per_s"] / reference["planner_samples_per_s"]
         result["headline_ratio"] = ratio

@@ -67,7 +67,7 @@ class Architecture:
         generator: torch.Generator,
         rows: slice,
         overlap: int,
-        device: torch.device | None = None,
+        device: torch.device | str = "cpu",
     ) -> torch.Tensor:
         """The training loss of one batch (``rows``: this process's share, ``compdiffuser.distributed``;
         ``device``: where the network runs, the draws staying on the CPU)."""

@@ -92,11 +92,6 @@ def sample_training_conditions(
     return x_in, conditions, weights
 
 
-def _mover(device: torch.device | None):
-    """``tensor -> tensor on device``; the tensor itself where no device is given or it is there already."""
-    return (lambda tensor: tensor) if device is None else (lambda tensor: tensor.to(device, non_blocking=True))
-
-
 def chunk_denoiser_loss(
     model: ChunkDenoiser,
     x0: torch.Tensor,
@@ -105,7 +100,7 @@ def chunk_denoiser_loss(
     probabilities: ConditionProbabilities = ConditionProbabilities(),
     rows: slice = slice(None),
     overlap: int | None = None,
-    device: torch.device | None = None,
+    device: torch.device | str = "cpu",
 ) -> torch.Tensor:
     """Masked x0-prediction MSE of one batch of clean windows (batch, horizon, dim) (method.md §3.2).
 
@@ -122,9 +117,8 @@ def chunk_denoiser_loss(
     x_in, conditions, weights = sample_training_conditions(
         x0, x_t, t, model.overlap if overlap is None else overlap, schedule, generator, probabilities
     )
-    on, conditions = _mover(device), conditions.rows(rows)
-    prediction = model(on(x_in[rows]), on(t[rows]), conditions if device is None else conditions.to(device))
-    return (on(weights[rows, :, None]) * (prediction - on(x0[rows])) ** 2).mean()
+    prediction = model(x_in[rows].to(device), t[rows].to(device), conditions.rows(rows).to(device))
+    return (weights[rows, :, None].to(device) * (prediction - x0[rows].to(device)) ** 2).mean()
 
 
 def monolithic_loss(
@@ -133,7 +127,7 @@ def monolithic_loss(
     schedule: NoiseSchedule,
     generator: torch.Generator,
     rows: slice = slice(None),
-    device: torch.device | None = None,
+    device: torch.device | str = "cpu",
 ) -> torch.Tensor:
     """Decision-Diffuser baseline loss: always inpaint both endpoints and mask them (method.md §6.1).
     ``rows`` and ``device`` as in ``chunk_denoiser_loss``."""
@@ -143,8 +137,8 @@ def monolithic_loss(
     x_t[:, 0], x_t[:, -1] = x0[:, 0], x0[:, -1]
     weights = torch.ones(x0.shape[:2])
     weights[:, 0] = weights[:, -1] = 0.0
-    on = _mover(device)
-    return (on(weights[rows, :, None]) * (model(on(x_t[rows]), on(t[rows])) - on(x0[rows])) ** 2).mean()
+    prediction = model(x_t[rows].to(device), t[rows].to(device))
+    return (weights[rows, :, None].to(device) * (prediction - x0[rows].to(device)) ** 2).mean()
 
 
 def guided_x0(model: ChunkDenoiser, x: torch.Tensor, t: torch.Tensor, cond: ChunkConditions, weight: float):

@@ -25,9 +25,19 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
-from compdiffuser.runtime import resolve_device
+from compdiffuser.runtime import available_cpus, resolve_device
 
 CPU = torch.device("cpu")
+
+
+def backend_for(device: torch.device) -> str:
+    """The process group's backend for processes on ``device``: nccl between GPUs, gloo between CPUs."""
+    return "nccl" if device.type == "cuda" else "gloo"
+
+
+def threads_per_process(local_processes: int) -> int:
+    """Torch threads of each of ``local_processes`` training processes sharing this machine's CPUs."""
+    return max(1, available_cpus() // local_processes)
 
 
 def device_for(name: str, local_rank: int, local_world_size: int, cuda_devices: int) -> tuple[torch.device, str]:
@@ -41,11 +51,11 @@ def device_for(name: str, local_rank: int, local_world_size: int, cuda_devices: 
     text = str(name).strip().lower()
     if local_world_size <= 1:
         device = resolve_device(text)
-        return device, ("nccl" if device.type == "cuda" else "gloo")
+        return device, backend_for(device)
     if text == "auto":
         text = "cuda" if cuda_devices else "cpu"
     if text == "cpu":
-        return torch.device("cpu"), "gloo"
+        return CPU, backend_for(CPU)
     if text.startswith("cuda:"):
         raise ValueError(
             f"--device: expected 'cuda' (each of the {local_world_size} processes on this node takes the GPU of "
@@ -59,7 +69,8 @@ def device_for(name: str, local_rank: int, local_world_size: int, cuda_devices: 
             f"(one per process, as nccl requires), but PyTorch sees {cuda_devices}; use fewer processes "
             "(--nproc-per-node) or --device cpu"
         )
-    return torch.device("cuda", local_rank), "nccl"
+    device = torch.device("cuda", local_rank)
+    return device, backend_for(device)
 
 
 @dataclass(frozen=True)
@@ -80,7 +91,7 @@ class DataParallel:
 
     @property
     def backend(self) -> str:
-        return "nccl" if self.device.type == "cuda" else "gloo"
+        return backend_for(self.device)
 
     @classmethod
     def from_environment(cls, device: str = "cpu") -> DataParallel:
@@ -89,7 +100,7 @@ class DataParallel:
         local = int(os.environ.get("LOCAL_WORLD_SIZE", str(world_size))) if world_size > 1 else 1
         local_rank = int(os.environ.get("LOCAL_RANK", "0")) if world_size > 1 else 0
         cuda_devices = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        placed, backend = device_for(device, local_rank, local, cuda_devices)
+        placed, backend = device_for(device, local_rank, local, cuda_devices)  # fails before any work
         if world_size <= 1:
             return cls(device=placed)
         if placed.type == "cuda":

@@ -105,7 +105,8 @@ class _LaidOutWeight:
 
     Where autograd may need it (training) it is a view of the parameter, so gradients flow; elsewhere it is
     a channels-last copy made once and reused until the parameter changes (a load, an optimiser step, a move
-    to another device), which saves oneDNN reordering the weight on every call (9 % of a 30-row forward)."""
+    to another device), which saves oneDNN reordering the weight on every call (``aten::copy_``, 8-9 % of a
+    30-row forward in ``python -m bench.denoiser_parts``'s layout section at ca1a29c, before this copy)."""
 
     def __init__(self):
         self.key: tuple | None = None

@@ -69,7 +69,8 @@ PLANNING_THREADS = _PlanningThreads()
 @dataclass
 class InferenceShortcuts:
     """Ways of computing the same function faster, all on by default; the first two are for inference only
-    (training needs what they skip), the layout serves training too (1.31x a giant training step).
+    (training needs what they skip), the layout serves training too (``python -m bench.train_throughput``'s
+    "1-D layout" row).
 
     ``mish``: ``Mish`` in its sigmoid form instead of PyTorch's kernel. ``skip_unused_encoders``: an overlap
     encoder runs only on the rows that use its features (none in GSC, half of a guided batch) instead of on
@@ -94,12 +95,12 @@ def inference_shortcuts(
 ) -> Iterator[None]:
     """Run the block with the given shortcuts on or off, for side-by-side timing (``bench.plan_latency``).
     The switch is process-wide (every thread), so it is for benchmarks, not for a serving process."""
-    previous = (SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders, SHORTCUTS.channels_last)
-    SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders, SHORTCUTS.channels_last = mish, skip_unused_encoders, channels_last
+    previous = dict(vars(SHORTCUTS))
+    vars(SHORTCUTS).update(mish=mish, skip_unused_encoders=skip_unused_encoders, channels_last=channels_last)
     try:
         yield
     finally:
-        SHORTCUTS.mish, SHORTCUTS.skip_unused_encoders, SHORTCUTS.channels_last = previous
+        vars(SHORTCUTS).update(previous)
 
 
 def matmul_peak(seconds: float = 1.0, size: int = 1024, device: str = "cpu") -> float:

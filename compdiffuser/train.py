@@ -35,9 +35,8 @@ from compdiffuser.architectures import architecture
 from compdiffuser.checkpoint import code_commit, write_model_dir
 from compdiffuser.config import TrainConfig, load_config
 from compdiffuser.diffusion import NoiseSchedule
-from compdiffuser.distributed import DataParallel
+from compdiffuser.distributed import DataParallel, threads_per_process
 from compdiffuser.networks import InverseDynamics, count_parameters
-from compdiffuser.runtime import available_cpus
 from compdiffuser.windows import InverseDynamicsPairs, Normalizer, TrajectoryWindows, WindowGeometry
 
 STATE_FILE = "state.safetensors"
@@ -109,7 +108,7 @@ class Trainer:
         self.config, self.run_dir, self.progress = config, run_dir, progress and self.parallel.is_main
         self.config_text = config_text  # the TOML as written, exported beside the model
         # Processes on one machine share its CPUs: each takes its part unless the config says otherwise.
-        torch.set_num_threads(config.threads or max(1, available_cpus() // self.parallel.local_world_size))
+        torch.set_num_threads(config.threads or threads_per_process(self.parallel.local_world_size))
         self.dataset_path = config.data.path or datasets.dataset_path_for(config.data)
         arrays = self._dataset()
         observations = datasets.split_episodes(arrays, "observations")
@@ -241,13 +240,8 @@ class Trainer:
     def _planner_loss(self, x0: torch.Tensor) -> torch.Tensor:
         overlap = self.config.geometry.overlap
         return self.architecture.loss(
-            self._planner_net, x0, self.schedule, self.generator, self._planner_rows, overlap, self._off_cpu
+            self._planner_net, x0, self.schedule, self.generator, self._planner_rows, overlap, self.device
         )
-
-    @property
-    def _off_cpu(self) -> torch.device | None:
-        """The training device where the networks' inputs must be moved to, None on the CPU."""
-        return None if self.device.type == "cpu" else self.device
 
     def _invdyn_loss(self) -> torch.Tensor:
         inputs, actions = self.pairs.sample(self.config.invdyn.batch_size, self.invdyn_generator)
@@ -453,8 +447,8 @@ def main(argv: list[str] | None = None) -> int:
     try:  # a device that is not there, or that torchrun's processes cannot share, fails before any work
         parallel = DataParallel.from_environment(args.device)
     except ValueError as error:
-        message = str(error)
-        parser.error(message if message.startswith("--device") else "--" + message.removeprefix("-"))
+        message = str(error)  # resolve_device says "device: ...", device_for "--device: ..."
+        parser.error(message if message.startswith("--") else f"--{message}")
     trainer = Trainer(
         config, run_dir, progress=not args.no_progress, config_text=args.config.read_text(), parallel=parallel
     )

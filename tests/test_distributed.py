@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -20,6 +18,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
+from bench.train_processes import torchrun_executable
 from compdiffuser import data, train
 from compdiffuser.config import load_config
 from compdiffuser.distributed import DataParallel
@@ -148,9 +147,7 @@ def test_an_uneven_share_is_refused():
 
 
 def torchrun(config: Path, run_dir: Path, models: Path, *extra: str) -> subprocess.CompletedProcess:
-    runner = shutil.which("torchrun", path=str(Path(sys.executable).parent)) or shutil.which("torchrun")
-    assert runner, "torchrun (part of torch) is not on PATH"
-    command = [runner, "--standalone", "--nproc-per-node", "2", "-m", "compdiffuser.train"]
+    command = [torchrun_executable(), "--standalone", "--nproc-per-node", "2", "-m", "compdiffuser.train"]
     command += ["--config", str(config), "--run-dir", str(run_dir), "--models-dir", str(models), "--no-progress"]
     command += list(extra)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
