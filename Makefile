@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo test lint bench compile clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,11 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.train_throughput
+
+# This machine's ahead-of-time compiled trunks for the newest version of every shipped model (a few minutes
+# each on two cores; docs/BENCHMARKS.md). Plans use them from then on; without them the trunks run eager.
+compile: $(STAMP)
+	$(BIN)/python -m compdiffuser.compiled build models
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -7,7 +7,8 @@ speed-up over a reference-size network on the same plan — all measured side by
    median and p95 over interleaved repetitions, and the least-squares slope (seconds per extra chunk).
 2. For every model's default mode and chunk count: candidates {1, 5, 10, 40} × denoising steps {10, 20, 50}.
 3. Achieved FLOP/s of the denoiser during a default plan against this CPU's fp32 matmul peak, measured in
-   the same run (utilisation %), and the default plan in float32 against bfloat16 autocast.
+   the same run (utilisation %), with eager trunks and with the model's compiled build (compdiffuser.compiled)
+   side by side, and the default plan in float32 against bfloat16 autocast.
    Interleaved with the default plan as well: the same plan with map-aware planning (``obstacle_guidance``
    1, compdiffuser.obstacles), and the same plan without, with some and with all of the inference shortcuts
    (compdiffuser.runtime.InferenceShortcuts), alone and as 8 batched problems (what the batcher builds).
@@ -74,9 +75,21 @@ def measure(configs: list[tuple[Planner, dict]], repeats: int) -> list[list[floa
 class WithShortcuts:
     """A planner whose plans run with the given inference shortcuts (compdiffuser.networks) on or off."""
 
-    def __init__(self, planner: Planner, mish: bool, skip_unused_encoders: bool, channels_last: bool = True):
+    def __init__(
+        self,
+        planner: Planner,
+        mish: bool,
+        skip_unused_encoders: bool,
+        channels_last: bool = True,
+        compiled: bool = True,
+    ):
         self.planner = planner
-        self.flags = {"mish": mish, "skip_unused_encoders": skip_unused_encoders, "channels_last": channels_last}
+        self.flags = {
+            "mish": mish,
+            "skip_unused_encoders": skip_unused_encoders,
+            "channels_last": channels_last,
+            "compiled": compiled,
+        }
 
     def __getattr__(self, name: str):
         return getattr(self.planner, name)
@@ -132,22 +145,27 @@ def batch_flops(planner: Planner, problems: int) -> int:
 
 def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
     """Achieved FLOP/s against the matmul peak, per model and composition mode (the route off: the
-    diffusion plan; a route-direct default does no denoising), and for 8 default plans in one pass; before
-    (1-D convolutions over (batch, channels, length)) and after the channels-last layout, interleaved."""
+    diffusion plan; a route-direct default does no denoising), and for 8 default plans in one pass; eager
+    trunks against the model's ahead-of-time compiled build (compdiffuser.compiled) where it has one for this
+    machine, interleaved. Every other shortcut is on in both."""
     device = planners[0].device if planners else "cpu"
     peak = matmul_peak(device=str(device))  # a GPU run's utilisation is against the GPU's peak
     report["matmul_peak_flops"] = peak_before_rows = peak
     print(f"\n{machine_line(peak, str(device))}")
     print(
         "utilisation of the composed plans (route off, the model's candidates and steps; 8 batched: one pass), "
-        "before and after the channels-last layout (compdiffuser.runtime.InferenceShortcuts), interleaved"
+        "eager trunks and the compiled build (python -m compdiffuser.compiled build), interleaved"
     )
     print(
-        f"{'model':<28} {'plan':<24} {'GFLOP':>8} {'before p50':>11} {'util':>5} {'after p50':>10} {'util':>5} {'x':>6}"
+        f"{'model':<28} {'plan':<24} {'GFLOP':>8} {'eager p50':>11} {'util':>5} {'compiled':>10} {'util':>5} {'x':>6}"
     )
     for planner in planners:
+        build = planner.compiled
+        report["models"][planner.name]["compiled_build"] = build.directory.name if build.used else None
+        if not build.used:
+            print(f"{planner.name:<28} (no compiled build: both columns eager; {build.reason})")
         cases = [{"route": "off", "mode": mode} for mode in planner.modes] + [{"batch": 8, "route": "off"}]
-        configs = [(WithShortcuts(planner, True, True, layout), case) for case in cases for layout in (False, True)]
+        configs = [(WithShortcuts(planner, True, True, True, fast), case) for case in cases for fast in (False, True)]
         times = iter(measure(configs, repeats))
         # This VM's speed drifts over minutes: each model's rows are set against the mean of the peaks
         # measured just before and just after them.
@@ -156,20 +174,20 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
         print(f"{'':<28} (peak beside these rows: {peak / 1e9:.1f} GFLOP/s)")
         rows = {}
         for settings in cases:
-            before, after = statistics.median(next(times)), statistics.median(next(times))
+            eager, fast = statistics.median(next(times)), statistics.median(next(times))
             batched = "batch" in settings
             flops = batch_flops(planner, 8) if batched else plan_flops(planner, **settings)
             label = "8 batched" if batched else str(settings["mode"])
             rows[label] = {
                 "flops": flops,
-                "p50_s": after,
-                "utilisation": flops / after / peak,
-                "before_p50_s": before,
-                "before_utilisation": flops / before / peak,
+                "p50_s": fast,
+                "utilisation": flops / fast / peak,
+                "eager_p50_s": eager,
+                "eager_utilisation": flops / eager / peak,
             }
             print(
-                f"{planner.name:<28} {label:<24} {flops / 1e9:8.2f} {before:10.3f}s {flops / before / peak:5.0%} "
-                f"{after:9.3f}s {flops / after / peak:5.0%} {before / after:5.2f}x"
+                f"{planner.name:<28} {label:<24} {flops / 1e9:8.2f} {eager:10.3f}s {flops / eager / peak:5.0%} "
+                f"{fast:9.3f}s {flops / fast / peak:5.0%} {eager / fast:5.2f}x"
             )
         report["models"][planner.name]["utilisation"] = rows
         report["models"][planner.name]["utilisation_peak_flops"] = peak
@@ -225,18 +243,20 @@ def routes_section(planners: list[Planner], report: dict, repeats: int) -> None:
     )
 
 
-SHORTCUT_SETS = {
-    "none": (False, False, False),
-    "mish": (True, False, False),
-    "mish + encoders": (True, True, False),
-    "all (+ layout)": (True, True, True),
+SHORTCUT_SETS = {  # mish, skip_unused_encoders, channels_last, compiled
+    "none": (False, False, False, False),
+    "mish": (True, False, False, False),
+    "mish + encoders": (True, True, False, False),
+    "+ layout": (True, True, True, False),
+    "+ compiled": (True, True, True, True),
 }
 
 
 def shortcuts_section(planners: list[Planner], report: dict, repeats: int) -> None:
     print(
         "\ninference shortcuts (compdiffuser.runtime.InferenceShortcuts): none, our Mish, our Mish + skipping "
-        "unused overlap encoders, all three with the channels-last layout; p50 s, interleaved"
+        "unused overlap encoders, with the channels-last layout, with the compiled build where the model has one; "
+        "p50 s, interleaved"
     )
     print(f"{'model':<28} {'plan':<26}" + "".join(f"{k:>17}" for k in SHORTCUT_SETS) + f"{'all / none':>12}")
     for planner in planners:

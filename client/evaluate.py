@@ -487,6 +487,13 @@ def _parser() -> argparse.ArgumentParser:
         help="denoiser precision (in-process only)",
     )
     parser.add_argument(
+        "--compiled",
+        choices=("auto", "require", "off"),
+        default="auto",
+        help="the denoiser's compiled trunks (in-process only; python -m compdiffuser.compiled): auto uses the "
+        "model directory's build for this machine where there is one",
+    )
+    parser.add_argument(
         "--replay",
         type=int,
         nargs=3,
@@ -524,13 +531,21 @@ def _planner(args: argparse.Namespace, options: PlanOptions):
         facts = ModelFacts.of_info(info)
         if args.compute_dtype != "float32":
             raise SystemExit("--compute-dtype: only for an in-process model (without --target)")
+        if args.compiled != "auto":
+            raise SystemExit("--compiled: only for an in-process model (without --target; the server has its own)")
     else:
         import torch  # in process only: evaluating through a server needs neither PyTorch nor the Planner
 
+        from compdiffuser.checkpoint import ModelLoadError
         from compdiffuser.planner import Planner
 
         torch.set_num_threads(available_cpus())
-        planner = Planner.load(resolve_model_dir(Path(args.model)), compute_dtype=args.compute_dtype)
+        try:
+            planner = Planner.load(
+                resolve_model_dir(Path(args.model)), compute_dtype=args.compute_dtype, compiled=args.compiled
+            )
+        except ModelLoadError as error:
+            raise SystemExit(f"--model: {error}") from None
         facts = ModelFacts.of(planner)
         try:  # every option through the planner's own resolution, before any episode
             resolved = planner.settings(options)
@@ -649,6 +664,8 @@ def main(argv: list[str] | None = None) -> int:
         # A monolithic model has no condition to guide (method.md §6.1): no weight, rather than the manifest's.
         report["guidance_weight"] = resolved.guidance_weight if planner.architecture.guided else None
         report["compute_dtype"] = args.compute_dtype
+        build = planner.compiled
+        report["compiled"] = build.directory.name if build.used else f"eager ({build.reason})"
     report["command"] = _resolved_command(argv if argv is not None else sys.argv[1:], args, replan)
     print_report(report)
     if args.json:

@@ -253,9 +253,16 @@ def read_manifest(directory: Path) -> Manifest:
         raise ModelLoadError(f"{path}: unreadable manifest: {error}") from None
 
 
+COMPILED_DIR = "compiled"
+"""Machine-specific ahead-of-time builds of the trunks, with their own record and hashes
+(``compdiffuser.compiled``): the one directory ``verify_files`` lets through besides the listed files."""
+
+
 def verify_files(directory: Path, manifest: Manifest) -> None:
     """Exactly the listed files are present and each one's sha256 matches the manifest."""
     present = {p.name for p in directory.iterdir() if p.name != MANIFEST}
+    if (directory / COMPILED_DIR).is_dir():
+        present.discard(COMPILED_DIR)
     unexpected = sorted(present - set(manifest.files))
     if unexpected:
         raise ModelLoadError(

@@ -79,7 +79,8 @@ class Mish(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if (
-            not SHORTCUTS.mish
+            torch.compiler.is_compiling()  # a compiler fuses F.mish (and a size test would constrain its shapes)
+            or not SHORTCUTS.mish
             or x.dtype != torch.float32  # bfloat16 would round at every one of the five passes
             or x.numel() < MISH_MIN_ELEMENTS
             or (x.requires_grad and torch.is_grad_enabled())
@@ -115,6 +116,8 @@ class _LaidOutWeight:
     def __call__(self, weight: torch.Tensor) -> torch.Tensor:
         if weight.requires_grad and torch.is_grad_enabled():
             return weight.unsqueeze(2)
+        if torch.compiler.is_compiling():  # traced for a compiled trunk: the layout is part of the graph
+            return weight.unsqueeze(2).contiguous(memory_format=torch.channels_last)
         key = (weight.data_ptr(), weight._version, weight.device, weight.dtype)
         if key != self.key:
             with torch.inference_mode(False), torch.no_grad():  # a normal tensor, usable in any mode later
@@ -195,7 +198,20 @@ def _upsample(channels: int) -> nn.Module:
     return ConvTranspose1d(channels, channels, 4, stride=2, padding=1)
 
 
-class TemporalUNet(nn.Module):
+class _Trunk(nn.Module):
+    """A convolution trunk that may run ahead-of-time compiled: ``compiled`` (set by
+    ``compdiffuser.compiled.attach``; not a submodule, so not in the state dict) takes the calls it applies to,
+    ``eager_forward`` the rest."""
+
+    compiled = None
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        if self.compiled is not None and self.compiled.applies(inputs):
+            return self.compiled(*inputs)
+        return self.eager_forward(*inputs)
+
+
+class TemporalUNet(_Trunk):
     """1-D U-Net trunk (diffuser's temporal U-Net layout), conditioned by one vector shared by all blocks.
 
     The first level's skip is computed but never used, as in the reference; lengths must be multiples of
@@ -247,7 +263,7 @@ class TemporalUNet(nn.Module):
         )
         self.length_multiple = 2 ** (len(pairs) - 1)
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def eager_forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """x: (batch, horizon, state_dim), cond: (batch, cond_dim) -> (batch, horizon, state_dim)."""
         if x.shape[1] % self.length_multiple:
             raise ValueError(f"horizon: expected a multiple of {self.length_multiple}, got {x.shape[1]}")
@@ -273,7 +289,7 @@ def _time_mlp(embed_dim: int, hidden: int, out_dim: int, depth: int) -> nn.Seque
     return nn.Sequential(*layers)
 
 
-class OverlapEncoder(nn.Module):
+class OverlapEncoder(_Trunk):
     """Encodes a neighbour's noisy overlap (batch, overlap, state_dim) and its noise level into a vector."""
 
     def __init__(
@@ -320,7 +336,7 @@ class OverlapEncoder(nn.Module):
                 head.append(Mish())
         self.head = nn.Sequential(*head)
 
-    def forward(self, overlap: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    def eager_forward(self, overlap: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """overlap: (batch, overlap, state_dim), t: (batch,) -> (batch, out_dim)."""
         temb = self.time(t)
         h = to_trunk_layout(self.features(overlap).transpose(1, 2))

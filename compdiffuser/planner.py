@@ -33,6 +33,9 @@ from compdiffuser.checkpoint import (
     read_manifest,
     verify_files,
 )
+from compdiffuser.compiled import MODES as COMPILED_MODES
+from compdiffuser.compiled import Build as CompiledBuild
+from compdiffuser.compiled import attach as attach_compiled
 from compdiffuser.compose import (
     StepHook,
     X0Refiner,
@@ -182,10 +185,13 @@ class Planner:
         # the dataset's waypoint graph, if the model directory has one (a manipulation graph for cube models)
         self.routes: RouteGraph | ManipulationGraph | None = None
         self._numpy_invdyn: NumpyInverseDynamics | None = None  # made on the first Act
+        self.compiled = CompiledBuild(None, None, "not loaded from a directory")  # the trunks' compiled build
 
     # ---------------------------------------------------------------- loading
     @classmethod
-    def load(cls, directory: str | Path, compute_dtype: str = "float32", device: str = "cpu") -> Planner:
+    def load(
+        cls, directory: str | Path, compute_dtype: str = "float32", device: str = "cpu", compiled: str = "auto"
+    ) -> Planner:
         """Load and verify ``models/<name>/<version>/``; raises ``ModelLoadError`` naming the bad file.
 
         ``device``: where the denoiser runs, ``cpu`` (the default), ``cuda`` / ``cuda:N`` or ``auto`` (a GPU
@@ -195,7 +201,14 @@ class Planner:
 
         ``compute_dtype="bfloat16"`` runs the denoiser's convolutions and matmuls under bfloat16 autocast
         (weights and the sampler's arithmetic stay float32). It needs AMX / AVX512-BF16 to be fast at all, and
-        even with AMX it measured slower than float32 on the shipped models (docs/BENCHMARKS.md has the figures)."""
+        even with AMX it measured slower than float32 on the shipped models (docs/BENCHMARKS.md has the figures).
+
+        ``compiled``: whether the denoiser's trunks run this machine's ahead-of-time compiled build from the
+        directory's ``compiled/`` (``python -m compdiffuser.compiled build``): ``auto`` (the default) uses one
+        where it applies and runs eager otherwise, ``require`` refuses to load without one, ``off`` never loads
+        native code from the directory. ``planner.compiled`` says which build is used, or why none."""
+        if compiled not in COMPILED_MODES:
+            raise ValueError(f"compiled: expected one of {list(COMPILED_MODES)}, got {compiled!r}")
         directory = Path(directory)
         if not directory.is_dir():
             raise ModelLoadError(f"{directory}: not a directory")
@@ -212,6 +225,14 @@ class Planner:
         load_weights(directory / PLANNER_WEIGHTS, denoiser)
         load_weights(directory / INVDYN_WEIGHTS, invdyn)
         planner = cls(manifest, denoiser, invdyn, directory, compute_dtype, device)
+        if planner.device.type == "cpu" or compiled == "off":
+            planner.compiled = attach_compiled(denoiser, directory, manifest.files[PLANNER_WEIGHTS], compiled)
+        elif compiled == "require":
+            raise ModelLoadError(
+                f"{directory}: compiled='require', but compiled trunks run on the CPU only, not on {planner.device}"
+            )
+        else:
+            planner.compiled = CompiledBuild(None, None, f"the denoiser runs on {planner.device}")
         if ROUTES_FILE in manifest.files:
             try:
                 if manifest.data.env == "pointmaze":

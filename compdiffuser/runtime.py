@@ -78,12 +78,14 @@ class InferenceShortcuts:
     overlap encoders) hold their activations as (batch, channels, 1, length) in channels-last memory and run
     2-D convolutions over them, which oneDNN computes faster on this CPU than PyTorch's 1-D
     convolutions over (batch, channels, length) (``python -m bench.denoiser_parts``); the same weights and the
-    same function, to float rounding.
+    same function, to float rounding. ``compiled``: trunks that have an ahead-of-time compiled package
+    (``compdiffuser.compiled``) run it; off, they run eager.
     """
 
     mish: bool = True
     skip_unused_encoders: bool = True
     channels_last: bool = True
+    compiled: bool = True
 
 
 SHORTCUTS = InferenceShortcuts()
@@ -91,12 +93,14 @@ SHORTCUTS = InferenceShortcuts()
 
 @contextlib.contextmanager
 def inference_shortcuts(
-    mish: bool = True, skip_unused_encoders: bool = True, channels_last: bool = True
+    mish: bool = True, skip_unused_encoders: bool = True, channels_last: bool = True, compiled: bool = True
 ) -> Iterator[None]:
     """Run the block with the given shortcuts on or off, for side-by-side timing (``bench.plan_latency``).
     The switch is process-wide (every thread), so it is for benchmarks, not for a serving process."""
     previous = dict(vars(SHORTCUTS))
-    vars(SHORTCUTS).update(mish=mish, skip_unused_encoders=skip_unused_encoders, channels_last=channels_last)
+    vars(SHORTCUTS).update(
+        mish=mish, skip_unused_encoders=skip_unused_encoders, channels_last=channels_last, compiled=compiled
+    )
     try:
         yield
     finally:

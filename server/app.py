@@ -37,6 +37,7 @@ class PlanningServer:
             warmup=settings.warmup,
             compute_dtype=settings.compute_dtype,
             device=settings.device,
+            compiled=settings.compiled,
         )
         self.health = health.HealthServicer(experimental_non_blocking=True)
         self.port: int | None = None

@@ -55,9 +55,10 @@ class ModelRepository:
         warmup: bool = True,
         compute_dtype: str = "float32",
         device: str = "cpu",
+        compiled: str = "auto",
     ):
         self.root = Path(root)
-        self.compute_dtype, self.device = compute_dtype, device
+        self.compute_dtype, self.device, self.compiled = compute_dtype, device, compiled
         self.pins = dict(pins or {})
         self.warmup = warmup
         # Where loading and warm-up run: the server hands them to its compute thread (``Batcher.run``), so
@@ -91,7 +92,7 @@ class ModelRepository:
                 raise StartupError(f"pins: {name}={version}: no such version under {root / name} ({where})")
 
     def _load(self, directory: Path) -> ServedModel:
-        planner = Planner.load(directory, compute_dtype=self.compute_dtype, device=self.device)
+        planner = Planner.load(directory, compute_dtype=self.compute_dtype, device=self.device, compiled=self.compiled)
         if planner.name != directory.parent.name or planner.version != directory.name:
             raise ModelLoadError(
                 f"{directory / 'manifest.json'}: names {planner.name}/{planner.version}, but the directory is "
@@ -130,7 +131,15 @@ class ModelRepository:
                         continue
                     served[name] = model  # candidates before the served one are newer (or pinned)
                     loaded.append(key)
-                    log.info("model loaded", extra={"model": name, "version": directory.name})
+                    build = model.planner.compiled
+                    log.info(
+                        "model loaded",
+                        extra={
+                            "model": name,
+                            "version": directory.name,
+                            "compiled": build.directory.name if build.used else f"eager: {build.reason}",
+                        },
+                    )
                     break
             self._served = served  # the atomic swap
         return loaded, failed

@@ -46,6 +46,12 @@ class ServerSettings(BaseSettings):
         description="where the denoisers run: cpu, cuda, cuda:N, or auto (a GPU when PyTorch sees one); the "
         "route, ranking and inverse dynamics stay on the CPU",
     )
+    compiled: Literal["auto", "require", "off"] = Field(
+        "auto",
+        description="the denoisers' ahead-of-time compiled trunks (python -m compdiffuser.compiled build): auto "
+        "uses a model directory's build for this machine where there is one, require refuses a model without one, "
+        "off never loads native code from the model directories",
+    )
     queue_size: int = Field(
         32, ge=1, description="admitted Plan requests waiting or computing; more get RESOURCE_EXHAUSTED"
     )

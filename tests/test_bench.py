@@ -74,8 +74,9 @@ def test_plan_latency_runs(tmp_path):
     assert report["models"]["tiny"]["map_aware"]["on_p50_s"] > 0
     shortcuts = report["models"]["tiny"]["shortcuts"]
     assert set(shortcuts) == {"autoregressive plan (default)", "parallel plan", "8 problems batched"}
-    assert all(set(row) == {"none", "mish", "mish + encoders", "all (+ layout)"} for row in shortcuts.values())
-    assert all(row["before_p50_s"] > 0 and 0 < row["before_utilisation"] < 1 for row in utilisation.values())
+    assert all(set(row) == {"none", "mish", "mish + encoders", "+ layout", "+ compiled"} for row in shortcuts.values())
+    assert all(row["eager_p50_s"] > 0 and 0 < row["eager_utilisation"] < 1 for row in utilisation.values())
+    assert report["models"]["tiny"]["compiled_build"] is None  # no build here: both columns eager
 
 
 def test_plan_latency_runs_only_the_sections_asked_for(tmp_path):

@@ -1,0 +1,376 @@
+"""Ahead-of-time compiled trunks: the denoiser's convolution trunks built once per model version and machine
+with AOTInductor, stored in the model directory, and loaded in milliseconds by every later process.
+
+    python -m compdiffuser.compiled build models/pointmaze-large-stitch/v2 [--max-rows 16384]
+    python -m compdiffuser.compiled build models        # the newest version of every model (make compile)
+    python -m compdiffuser.compiled status [models]
+
+What is compiled: each ``TemporalUNet`` and ``OverlapEncoder`` of the denoiser (``torch.export`` with the
+rows dimension dynamic, then ``torch._inductor.aoti_compile_and_package``, weights frozen into the package).
+Inductor fuses each GroupNorm with its Mish and the adds around them into one pass over memory and calls the
+convolutions without PyTorch's per-op dispatch; ``python -m bench.plan_latency --sections compiled`` measures
+what that gives each model and mode. The data-dependent parts of the forward (which rows use an overlap
+encoder) stay in eager Python around the compiled pieces, so plans compute exactly what eager computes, to
+float rounding (checked at build and again at every load).
+
+Where it lives: ``<model>/compiled/<key>/`` holds one ``<module>.pt2`` per trunk and ``build.json``, the build
+record: each package's sha256, the sha256 of the weights it was built from, the PyTorch version, the CPU's
+instruction-set flags, the largest row count exported, and the verification figures. ``key`` is a hash of the
+weights' sha256, the PyTorch version and those flags, so one model directory can hold builds for several
+machines. A build is a machine-specific native library: a process uses it only when the record matches this
+process (same weights, same PyTorch, every instruction-set flag of the build machine present here), its hashes
+match, and one call agrees with eager; otherwise the trunks run eager (``compiled="auto"``, the default) or
+the load fails naming the reason (``compiled="require"``). ``compiled="off"`` never loads native code from a
+model directory.
+
+Eager is still used, per call, for whatever the package was not built for: gradients (training), other dtypes
+(bfloat16 autocast), other devices, more rows than ``max_rows``, and benchmarks that switch the shortcut off
+(``InferenceShortcuts.compiled``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import platform
+import re
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from compdiffuser.checkpoint import (
+    COMPILED_DIR,
+    MANIFEST,
+    PLANNER_WEIGHTS,
+    ModelLoadError,
+    find_model_dirs,
+    read_manifest,
+    sha256_file,
+)
+from compdiffuser.runtime import SHORTCUTS, available_cpus
+
+log = logging.getLogger("compdiffuser.compiled")
+
+BUILD_RECORD = "build.json"
+RECORD_FORMAT = 1
+MODES = ("auto", "require", "off")
+DEFAULT_MAX_ROWS = 16384
+"""The server's largest pass is max_batch_candidates (256) x max_num_chunks x 2 (guidance) rows; more than
+this runs eager."""
+TOLERANCE = 1e-4
+"""Largest absolute difference from eager accepted at build and load (float32 rounding is ~1e-6 here)."""
+_ISA_FLAG = re.compile(r"^(sse|ssse|avx|amx|fma|f16c|bmi|adx|aes|sha|vaes|vpclmul|gfni|movbe|popcnt|abm|pclmul)")
+
+
+class CompiledBuildError(RuntimeError):
+    """A build that cannot be made or does not agree with eager."""
+
+
+def isa_flags() -> list[str]:
+    """This CPU's instruction-set flags (what a package built with ``-march=native`` may use), sorted; empty
+    where the platform does not say (then no build is ever trusted)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return []
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return sorted({f for f in line.split(":", 1)[1].split() if _ISA_FLAG.match(f)})
+    return []
+
+
+def build_key(weights_sha256: str, torch_version: str, flags: list[str]) -> str:
+    text = json.dumps([weights_sha256, torch_version, platform.machine(), sorted(flags)])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def trunks(denoiser: nn.Module) -> dict[str, nn.Module]:
+    """The denoiser's compilable trunks by attribute name: its U-Net and, for chunk models, both encoders."""
+    from compdiffuser.networks import OverlapEncoder, TemporalUNet
+
+    return {name: m for name, m in denoiser.named_children() if isinstance(m, (TemporalUNet, OverlapEncoder))}
+
+
+def example_inputs(denoiser: nn.Module, name: str, rows: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """Inputs a trunk sees in a plan: the U-Net a noisy chunk and a conditioning vector, an encoder a noisy
+    overlap and its noise labels."""
+    from compdiffuser.networks import OverlapEncoder
+
+    g = torch.Generator().manual_seed(seed)
+    module = getattr(denoiser, name)
+    dim = denoiser.state_dim
+    if isinstance(module, OverlapEncoder):  # noise labels as the sampler passes them: int64 steps
+        return (
+            torch.randn(rows, denoiser.overlap, dim, generator=g),
+            torch.randint(0, 1000, (rows,), generator=g),
+        )
+    cond_dim = module.downs[0][0].cond[0].in_features
+    return torch.randn(rows, denoiser.horizon, dim, generator=g), torch.randn(rows, cond_dim, generator=g)
+
+
+def signature(inputs: tuple[torch.Tensor, ...]) -> list[list]:
+    """Each input's dtype and its shape past the rows: what a package was exported for."""
+    return [[str(t.dtype).removeprefix("torch."), list(t.shape[1:])] for t in inputs]
+
+
+class CompiledTrunk:
+    """One trunk's package, called in place of the eager forward where the package applies: no gradients,
+    no autocast, CPU tensors of the dtypes and shapes it was exported for, 1 to ``max_rows`` rows."""
+
+    def __init__(self, runner: Callable, inputs: list[list], max_rows: int):
+        self.runner = runner
+        self.inputs = inputs
+        self.max_rows = max_rows
+
+    def applies(self, inputs: tuple[torch.Tensor, ...]) -> bool:
+        return (
+            SHORTCUTS.compiled
+            and not torch.is_grad_enabled()
+            and not torch.is_autocast_enabled("cpu")
+            and not torch.compiler.is_compiling()
+            and all(t.device.type == "cpu" for t in inputs)
+            and 1 <= inputs[0].shape[0] <= self.max_rows
+            and all(t.shape[0] == inputs[0].shape[0] for t in inputs)
+            and signature(inputs) == self.inputs
+        )
+
+    def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.runner(*(t.contiguous() for t in inputs))  # the package was built for dense inputs
+
+
+@dataclass
+class Build:
+    """What ``attach`` found: the build's directory and record, or why none was used."""
+
+    directory: Path | None
+    record: dict | None
+    reason: str
+
+    @property
+    def used(self) -> bool:
+        return self.record is not None
+
+
+def _verify(denoiser: nn.Module, name: str, runner: Callable, rows: list[int]) -> float:
+    """Largest absolute difference between the package and eager over ``rows``; raises past ``TOLERANCE``."""
+    module = getattr(denoiser, name)
+    worst = 0.0
+    with torch.inference_mode():
+        for r in rows:
+            inputs = example_inputs(denoiser, name, r, seed=r)
+            eager = module.eager_forward(*inputs)
+            diff = float((runner(*inputs) - eager).abs().max())
+            if not diff <= TOLERANCE:  # also catches NaN
+                raise CompiledBuildError(f"{name}: package differs from eager by {diff:.3g} at {r} rows")
+            worst = max(worst, diff)
+    return worst
+
+
+def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool = False) -> Path:
+    """Compile the trunks of the model in ``directory`` for this machine; returns the build's directory.
+
+    Takes about a minute per trunk on two cores. Writes into a temporary directory and renames it into place,
+    so a build that fails or is interrupted leaves nothing a loader would pick up."""
+    import shutil
+
+    from compdiffuser.planner import Planner
+
+    directory = Path(directory)
+    planner = Planner.load(directory, compiled="off")
+    denoiser = planner.denoiser
+    weights = planner.manifest.files[PLANNER_WEIGHTS]
+    flags = isa_flags()
+    if not flags:
+        raise CompiledBuildError("this platform does not report its CPU's instruction-set flags (/proc/cpuinfo)")
+    key = build_key(weights, torch.__version__, flags)
+    target = directory / COMPILED_DIR / key
+    if target.exists() and not force:
+        log.info("%s: build %s exists (use --force to rebuild)", directory, key)
+        return target
+    staging = directory / COMPILED_DIR / f".{key}.partial"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    record: dict = {
+        "format": RECORD_FORMAT,
+        "model": planner.name,
+        "version": planner.version,
+        "weights_sha256": weights,
+        "torch": torch.__version__,
+        "machine": platform.machine(),
+        "isa_flags": flags,
+        "max_rows": max_rows,
+        "tolerance": TOLERANCE,
+        "built_with_threads": torch.get_num_threads(),
+        "packages": {},
+    }
+    rows = torch.export.Dim("rows", min=1, max=max_rows)
+    for name, module in trunks(denoiser).items():
+        began = time.perf_counter()
+        with torch.no_grad():
+            example = example_inputs(denoiser, name, 8)
+            exported = torch.export.export(_Eager(module), example, dynamic_shapes=tuple({0: rows} for _ in example))
+            path = torch._inductor.aoti_compile_and_package(
+                exported, package_path=str(staging / f"{name}.pt2"), inductor_configs={"freezing": True}
+            )
+        runner = torch._inductor.aoti_load_package(path)
+        worst = _verify(denoiser, name, runner, sorted({1, 3, 8, 61, min(256, max_rows)}))
+        record["packages"][name] = {
+            "file": f"{name}.pt2",
+            "inputs": signature(example),
+            "sha256": sha256_file(Path(path)),
+            "build_s": round(time.perf_counter() - began, 1),
+            "max_abs_diff": worst,
+        }
+        log.info("%s: %s compiled in %.0f s, max |diff| %.2g", directory, name, time.perf_counter() - began, worst)
+    (staging / BUILD_RECORD).write_text(json.dumps(record, indent=2) + "\n")
+    shutil.rmtree(target, ignore_errors=True)
+    staging.rename(target)
+    return target
+
+
+class _Eager(nn.Module):
+    """A trunk's eager forward as a module of its own, for export (the trunk's ``forward`` would dispatch)."""
+
+    def __init__(self, module: nn.Module):
+        super().__init__()
+        self.module = module
+
+    def forward(self, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:  # every trunk takes two
+        return self.module.eager_forward(first, second)
+
+
+def _matching(directory: Path, weights: str) -> tuple[Path | None, dict | None, str]:
+    """The build under ``directory/compiled/`` this process may use: made from these weights with this PyTorch
+    on this architecture, on a CPU whose instruction-set flags this one all has. Returns (its directory, its
+    record, "") or (None, None, why none applies)."""
+    root = directory / COMPILED_DIR
+    if not root.is_dir():
+        return None, None, f"no {COMPILED_DIR}/ builds (python -m compdiffuser.compiled build {directory})"
+    flags = set(isa_flags())
+    reasons = []
+    for candidate in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        try:
+            record = _read_record(candidate)
+        except ModelLoadError as error:
+            reasons.append(str(error))
+            continue
+        missing = sorted(set(record.get("isa_flags") or ["(none recorded)"]) - flags)
+        if record.get("weights_sha256") != weights:
+            reasons.append(f"{candidate.name}: built from other weights")
+        elif record.get("torch") != torch.__version__:
+            reasons.append(f"{candidate.name}: built with torch {record.get('torch')}, this is {torch.__version__}")
+        elif record.get("machine") != platform.machine():
+            reasons.append(f"{candidate.name}: built for {record.get('machine')}, this is {platform.machine()}")
+        elif missing:
+            reasons.append(f"{candidate.name}: built on a CPU with instruction sets this one lacks: {missing}")
+        else:
+            return candidate, record, ""
+    return None, None, "; ".join(reasons) or f"no build in {root}"
+
+
+def _read_record(build_dir: Path) -> dict:
+    path = build_dir / BUILD_RECORD
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ModelLoadError(f"{path}: unreadable build record: {error}") from None
+    if not isinstance(record, dict) or record.get("format") != RECORD_FORMAT:
+        raise ModelLoadError(f"{path}: build record format: expected {RECORD_FORMAT}, got {record.get('format')!r}")
+    return record
+
+
+def attach(denoiser: nn.Module, directory: Path, weights_sha256: str, mode: str) -> Build:
+    """Give ``denoiser``'s trunks this machine's compiled packages from ``directory``, if there is a build
+    that applies (see the module docstring); ``mode`` is ``auto``, ``require`` or ``off``."""
+    if mode not in MODES:
+        raise ValueError(f"compiled: expected one of {list(MODES)}, got {mode!r}")
+    if mode == "off":
+        return Build(None, None, "off")
+    try:
+        found, record, reason = _matching(directory, weights_sha256)
+        if found is None:
+            raise ModelLoadError(f"{directory}: no compiled build applies here: {reason}")
+        names = set(trunks(denoiser))
+        packages = record.get("packages", {})
+        if set(packages) != names:
+            raise ModelLoadError(f"{found / BUILD_RECORD}: packages {sorted(packages)}, the model has {sorted(names)}")
+        runners = {}
+        for name, entry in packages.items():
+            path = found / entry["file"]
+            if not path.is_file():
+                raise ModelLoadError(f"{path}: listed in {BUILD_RECORD} but missing")
+            actual = sha256_file(path)
+            if actual != entry["sha256"]:
+                expected = entry["sha256"]
+                raise ModelLoadError(f"{path}: sha256 mismatch, {BUILD_RECORD} says {expected}, file has {actual}")
+            try:
+                runners[name] = torch._inductor.aoti_load_package(str(path))
+                _verify(denoiser, name, runners[name], [3])
+            except (RuntimeError, CompiledBuildError) as error:
+                raise ModelLoadError(f"{path}: does not run as eager does here: {error}") from None
+    except ModelLoadError as error:
+        if mode == "require":
+            raise
+        log.info("trunks run eager: %s", error)
+        return Build(None, None, str(error))
+    for name, runner in runners.items():
+        getattr(denoiser, name).compiled = CompiledTrunk(runner, packages[name]["inputs"], int(record["max_rows"]))
+    return Build(found, record, "")
+
+
+def detach(denoiser: nn.Module) -> None:
+    """Back to eager trunks."""
+    for module in trunks(denoiser).values():
+        module.compiled = None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m compdiffuser.compiled", description=__doc__.split("\n\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    make = commands.add_parser("build", help="compile the trunks of model version directories for this machine")
+    make.add_argument(
+        "directories",
+        type=Path,
+        nargs="+",
+        help="model version directories (models/<name>/<version>), or a models root: the newest version of each",
+    )
+    make.add_argument("--max-rows", type=int, default=DEFAULT_MAX_ROWS, help="largest rows per call compiled for")
+    make.add_argument("--force", action="store_true", help="rebuild even where this machine's build exists")
+    make.add_argument("--threads", type=int, default=None, help="torch threads (default: the CPUs available)")
+    show = commands.add_parser("status", help="which model versions have a build this machine uses")
+    show.add_argument("root", type=Path, nargs="?", default=Path("models"))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if args.command == "build":
+        if args.max_rows < 1:
+            parser.error(f"--max-rows: expected at least 1, got {args.max_rows}")
+        torch.set_num_threads(args.threads or available_cpus())
+        directories = []
+        for path in args.directories:  # a models root stands for the newest version of each of its models
+            found = find_model_dirs(path) if path.is_dir() and not (path / MANIFEST).exists() else {}
+            directories += [versions[-1] for versions in found.values()] or [path]
+        for directory in directories:
+            try:
+                target = build(directory, args.max_rows, args.force)
+            except (ModelLoadError, CompiledBuildError) as error:
+                print(f"error: {error}", file=sys.stderr)
+                return 1
+            print(f"{directory}: {target}")
+        return 0
+    for versions in find_model_dirs(args.root).values():
+        for directory in versions:
+            weights = read_manifest(directory).files[PLANNER_WEIGHTS]
+            found, _, reason = _matching(directory, weights)
+            print(f"{directory}: {'compiled ' + found.name if found else 'eager (' + reason + ')'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

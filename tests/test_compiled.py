@@ -1,0 +1,241 @@
+"""Ahead-of-time compiled trunks (compdiffuser.compiled): a real AOTInductor build of a tiny model, loaded by
+the planner and by a real server on loopback, against eager."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import build_model_dir
+
+from client.client import PlannerClient
+from compdiffuser import compiled
+from compdiffuser.checkpoint import ModelLoadError
+from compdiffuser.planner import Planner
+from compdiffuser.runtime import inference_shortcuts
+from server.app import PlanningServer
+from server.settings import ServerSettings
+
+ROOT = Path(__file__).resolve().parent.parent
+START, GOAL = [1.0, 1.0], [18.0, 17.0]
+MAX_ROWS = 64
+TRUNKS = {"unet", "start_encoder", "end_encoder"}
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> Path:
+    """A tiny chunk model with this machine's build (about a minute and a half on two cores: three trunks)."""
+    directory = build_model_dir(tmp_path_factory.mktemp("compiled"))
+    compiled.build(directory, max_rows=MAX_ROWS)
+    return directory
+
+
+@pytest.fixture
+def copy(built, tmp_path) -> Path:
+    """The built model directory, copied so that a test may damage it."""
+    target = tmp_path / "tiny" / "v1"
+    shutil.copytree(built, target)
+    return target
+
+
+def the_build(directory: Path) -> Path:
+    (found,) = [p for p in (directory / compiled.COMPILED_DIR).iterdir() if p.is_dir()]
+    return found
+
+
+class Counting:
+    """Counts the calls that reach a package."""
+
+    def __init__(self, runner):
+        self.runner, self.calls = runner, 0
+
+    def __call__(self, *inputs):
+        self.calls += 1
+        return self.runner(*inputs)
+
+
+def count_calls(planner: Planner) -> dict[str, Counting]:
+    counters = {}
+    for name, module in compiled.trunks(planner.denoiser).items():
+        counters[name] = module.compiled.runner = Counting(module.compiled.runner)
+    return counters
+
+
+def test_build_records_what_it_was_made_from(built):
+    build = the_build(built)
+    record = json.loads((build / compiled.BUILD_RECORD).read_text())
+    manifest = json.loads((built / "manifest.json").read_text())
+    assert record["weights_sha256"] == manifest["files"]["planner.safetensors"]
+    assert record["torch"] == torch.__version__ and record["isa_flags"] == compiled.isa_flags()
+    assert set(record["packages"]) == TRUNKS and record["max_rows"] == MAX_ROWS
+    for name, entry in record["packages"].items():
+        assert (build / entry["file"]).is_file() and entry["max_abs_diff"] <= compiled.TOLERANCE, name
+    assert not [p for p in build.parent.iterdir() if p.name.startswith(".")]  # no staging left behind
+
+
+@pytest.mark.parametrize("mode", ["gsc", "parallel", "autoregressive", "backward_autoregressive"])
+def test_compiled_plans_are_eager_plans(built, mode):
+    fast = Planner.load(built, compiled="require")
+    eager = Planner.load(built, compiled="off")
+    assert fast.compiled.used and fast.compiled.directory == the_build(built)
+    assert not eager.compiled.used and eager.compiled.reason == "off"
+    counters = count_calls(fast)
+    a = fast.plan(START, GOAL, seed=3, mode=mode, num_chunks=3)
+    b = eager.plan(START, GOAL, seed=3, mode=mode, num_chunks=3)
+    # float rounding only, through the sampler's steps (the same bound as a row batched with others)
+    np.testing.assert_allclose(a.trajectory, b.trajectory, atol=2e-3)
+    np.testing.assert_allclose(a.candidate_scores, b.candidate_scores, rtol=1e-3, atol=1e-3)
+    assert counters["unet"].calls > 0
+    # GSC conditions on no overlap, so its encoders never run; the other modes use them
+    assert (counters["start_encoder"].calls > 0) == (mode != "gsc")
+
+
+def test_eager_takes_what_the_package_was_not_built_for(built):
+    planner = Planner.load(built, compiled="require")
+    counters = count_calls(planner)
+    unet = planner.denoiser.unet
+    x, cond = compiled.example_inputs(planner.denoiser, "unet", 4)
+    with torch.no_grad():
+        expected = unet.eager_forward(x, cond)
+        assert torch.allclose(unet(x, cond), expected, atol=compiled.TOLERANCE)
+        assert counters["unet"].calls == 1
+        big = compiled.example_inputs(planner.denoiser, "unet", MAX_ROWS + 1)
+        unet(*big)  # more rows than exported
+        assert not unet.compiled.applies((x.double(), cond.double()))  # another dtype
+        assert not unet.compiled.applies((x[:, :8], cond))  # another chunk length
+        with inference_shortcuts(compiled=False):  # the benchmarks' switch
+            unet(x, cond)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            unet(x, cond)
+    assert counters["unet"].calls == 1
+    # training: gradients flow through eager
+    x.requires_grad_(True)
+    unet(x, cond).sum().backward()
+    assert x.grad is not None and counters["unet"].calls == 1
+    # a non-contiguous input is made dense for the package, not misread
+    wide = torch.randn(4, x.shape[1], 2 * x.shape[2])[..., ::2]
+    with torch.no_grad():
+        assert torch.allclose(unet(wide, cond), unet.eager_forward(wide, cond), atol=compiled.TOLERANCE)
+    assert counters["unet"].calls == 2
+
+
+def edit_record(directory: Path, **changes) -> None:
+    path = the_build(directory) / compiled.BUILD_RECORD
+    record = json.loads(path.read_text())
+    record.update(changes)
+    path.write_text(json.dumps(record))
+
+
+@pytest.mark.parametrize(
+    ("damage", "reason"),
+    [
+        (lambda d: edit_record(d, torch="1.0.0"), r"built with torch 1\.0\.0, this is"),
+        (lambda d: edit_record(d, isa_flags=[*compiled.isa_flags(), "avx1024"]), r"lacks: \['avx1024'\]"),
+        (lambda d: edit_record(d, weights_sha256="0" * 64), "built from other weights"),
+        (lambda d: edit_record(d, format=7), "build record format: expected 1, got 7"),
+        (lambda d: (the_build(d) / "unet.pt2").write_bytes(b"not a package"), r"unet\.pt2: sha256 mismatch"),
+        (lambda d: (the_build(d) / "end_encoder.pt2").unlink(), r"end_encoder\.pt2: listed in build\.json but missing"),
+        (lambda d: shutil.rmtree(d / compiled.COMPILED_DIR), r"no compiled/ builds \(python -m compdiffuser"),
+    ],
+    ids=["torch", "isa", "weights", "format", "tampered", "missing", "none"],
+)
+def test_a_build_that_does_not_apply_runs_eager_or_is_refused(copy, damage, reason):
+    damage(copy)
+    planner = Planner.load(copy)  # auto
+    assert not planner.compiled.used
+    assert all(m.compiled is None for m in compiled.trunks(planner.denoiser).values())
+    assert planner.plan(START, GOAL, seed=0).trajectory.shape[1] == 2
+    with pytest.raises(ModelLoadError, match=reason):
+        Planner.load(copy, compiled="require")
+
+
+def test_a_package_that_disagrees_with_eager_is_refused(copy):
+    # The weights change (as a retrained model's would) while the record still names the old ones: the load's
+    # own check against eager catches it.
+    from safetensors.torch import load_file, save_file
+
+    from compdiffuser.checkpoint import sha256_file
+
+    weights = copy / "planner.safetensors"
+    tensors = load_file(weights)
+    tensors = {k: v + 0.05 if k.startswith("unet.") else v for k, v in tensors.items()}
+    save_file(tensors, weights)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["files"]["planner.safetensors"] = sha256_file(weights)
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    edit_record(copy, weights_sha256=manifest["files"]["planner.safetensors"])
+    with pytest.raises(ModelLoadError, match=r"unet\.pt2: does not run as eager does here: unet: package differs"):
+        Planner.load(copy, compiled="require")
+    assert not Planner.load(copy).compiled.used
+
+
+def test_only_the_compiled_directory_is_let_through(copy):
+    (copy / "compiled.pt2").write_bytes(b"x")
+    with pytest.raises(ModelLoadError, match=r"compiled\.pt2: file not listed in the manifest"):
+        Planner.load(copy, compiled="off")
+
+
+def test_a_bad_setting_is_refused(copy):
+    with pytest.raises(ValueError, match=r"compiled: expected one of \['auto', 'require', 'off'\], got 'yes'"):
+        Planner.load(copy, compiled="yes")
+
+
+def test_cli_status_and_build_refusal(copy, tmp_path):
+    status = subprocess.run(
+        [sys.executable, "-m", "compdiffuser.compiled", "status", str(copy.parent.parent)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert status.returncode == 0 and f"{copy}: compiled {the_build(copy).name}" in status.stdout
+    missing = subprocess.run(
+        [sys.executable, "-m", "compdiffuser.compiled", "build", str(tmp_path / "nowhere")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert missing.returncode == 1 and "nowhere: not a directory" in missing.stderr
+    # a models root stands for its newest versions; an existing build is kept, not rebuilt
+    again = subprocess.run(
+        [sys.executable, "-m", "compdiffuser.compiled", "build", str(copy.parent.parent)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert again.returncode == 0 and f"{copy}: {the_build(copy)}" in again.stdout, again.stderr
+
+
+@pytest.mark.parametrize("setting", ["auto", "off"])
+def test_the_server_serves_and_reports_the_build(copy, setting):
+    settings = ServerSettings(models=copy.parent.parent, port=0, metrics_port=0, grace_seconds=5, compiled=setting)
+    server = PlanningServer(settings).start()
+    try:
+        with PlannerClient(f"127.0.0.1:{server.port}", model="tiny", timeout=30, retries=0) as client:
+            info = client.get_model()
+            result = client.plan(START, GOAL, seed=1, num_chunks=3, mode="gsc")
+    finally:
+        server.stop(grace=0)
+    reference = Planner.load(copy, compiled="off").plan(START, GOAL, seed=1, num_chunks=3, mode="gsc")
+    np.testing.assert_allclose(result.trajectory, reference.trajectory, atol=2e-3)
+    if setting == "auto":
+        assert info.compiled_build == the_build(copy).name and info.compiled_reason == ""
+    else:
+        assert info.compiled_build == "" and info.compiled_reason == "off"
+
+
+def test_plan_latency_puts_eager_and_compiled_side_by_side(copy, tmp_path):
+    from bench import plan_latency
+
+    out = tmp_path / "latency.json"
+    args = ["--models", str(copy.parent.parent), "--repeats", "1", "--sections", "flops", "--json", str(out)]
+    assert plan_latency.main([*args, "--no-reference"]) == 0
+    tiny = json.loads(out.read_text())["models"]["tiny"]
+    assert tiny["compiled_build"] == the_build(copy).name
+    rows = tiny["utilisation"].values()
+    assert all(r["p50_s"] > 0 and r["eager_p50_s"] > 0 and 0 < r["utilisation"] < 1 for r in rows)
