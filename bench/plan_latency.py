@@ -118,8 +118,10 @@ def summary(samples: list[float]) -> dict:
 
 
 def plan_flops(planner: Planner, **settings) -> int:
+    """FLOPs of one plan, counted on the eager trunks (a compiled package computes the same function, but the
+    counter cannot see inside it)."""
     start, goal = problem(planner)
-    with FlopCounterMode(display=False) as counter:
+    with inference_shortcuts(compiled=False), FlopCounterMode(display=False) as counter:
         planner.plan(start, goal, seed=0, return_chunks=False, **settings)
     return counter.get_total_flops()
 
@@ -138,7 +140,7 @@ def batch_flops(planner: Planner, problems: int) -> int:
     start, goal = problem(planner)
     settings = planner.settings(route="off")
     batch = [planner.problem(start, goal, seed=i) for i in range(problems)]
-    with FlopCounterMode(display=False) as counter:
+    with inference_shortcuts(compiled=False), FlopCounterMode(display=False) as counter:  # see plan_flops
         planner.plan_batch(batch, settings, return_chunks=False)
     return counter.get_total_flops()
 

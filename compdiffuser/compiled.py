@@ -176,8 +176,9 @@ def _verify(denoiser: nn.Module, name: str, runner: Callable, rows: list[int]) -
 def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool = False) -> Path:
     """Compile the trunks of the model in ``directory`` for this machine; returns the build's directory.
 
-    Takes about a minute per trunk on two cores. Writes into a temporary directory and renames it into place,
-    so a build that fails or is interrupted leaves nothing a loader would pick up."""
+    Takes 25-55 s per trunk on this project's two-core machine (each trunk's time is in build.json). Writes
+    into a temporary directory and renames it into place, so a build that fails or is interrupted leaves
+    nothing a loader would pick up."""
     import shutil
 
     from compdiffuser.planner import Planner
@@ -189,6 +190,11 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
     flags = isa_flags()
     if not flags:
         raise CompiledBuildError("this platform does not report its CPU's instruction-set flags (/proc/cpuinfo)")
+    import os
+
+    compiler = os.environ.get("CXX") or shutil.which("g++") or shutil.which("clang++") or shutil.which("c++")
+    if not compiler:
+        raise CompiledBuildError("AOTInductor needs a C++ compiler: none on PATH (Debian: apt-get install g++)")
     key = build_key(weights, torch.__version__, flags)
     target = directory / COMPILED_DIR / key
     if target.exists() and not force:
@@ -216,9 +222,14 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
         with torch.no_grad():
             example = example_inputs(denoiser, name, 8)
             exported = torch.export.export(_Eager(module), example, dynamic_shapes=tuple({0: rows} for _ in example))
-            path = torch._inductor.aoti_compile_and_package(
-                exported, package_path=str(staging / f"{name}.pt2"), inductor_configs={"freezing": True}
-            )
+            try:
+                path = torch._inductor.aoti_compile_and_package(
+                    exported, package_path=str(staging / f"{name}.pt2"), inductor_configs={"freezing": True}
+                )
+            except Exception as error:  # inductor's compile errors have no common base class
+                first = str(error).strip().splitlines()[0] if str(error).strip() else ""
+                kind = type(error).__name__
+                raise CompiledBuildError(f"{name}: AOTInductor failed with {compiler}: {kind}: {first}") from error
         runner = torch._inductor.aoti_load_package(path)
         worst = _verify(denoiser, name, runner, sorted({1, 3, 8, 61, min(256, max_rows)}))
         record["packages"][name] = {

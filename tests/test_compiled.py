@@ -239,3 +239,14 @@ def test_plan_latency_puts_eager_and_compiled_side_by_side(copy, tmp_path):
     assert tiny["compiled_build"] == the_build(copy).name
     rows = tiny["utilisation"].values()
     assert all(r["p50_s"] > 0 and r["eager_p50_s"] > 0 and 0 < r["utilisation"] < 1 for r in rows)
+    # the FLOPs are the plan's whole work, not only what runs outside the packages
+    eager = Planner.load(copy, compiled="off")
+    assert tiny["utilisation"]["gsc"]["flops"] == plan_latency.plan_flops(eager, route="off", mode="gsc")
+
+
+def test_a_build_without_a_compiler_says_so(copy, monkeypatch, tmp_path):
+    monkeypatch.delenv("CXX", raising=False)
+    monkeypatch.setenv("PATH", str(tmp_path))  # no g++, clang++ or c++ here
+    with pytest.raises(compiled.CompiledBuildError, match=r"needs a C\+\+ compiler: none on PATH"):
+        compiled.build(copy, force=True)
+    assert the_build(copy).is_dir()  # the existing build is untouched
