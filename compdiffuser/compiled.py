@@ -6,11 +6,12 @@ with AOTInductor, stored in the model directory, and loaded in milliseconds by e
     python -m compdiffuser.compiled status [models]
 
 What is compiled: each ``TemporalUNet`` and ``OverlapEncoder`` of the denoiser (``torch.export`` with the
-rows dimension dynamic, then ``torch._inductor.aoti_compile_and_package``, weights frozen into the package).
-Inductor fuses each GroupNorm with its Mish and the adds around them into one pass over memory and calls the
-convolutions without PyTorch's per-op dispatch; ``python -m bench.plan_latency --sections compiled`` measures
-what that gives each model and mode. The data-dependent parts of the forward (which rows use an overlap
-encoder) stay in eager Python around the compiled pieces, so plans compute exactly what eager computes, to
+rows dynamic, and for a monolithic model's U-Net the plan length too, then
+``torch._inductor.aoti_compile_and_package``, weights frozen into the package). Inductor fuses each GroupNorm
+with its Mish and the adds around them into one pass over memory and calls the convolutions without
+PyTorch's per-op dispatch; ``python -m bench.plan_latency --sections flops`` measures what that gives each
+model and mode, eager and compiled side by side. The data-dependent parts of the forward (which rows use an
+overlap encoder) stay in eager Python around the compiled pieces, so plans compute what eager computes, to
 float rounding (checked at build and again at every load).
 
 Where it lives: ``<model>/compiled/<key>/`` holds one ``<module>.pt2`` per trunk and ``build.json``, the build
@@ -64,6 +65,8 @@ MODES = ("auto", "require", "off")
 DEFAULT_MAX_ROWS = 16384
 """The server's largest pass is max_batch_candidates (256) x max_num_chunks x 2 (guidance) rows; more than
 this runs eager."""
+MAX_FRAMES = 4096
+"""The longest plan a monolithic model's package takes (frames); longer ones run eager."""
 TOLERANCE = 1e-4
 """Largest absolute difference from eager accepted at build and load (float32 rounding is ~1e-6 here)."""
 _ISA_FLAG = re.compile(r"^(sse|ssse|avx|amx|fma|f16c|bmi|adx|aes|sha|vaes|vpclmul|gfni|movbe|popcnt|abm|pclmul)")
@@ -120,6 +123,27 @@ def signature(inputs: tuple[torch.Tensor, ...]) -> list[list]:
     return [[str(t.dtype).removeprefix("torch."), list(t.shape[1:])] for t in inputs]
 
 
+def _fits(inputs: tuple[torch.Tensor, ...], exported: list[list]) -> bool:
+    """``inputs`` match an exported signature, where a dimension recorded as a negative number -m stands for
+    any positive multiple of m (a monolithic model's plan length)."""
+    return len(inputs) == len(exported) and all(
+        [str(t.dtype).removeprefix("torch."), len(t.shape) - 1] == [dtype, len(dims)]
+        and all(d == e if e > 0 else d > 0 and d % -e == 0 for d, e in zip(t.shape[1:], dims, strict=True))
+        for t, (dtype, dims) in zip(inputs, exported, strict=True)
+    )
+
+
+def _dynamic_dims(denoiser: nn.Module, name: str, rows: torch.export.Dim) -> tuple[dict, dict]:
+    """What varies between calls: the rows always; for a monolithic model's U-Net also the plan's length (it
+    denoises the whole plan at once, in multiples of the U-Net's length multiple), which the signature records
+    as minus that multiple."""
+    if getattr(denoiser, "kind", "") == "monolithic" and name == "unet":
+        multiple = denoiser.unet.length_multiple
+        blocks = torch.export.Dim("blocks", min=1, max=MAX_FRAMES // multiple)
+        return {0: rows, 1: multiple * blocks}, {1: -multiple}
+    return {0: rows}, {}
+
+
 class CompiledTrunk:
     """One trunk's package, called in place of the eager forward where the package applies: no gradients,
     no autocast, CPU tensors of the dtypes and shapes it was exported for, 1 to ``max_rows`` rows."""
@@ -138,7 +162,7 @@ class CompiledTrunk:
             and all(t.device.type == "cpu" for t in inputs)
             and 1 <= inputs[0].shape[0] <= self.max_rows
             and all(t.shape[0] == inputs[0].shape[0] for t in inputs)
-            and signature(inputs) == self.inputs
+            and _fits(inputs, self.inputs)
         )
 
     def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
@@ -221,7 +245,12 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
         began = time.perf_counter()
         with torch.no_grad():
             example = example_inputs(denoiser, name, 8)
-            exported = torch.export.export(_Eager(module), example, dynamic_shapes=tuple({0: rows} for _ in example))
+            first, wildcards = _dynamic_dims(denoiser, name, rows)
+            dynamic = (first, *({0: rows} for _ in example[1:]))
+            exported = torch.export.export(_Eager(module), example, dynamic_shapes=dynamic)
+            inputs = signature(example)
+            for dim, value in wildcards.items():
+                inputs[0][1][dim - 1] = value
             try:
                 path = torch._inductor.aoti_compile_and_package(
                     exported, package_path=str(staging / f"{name}.pt2"), inductor_configs={"freezing": True}
@@ -234,7 +263,7 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
         worst = _verify(denoiser, name, runner, sorted({1, 3, 8, 61, min(256, max_rows)}))
         record["packages"][name] = {
             "file": f"{name}.pt2",
-            "inputs": signature(example),
+            "inputs": inputs,
             "sha256": sha256_file(Path(path)),
             "build_s": round(time.perf_counter() - began, 1),
             "max_abs_diff": worst,

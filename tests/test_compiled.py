@@ -250,3 +250,21 @@ def test_a_build_without_a_compiler_says_so(copy, monkeypatch, tmp_path):
     with pytest.raises(compiled.CompiledBuildError, match=r"needs a C\+\+ compiler: none on PATH"):
         compiled.build(copy, force=True)
     assert the_build(copy).is_dir()  # the existing build is untouched
+
+
+def test_a_monolithic_model_builds_and_plans_as_eager(tmp_path):
+    directory = build_model_dir(tmp_path, name="tiny-dd", architecture="monolithic")
+    compiled.build(directory, max_rows=MAX_ROWS)
+    fast = Planner.load(directory, compiled="require")
+    assert set(compiled.trunks(fast.denoiser)) == {"unet"}
+    # it denoises the whole plan at once: any length in multiples of the U-Net's, the rest eager
+    package, multiple = fast.denoiser.unet.compiled, fast.denoiser.unet.length_multiple
+    cond = torch.randn(2, 8)
+    with torch.no_grad():
+        assert package.applies((torch.randn(2, 18 * multiple, 2), cond))
+        assert not package.applies((torch.randn(2, 18 * multiple + 1, 2), cond))
+    counters = count_calls(fast)
+    a = fast.plan(START, GOAL, seed=2)
+    b = Planner.load(directory, compiled="off").plan(START, GOAL, seed=2)
+    np.testing.assert_allclose(a.trajectory, b.trajectory, atol=2e-3)
+    assert counters["unet"].calls > 0
