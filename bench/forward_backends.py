@@ -126,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(available_cpus())
     backends = ["eager", *[b for b in args.backends if b != "eager"]]
 
-    planners = [Planner.load(v[-1]) for v in find_model_dirs(args.models).values()]
+    # eager trunks: what these benches take apart (compiled ones are bench.plan_latency's)
+    planners = [Planner.load(v[-1], compiled="off") for v in find_model_dirs(args.models).values()]
     planners = [p for p in planners if isinstance(p.denoiser, ChunkDenoiser)]
     if not planners:
         raise SystemExit(f"no chunk models under {args.models}/")

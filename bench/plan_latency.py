@@ -196,12 +196,12 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
 
 
 def bfloat16_section(planners: list[Planner], report: dict, repeats: int) -> None:
-    print("\ncomposed plan (route off) p50, float32 vs bfloat16 autocast (interleaved)")
+    print("\ncomposed plan (route off) p50, float32 vs bfloat16 autocast (interleaved, eager trunks)")
     for planner in planners:
         fast = Planner(planner.manifest, planner.denoiser, planner.invdyn, planner.directory, "bfloat16")
-        exact, bf16 = (
-            statistics.median(t) for t in measure([(planner, {"route": "off"}), (fast, {"route": "off"})], repeats)
-        )
+        with inference_shortcuts(compiled=False):  # packages are float32 only: eager on both sides
+            pair = [(planner, {"route": "off"}), (fast, {"route": "off"})]
+            exact, bf16 = (statistics.median(t) for t in measure(pair, repeats))
         report["models"][planner.name]["bfloat16"] = {"float32_p50_s": exact, "bfloat16_p50_s": bf16}
         print(f"{planner.name:<28} {exact:.3f} s vs {bf16:.3f} s: {exact / bf16:.2f}x")
 

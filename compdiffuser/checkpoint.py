@@ -259,15 +259,17 @@ COMPILED_DIR = "compiled"
 
 
 def verify_files(directory: Path, manifest: Manifest) -> None:
-    """Exactly the listed files are present and each one's sha256 matches the manifest."""
+    """Exactly the listed files are present (besides a ``compiled/`` directory, which
+    ``compdiffuser.compiled`` checks itself) and each one's sha256 matches the manifest."""
     present = {p.name for p in directory.iterdir() if p.name != MANIFEST}
-    if (directory / COMPILED_DIR).is_dir():
+    builds = directory / COMPILED_DIR
+    if builds.is_dir() and not builds.is_symlink():
         present.discard(COMPILED_DIR)
     unexpected = sorted(present - set(manifest.files))
     if unexpected:
         raise ModelLoadError(
-            f"{directory / unexpected[0]}: file not listed in the manifest; only safetensors and JSON listed "
-            f"there are loaded, so remove it (unexpected: {unexpected})"
+            f"{directory / unexpected[0]}: file not listed in the manifest; only the safetensors and JSON "
+            f"listed there (and compiled/ builds) are loaded, so remove it (unexpected: {unexpected})"
         )
     for name, expected in manifest.files.items():
         path = directory / name

@@ -65,6 +65,11 @@ MODES = ("auto", "require", "off")
 DEFAULT_MAX_ROWS = 16384
 """The server's largest pass is max_batch_candidates (256) x max_num_chunks x 2 (guidance) rows; more than
 this runs eager."""
+INDUCTOR_CONFIGS = {"freezing": True}
+"""Weights frozen in (constant-folded, convolution weights pre-laid-out). Inductor sizes its parallel loops
+and per-thread buffers for the build process's thread count, so a package runs only in a process with the
+same torch thread count (``CompiledTrunk.applies``); build with the threads you plan with (``--threads``,
+default the CPUs available, which is also the server's default)."""
 MAX_FRAMES = 4096
 """The longest plan a monolithic model's package takes (frames); longer ones run eager."""
 TOLERANCE = 1e-4
@@ -125,10 +130,12 @@ def signature(inputs: tuple[torch.Tensor, ...]) -> list[list]:
 
 def _fits(inputs: tuple[torch.Tensor, ...], exported: list[list]) -> bool:
     """``inputs`` match an exported signature, where a dimension recorded as a negative number -m stands for
-    any positive multiple of m (a monolithic model's plan length)."""
+    any multiple of m up to ``MAX_FRAMES`` (a monolithic model's plan length)."""
     return len(inputs) == len(exported) and all(
         [str(t.dtype).removeprefix("torch."), len(t.shape) - 1] == [dtype, len(dims)]
-        and all(d == e if e > 0 else d > 0 and d % -e == 0 for d, e in zip(t.shape[1:], dims, strict=True))
+        and all(
+            d == e if e > 0 else 0 < d <= MAX_FRAMES and d % -e == 0 for d, e in zip(t.shape[1:], dims, strict=True)
+        )
         for t, (dtype, dims) in zip(inputs, exported, strict=True)
     )
 
@@ -146,12 +153,14 @@ def _dynamic_dims(denoiser: nn.Module, name: str, rows: torch.export.Dim) -> tup
 
 class CompiledTrunk:
     """One trunk's package, called in place of the eager forward where the package applies: no gradients,
-    no autocast, CPU tensors of the dtypes and shapes it was exported for, 1 to ``max_rows`` rows."""
+    no autocast, CPU tensors of the dtypes and shapes it was exported for, 1 to ``max_rows`` rows, and the
+    torch thread count it was built with."""
 
-    def __init__(self, runner: Callable, inputs: list[list], max_rows: int):
+    def __init__(self, runner: Callable, inputs: list[list], max_rows: int, threads: int):
         self.runner = runner
         self.inputs = inputs
         self.max_rows = max_rows
+        self.threads = threads
 
     def applies(self, inputs: tuple[torch.Tensor, ...]) -> bool:
         return (
@@ -159,6 +168,8 @@ class CompiledTrunk:
             and not torch.is_grad_enabled()
             and not torch.is_autocast_enabled("cpu")
             and not torch.compiler.is_compiling()
+            and not torch.jit.is_tracing()  # a tracer must see the eager graph, not an opaque native call
+            and torch.get_num_threads() == self.threads  # what its loops and buffers were generated for
             and all(t.device.type == "cpu" for t in inputs)
             and 1 <= inputs[0].shape[0] <= self.max_rows
             and all(t.shape[0] == inputs[0].shape[0] for t in inputs)
@@ -200,7 +211,7 @@ def _verify(denoiser: nn.Module, name: str, runner: Callable, rows: list[int]) -
 def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool = False) -> Path:
     """Compile the trunks of the model in ``directory`` for this machine; returns the build's directory.
 
-    Takes 25-55 s per trunk on this project's two-core machine (each trunk's time is in build.json). Writes
+    Takes 24-51 s per trunk on this project's two-core machine (each trunk's time is in build.json). Writes
     into a temporary directory and renames it into place, so a build that fails or is interrupted leaves
     nothing a loader would pick up."""
     import shutil
@@ -253,14 +264,14 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
                 inputs[0][1][dim - 1] = value
             try:
                 path = torch._inductor.aoti_compile_and_package(
-                    exported, package_path=str(staging / f"{name}.pt2"), inductor_configs={"freezing": True}
+                    exported, package_path=str(staging / f"{name}.pt2"), inductor_configs=INDUCTOR_CONFIGS
                 )
             except Exception as error:  # inductor's compile errors have no common base class
                 first = str(error).strip().splitlines()[0] if str(error).strip() else ""
                 kind = type(error).__name__
                 raise CompiledBuildError(f"{name}: AOTInductor failed with {compiler}: {kind}: {first}") from error
         runner = torch._inductor.aoti_load_package(path)
-        worst = _verify(denoiser, name, runner, sorted({1, 3, 8, 61, min(256, max_rows)}))
+        worst = _verify(denoiser, name, runner, sorted(r for r in {1, 3, 8, 61, 256} if r <= max_rows) or [1])
         record["packages"][name] = {
             "file": f"{name}.pt2",
             "inputs": inputs,
@@ -310,6 +321,11 @@ def _matching(directory: Path, weights: str) -> tuple[Path | None, dict | None, 
             reasons.append(f"{candidate.name}: built for {record.get('machine')}, this is {platform.machine()}")
         elif missing:
             reasons.append(f"{candidate.name}: built on a CPU with instruction sets this one lacks: {missing}")
+        elif record.get("built_with_threads") != torch.get_num_threads():
+            reasons.append(
+                f"{candidate.name}: built for {record.get('built_with_threads')} torch threads, this process has "
+                f"{torch.get_num_threads()} (build with --threads {torch.get_num_threads()})"
+            )
         else:
             return candidate, record, ""
     return None, None, "; ".join(reasons) or f"no build in {root}"
@@ -321,8 +337,26 @@ def _read_record(build_dir: Path) -> dict:
         record = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as error:
         raise ModelLoadError(f"{path}: unreadable build record: {error}") from None
-    if not isinstance(record, dict) or record.get("format") != RECORD_FORMAT:
+    if not isinstance(record, dict):
+        raise ModelLoadError(f"{path}: build record: expected a JSON object, got {type(record).__name__}")
+    if record.get("format") != RECORD_FORMAT:
         raise ModelLoadError(f"{path}: build record format: expected {RECORD_FORMAT}, got {record.get('format')!r}")
+    packages = record.get("packages")
+    fields = {"file": str, "sha256": str, "inputs": list}
+
+    def well_formed(entry) -> bool:
+        return isinstance(entry, dict) and all(isinstance(entry.get(k), t) for k, t in fields.items())
+
+    if (
+        not isinstance(packages, dict)
+        or not isinstance(record.get("max_rows"), int)
+        or not isinstance(record.get("built_with_threads"), int)
+        or not all(well_formed(e) for e in packages.values())
+    ):
+        raise ModelLoadError(
+            f"{path}: build record: expected max_rows and built_with_threads (integers) and packages with "
+            f"{sorted(fields)} each"
+        )
     return record
 
 
@@ -353,15 +387,19 @@ def attach(denoiser: nn.Module, directory: Path, weights_sha256: str, mode: str)
             try:
                 runners[name] = torch._inductor.aoti_load_package(str(path))
                 _verify(denoiser, name, runners[name], [3])
-            except (RuntimeError, CompiledBuildError) as error:
+            except Exception as error:  # whatever a foreign package raises, the load must name it, not crash
                 raise ModelLoadError(f"{path}: does not run as eager does here: {error}") from None
-    except ModelLoadError as error:
-        if mode == "require":
+    except (ModelLoadError, OSError) as error:
+        if mode == "require" and isinstance(error, ModelLoadError):
             raise
+        if mode == "require":
+            raise ModelLoadError(f"{directory / COMPILED_DIR}: unreadable: {error}") from None
         log.info("trunks run eager: %s", error)
         return Build(None, None, str(error))
     for name, runner in runners.items():
-        getattr(denoiser, name).compiled = CompiledTrunk(runner, packages[name]["inputs"], int(record["max_rows"]))
+        getattr(denoiser, name).compiled = CompiledTrunk(
+            runner, packages[name]["inputs"], record["max_rows"], record["built_with_threads"]
+        )
     return Build(found, record, "")
 
 
@@ -408,7 +446,8 @@ def main(argv: list[str] | None = None) -> int:
         for directory in versions:
             weights = read_manifest(directory).files[PLANNER_WEIGHTS]
             found, _, reason = _matching(directory, weights)
-            print(f"{directory}: {'compiled ' + found.name if found else 'eager (' + reason + ')'}")
+            text = f"compiled {found.name} (its record matches; hashes and one call are checked at load)"
+            print(f"{directory}: {text if found else 'eager (' + reason + ')'}")
     return 0
 
 

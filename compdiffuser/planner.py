@@ -225,14 +225,20 @@ class Planner:
         load_weights(directory / PLANNER_WEIGHTS, denoiser)
         load_weights(directory / INVDYN_WEIGHTS, invdyn)
         planner = cls(manifest, denoiser, invdyn, directory, compute_dtype, device)
-        if planner.device.type == "cpu" or compiled == "off":
+        # Packages are float32 CPU code: a GPU or bfloat16-autocast planner would never call them.
+        elsewhere = ""
+        if planner.device.type != "cpu":
+            elsewhere = f"the denoiser runs on {planner.device}"
+        elif compute_dtype != "float32":
+            elsewhere = f"the denoiser runs under {compute_dtype} autocast"
+        if not elsewhere or compiled == "off":
             planner.compiled = attach_compiled(denoiser, directory, manifest.files[PLANNER_WEIGHTS], compiled)
         elif compiled == "require":
             raise ModelLoadError(
-                f"{directory}: compiled='require', but compiled trunks run on the CPU only, not on {planner.device}"
+                f"{directory}: compiled='require', but compiled trunks are float32 CPU code and {elsewhere}"
             )
         else:
-            planner.compiled = CompiledBuild(None, None, f"the denoiser runs on {planner.device}")
+            planner.compiled = CompiledBuild(None, None, elsewhere)
         if ROUTES_FILE in manifest.files:
             try:
                 if manifest.data.env == "pointmaze":

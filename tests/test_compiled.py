@@ -111,6 +111,12 @@ def test_eager_takes_what_the_package_was_not_built_for(built):
         assert not unet.compiled.applies((x[:, :8], cond))  # another chunk length
         with inference_shortcuts(compiled=False):  # the benchmarks' switch
             unet(x, cond)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(threads + 1)  # not the thread count the package was generated for
+        try:
+            unet(x, cond)
+        finally:
+            torch.set_num_threads(threads)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             unet(x, cond)
     assert counters["unet"].calls == 1
@@ -138,12 +144,18 @@ def edit_record(directory: Path, **changes) -> None:
         (lambda d: edit_record(d, torch="1.0.0"), r"built with torch 1\.0\.0, this is"),
         (lambda d: edit_record(d, isa_flags=[*compiled.isa_flags(), "avx1024"]), r"lacks: \['avx1024'\]"),
         (lambda d: edit_record(d, weights_sha256="0" * 64), "built from other weights"),
+        (lambda d: edit_record(d, built_with_threads=torch.get_num_threads() + 1), r"built for \d+ torch threads"),
         (lambda d: edit_record(d, format=7), "build record format: expected 1, got 7"),
+        (lambda d: edit_record(d, packages={"unet": {"file": "unet.pt2"}}), r"packages with \['file', 'inputs'"),
+        (
+            lambda d: (the_build(d) / compiled.BUILD_RECORD).write_text("[1, 2]"),
+            "build record: expected a JSON object, got list",
+        ),
         (lambda d: (the_build(d) / "unet.pt2").write_bytes(b"not a package"), r"unet\.pt2: sha256 mismatch"),
         (lambda d: (the_build(d) / "end_encoder.pt2").unlink(), r"end_encoder\.pt2: listed in build\.json but missing"),
         (lambda d: shutil.rmtree(d / compiled.COMPILED_DIR), r"no compiled/ builds \(python -m compdiffuser"),
     ],
-    ids=["torch", "isa", "weights", "format", "tampered", "missing", "none"],
+    ids=["torch", "isa", "weights", "threads", "format", "fields", "not-an-object", "tampered", "missing", "none"],
 )
 def test_a_build_that_does_not_apply_runs_eager_or_is_refused(copy, damage, reason):
     damage(copy)
@@ -175,10 +187,23 @@ def test_a_package_that_disagrees_with_eager_is_refused(copy):
     assert not Planner.load(copy).compiled.used
 
 
-def test_only_the_compiled_directory_is_let_through(copy):
+def test_only_the_compiled_directory_is_let_through(copy, tmp_path):
     (copy / "compiled.pt2").write_bytes(b"x")
     with pytest.raises(ModelLoadError, match=r"compiled\.pt2: file not listed in the manifest"):
         Planner.load(copy, compiled="off")
+    (copy / "compiled.pt2").unlink()
+    shutil.move(copy / compiled.COMPILED_DIR, tmp_path / "elsewhere")
+    (copy / compiled.COMPILED_DIR).symlink_to(tmp_path / "elsewhere")  # not a directory of the model's own
+    with pytest.raises(ModelLoadError, match=r"compiled: file not listed in the manifest"):
+        Planner.load(copy, compiled="off")
+
+
+def test_a_bfloat16_planner_runs_eager_and_says_so(copy):
+    planner = Planner.load(copy, compute_dtype="bfloat16")
+    assert not planner.compiled.used and planner.compiled.reason == "the denoiser runs under bfloat16 autocast"
+    assert all(m.compiled is None for m in compiled.trunks(planner.denoiser).values())
+    with pytest.raises(ModelLoadError, match="compiled trunks are float32 CPU code and the denoiser runs under"):
+        Planner.load(copy, compute_dtype="bfloat16", compiled="require")
 
 
 def test_a_bad_setting_is_refused(copy):
@@ -263,6 +288,9 @@ def test_a_monolithic_model_builds_and_plans_as_eager(tmp_path):
     with torch.no_grad():
         assert package.applies((torch.randn(2, 18 * multiple, 2), cond))
         assert not package.applies((torch.randn(2, 18 * multiple + 1, 2), cond))
+        longest = compiled.MAX_FRAMES // multiple * multiple  # the exported range of lengths ends here
+        assert package.applies((torch.randn(1, longest, 2), cond[:1]))
+        assert not package.applies((torch.randn(1, longest + multiple, 2), cond[:1]))
     counters = count_calls(fast)
     a = fast.plan(START, GOAL, seed=2)
     b = Planner.load(directory, compiled="off").plan(START, GOAL, seed=2)
