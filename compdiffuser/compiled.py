@@ -16,13 +16,13 @@ float rounding (checked at build and again at every load).
 
 Where it lives: ``<model>/compiled/<key>/`` holds one ``<module>.pt2`` per trunk and ``build.json``, the build
 record: each package's sha256, the sha256 of the weights it was built from, the PyTorch version, the CPU's
-instruction-set flags, the largest row count exported, and the verification figures. ``key`` is a hash of the
-weights' sha256, the PyTorch version and those flags, so one model directory can hold builds for several
-machines. A build is a machine-specific native library: a process uses it only when the record matches this
-process (same weights, same PyTorch, every instruction-set flag of the build machine present here), its hashes
-match, and one call agrees with eager; otherwise the trunks run eager (``compiled="auto"``, the default) or
-the load fails naming the reason (``compiled="require"``). ``compiled="off"`` never loads native code from a
-model directory.
+instruction-set flags, the torch thread count, the largest row count exported, and the verification figures.
+``key`` is a hash of the weights' sha256, the PyTorch version, those flags and the thread count, so one model
+directory can hold builds for several machines. A build is a machine-specific native library: a process uses
+it only when the record matches this process (same weights, same PyTorch, every instruction-set flag of the
+build machine present here, the same torch thread count), its hashes match, and one call agrees with eager;
+otherwise the trunks run eager (``compiled="auto"``, the default) or the load fails naming the reason
+(``compiled="require"``). ``compiled="off"`` never loads native code from a model directory.
 
 Eager is still used, per call, for whatever the package was not built for: gradients (training), other dtypes
 (bfloat16 autocast), other devices, more rows than ``max_rows``, and benchmarks that switch the shortcut off
@@ -94,8 +94,8 @@ def isa_flags() -> list[str]:
     return []
 
 
-def build_key(weights_sha256: str, torch_version: str, flags: list[str]) -> str:
-    text = json.dumps([weights_sha256, torch_version, platform.machine(), sorted(flags)])
+def build_key(weights_sha256: str, torch_version: str, flags: list[str], threads: int) -> str:
+    text = json.dumps([weights_sha256, torch_version, platform.machine(), sorted(flags), threads])
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -230,7 +230,7 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
     compiler = os.environ.get("CXX") or shutil.which("g++") or shutil.which("clang++") or shutil.which("c++")
     if not compiler:
         raise CompiledBuildError("AOTInductor needs a C++ compiler: none on PATH (Debian: apt-get install g++)")
-    key = build_key(weights, torch.__version__, flags)
+    key = build_key(weights, torch.__version__, flags, torch.get_num_threads())
     target = directory / COMPILED_DIR / key
     if target.exists() and not force:
         log.info("%s: build %s exists (use --force to rebuild)", directory, key)
