@@ -37,7 +37,7 @@ from bench import write_report
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.networks import ChunkDenoiser, DenoiserConfig
 from compdiffuser.planner import Planner
-from compdiffuser.runtime import available_cpus, inference_shortcuts, machine_line, matmul_peak
+from compdiffuser.runtime import InferenceShortcuts, available_cpus, inference_shortcuts, machine_line, matmul_peak
 from compdiffuser.tasks import task_problem
 
 CHUNKS = (1, 2, 4, 8, 12, 16)
@@ -75,21 +75,11 @@ def measure(configs: list[tuple[Planner, dict]], repeats: int) -> list[list[floa
 class WithShortcuts:
     """A planner whose plans run with the given inference shortcuts (compdiffuser.networks) on or off."""
 
-    def __init__(
-        self,
-        planner: Planner,
-        mish: bool,
-        skip_unused_encoders: bool,
-        channels_last: bool = True,
-        compiled: bool = True,
-    ):
+    def __init__(self, planner: Planner, *flags: bool):
+        """``flags``: InferenceShortcuts' fields in order (mish, skip_unused_encoders, channels_last, compiled);
+        the ones left out are on."""
         self.planner = planner
-        self.flags = {
-            "mish": mish,
-            "skip_unused_encoders": skip_unused_encoders,
-            "channels_last": channels_last,
-            "compiled": compiled,
-        }
+        self.flags = vars(InferenceShortcuts(*flags))
 
     def __getattr__(self, name: str):
         return getattr(self.planner, name)
@@ -163,7 +153,7 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
     )
     for planner in planners:
         build = planner.compiled
-        report["models"][planner.name]["compiled_build"] = build.directory.name if build.used else None
+        report["models"][planner.name]["compiled_build"] = build.key or None
         if not build.used:
             print(f"{planner.name:<28} (no compiled build: both columns eager; {build.reason})")
         cases = [{"route": "off", "mode": mode} for mode in planner.modes] + [{"batch": 8, "route": "off"}]

@@ -664,8 +664,7 @@ def main(argv: list[str] | None = None) -> int:
         # A monolithic model has no condition to guide (method.md §6.1): no weight, rather than the manifest's.
         report["guidance_weight"] = resolved.guidance_weight if planner.architecture.guided else None
         report["compute_dtype"] = args.compute_dtype
-        build = planner.compiled
-        report["compiled"] = build.directory.name if build.used else f"eager ({build.reason})"
+        report["compiled"] = planner.compiled.summary
     report["command"] = _resolved_command(argv if argv is not None else sys.argv[1:], args, replan)
     print_report(report)
     if args.json:

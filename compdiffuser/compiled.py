@@ -35,8 +35,10 @@ import argparse
 import hashlib
 import json
 import logging
+import os
 import platform
 import re
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -101,9 +103,9 @@ def build_key(weights_sha256: str, torch_version: str, flags: list[str], threads
 
 def trunks(denoiser: nn.Module) -> dict[str, nn.Module]:
     """The denoiser's compilable trunks by attribute name: its U-Net and, for chunk models, both encoders."""
-    from compdiffuser.networks import OverlapEncoder, TemporalUNet
+    from compdiffuser.networks import Trunk  # the networks import compdiffuser.runtime, not this module
 
-    return {name: m for name, m in denoiser.named_children() if isinstance(m, (TemporalUNet, OverlapEncoder))}
+    return {name: m for name, m in denoiser.named_children() if isinstance(m, Trunk)}
 
 
 def example_inputs(denoiser: nn.Module, name: str, rows: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
@@ -140,15 +142,18 @@ def _fits(inputs: tuple[torch.Tensor, ...], exported: list[list]) -> bool:
     )
 
 
-def _dynamic_dims(denoiser: nn.Module, name: str, rows: torch.export.Dim) -> tuple[dict, dict]:
-    """What varies between calls: the rows always; for a monolithic model's U-Net also the plan's length (it
-    denoises the whole plan at once, in multiples of the U-Net's length multiple), which the signature records
-    as minus that multiple."""
+def _export_spec(denoiser: nn.Module, name: str, example: tuple[torch.Tensor, ...], max_rows: int):
+    """``torch.export``'s dynamic shapes for a trunk and the signature its package is recorded with. The rows
+    vary always; for a monolithic model's U-Net also the plan's length (it denoises the whole plan at once, in
+    multiples of the U-Net's length multiple), which the signature records as minus that multiple."""
+    rows = torch.export.Dim("rows", min=1, max=max_rows)
+    dynamic = [{0: rows} for _ in example]
+    exported = signature(example)
     if getattr(denoiser, "kind", "") == "monolithic" and name == "unet":
         multiple = denoiser.unet.length_multiple
-        blocks = torch.export.Dim("blocks", min=1, max=MAX_FRAMES // multiple)
-        return {0: rows, 1: multiple * blocks}, {1: -multiple}
-    return {0: rows}, {}
+        dynamic[0][1] = multiple * torch.export.Dim("blocks", min=1, max=MAX_FRAMES // multiple)
+        exported[0][1][0] = -multiple
+    return tuple(dynamic), exported
 
 
 class CompiledTrunk:
@@ -190,7 +195,17 @@ class Build:
 
     @property
     def used(self) -> bool:
-        return self.record is not None
+        return self.directory is not None
+
+    @property
+    def key(self) -> str:
+        """The build's directory name, "" when the trunks run eager."""
+        return self.directory.name if self.directory is not None else ""
+
+    @property
+    def summary(self) -> str:
+        """One phrase for reports and logs: the build's key, or why the trunks run eager."""
+        return self.key or f"eager ({self.reason})"
 
 
 def _verify(denoiser: nn.Module, name: str, runner: Callable, rows: list[int]) -> float:
@@ -214,9 +229,7 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
     Takes 24-51 s per trunk on this project's two-core machine (each trunk's time is in build.json). Writes
     into a temporary directory and renames it into place, so a build that fails or is interrupted leaves
     nothing a loader would pick up."""
-    import shutil
-
-    from compdiffuser.planner import Planner
+    from compdiffuser.planner import Planner  # the planner imports this module
 
     directory = Path(directory)
     planner = Planner.load(directory, compiled="off")
@@ -225,8 +238,6 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
     flags = isa_flags()
     if not flags:
         raise CompiledBuildError("this platform does not report its CPU's instruction-set flags (/proc/cpuinfo)")
-    import os
-
     compiler = os.environ.get("CXX") or shutil.which("g++") or shutil.which("clang++") or shutil.which("c++")
     if not compiler:
         raise CompiledBuildError("AOTInductor needs a C++ compiler: none on PATH (Debian: apt-get install g++)")
@@ -251,17 +262,12 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
         "built_with_threads": torch.get_num_threads(),
         "packages": {},
     }
-    rows = torch.export.Dim("rows", min=1, max=max_rows)
     for name, module in trunks(denoiser).items():
         began = time.perf_counter()
         with torch.no_grad():
             example = example_inputs(denoiser, name, 8)
-            first, wildcards = _dynamic_dims(denoiser, name, rows)
-            dynamic = (first, *({0: rows} for _ in example[1:]))
+            dynamic, inputs = _export_spec(denoiser, name, example, max_rows)
             exported = torch.export.export(_Eager(module), example, dynamic_shapes=dynamic)
-            inputs = signature(example)
-            for dim, value in wildcards.items():
-                inputs[0][1][dim - 1] = value
             try:
                 path = torch._inductor.aoti_compile_and_package(
                     exported, package_path=str(staging / f"{name}.pt2"), inductor_configs=INDUCTOR_CONFIGS
@@ -401,12 +407,6 @@ def attach(denoiser: nn.Module, directory: Path, weights_sha256: str, mode: str)
             runner, packages[name]["inputs"], record["max_rows"], record["built_with_threads"]
         )
     return Build(found, record, "")
-
-
-def detach(denoiser: nn.Module) -> None:
-    """Back to eager trunks."""
-    for module in trunks(denoiser).values():
-        module.compiled = None
 
 
 def main(argv: list[str] | None = None) -> int:

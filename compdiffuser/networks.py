@@ -198,7 +198,7 @@ def _upsample(channels: int) -> nn.Module:
     return ConvTranspose1d(channels, channels, 4, stride=2, padding=1)
 
 
-class _Trunk(nn.Module):
+class Trunk(nn.Module):
     """A convolution trunk that may run ahead-of-time compiled: ``compiled`` (set by
     ``compdiffuser.compiled.attach``; not a submodule, so not in the state dict) takes the calls it applies to,
     ``eager_forward`` the rest."""
@@ -211,7 +211,7 @@ class _Trunk(nn.Module):
         return self.eager_forward(*inputs)
 
 
-class TemporalUNet(_Trunk):
+class TemporalUNet(Trunk):
     """1-D U-Net trunk (diffuser's temporal U-Net layout), conditioned by one vector shared by all blocks.
 
     The first level's skip is computed but never used, as in the reference; lengths must be multiples of
@@ -289,7 +289,7 @@ def _time_mlp(embed_dim: int, hidden: int, out_dim: int, depth: int) -> nn.Seque
     return nn.Sequential(*layers)
 
 
-class OverlapEncoder(_Trunk):
+class OverlapEncoder(Trunk):
     """Encodes a neighbour's noisy overlap (batch, overlap, state_dim) and its noise level into a vector."""
 
     def __init__(

@@ -131,13 +131,12 @@ class ModelRepository:
                         continue
                     served[name] = model  # candidates before the served one are newer (or pinned)
                     loaded.append(key)
-                    build = model.planner.compiled
                     log.info(
                         "model loaded",
                         extra={
                             "model": name,
                             "version": directory.name,
-                            "compiled": build.directory.name if build.used else f"eager: {build.reason}",
+                            "compiled": model.planner.compiled.summary,
                         },
                     )
                     break

@@ -63,7 +63,7 @@ def model_info(model: ServedModel, settings: ServerSettings) -> pb.ModelInfo:
         route_graph_nodes=0 if planner.routes is None else planner.routes.num_nodes,
         routes=[NAME_TO_ROUTE[r] for r in limits.routes],
         default_route=NAME_TO_ROUTE[limits.default_route],
-        compiled_build=planner.compiled.directory.name if planner.compiled.used else "",
+        compiled_build=planner.compiled.key,
         compiled_reason=planner.compiled.reason,
     )
 
