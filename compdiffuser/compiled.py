@@ -8,9 +8,10 @@ with AOTInductor, stored in the model directory, and loaded in milliseconds by e
 What is compiled: each ``TemporalUNet`` and ``OverlapEncoder`` of the denoiser (``torch.export`` with the
 rows dynamic, and for a monolithic model's U-Net the plan length too, then
 ``torch._inductor.aoti_compile_and_package``, weights frozen into the package). Inductor fuses each GroupNorm
-with its Mish and the adds around them into one pass over memory and calls the convolutions without
-PyTorch's per-op dispatch; ``python -m bench.plan_latency --sections flops`` measures what that gives each
-model and mode, eager and compiled side by side. The data-dependent parts of the forward (which rows use an
+with its Mish (traced in its one-sigmoid form, ``GRAPH_REVISION`` 2) and the adds around them into one pass
+over memory and calls the convolutions without PyTorch's per-op dispatch; ``python -m bench.plan_latency
+--sections flops`` measures what that gives each model and mode, eager and compiled side by side, and
+``python -m bench.compiled_graphs`` one U-Net call per graph revision. The data-dependent parts of the forward (which rows use an
 overlap encoder) stay in eager Python around the compiled pieces, so plans compute what eager computes, to
 float rounding (checked at build and again at every load).
 
@@ -63,6 +64,12 @@ log = logging.getLogger("compdiffuser.compiled")
 
 BUILD_RECORD = "build.json"
 RECORD_FORMAT = 1
+GRAPH_REVISION = 2
+"""What the exported graph computes with, raised whenever the network code traced for a build changes how it
+computes (not what): 1, session 17's builds (``F.mish``, which inductor lowers to exp, log1p and tanh); 2, Mish
+in its one-sigmoid form (``networks.mish_fusable_form``), 1.25-1.46x per U-Net call. Part of the build key, so
+builds of two revisions sit side by side; a loader takes the newest revision that applies and says when a newer
+one could be built."""
 MODES = ("auto", "require", "off")
 DEFAULT_MAX_ROWS = 16384
 """The server's largest pass is max_batch_candidates (256) x max_num_chunks x 2 (guidance) rows; more than
@@ -97,7 +104,8 @@ def isa_flags() -> list[str]:
 
 
 def build_key(weights_sha256: str, torch_version: str, flags: list[str], threads: int) -> str:
-    text = json.dumps([weights_sha256, torch_version, platform.machine(), sorted(flags), threads])
+    fields = [weights_sha256, torch_version, platform.machine(), sorted(flags), threads]
+    text = json.dumps([*fields, GRAPH_REVISION])
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -223,6 +231,32 @@ def _verify(denoiser: nn.Module, name: str, runner: Callable, rows: list[int]) -
     return worst
 
 
+def _compiler() -> str:
+    compiler = os.environ.get("CXX") or shutil.which("g++") or shutil.which("clang++") or shutil.which("c++")
+    if not compiler:
+        raise CompiledBuildError("AOTInductor needs a C++ compiler: none on PATH (Debian: apt-get install g++)")
+    return compiler
+
+
+def compile_trunk(denoiser: nn.Module, name: str, package: Path, max_rows: int) -> tuple[str, list[list]]:
+    """Export the trunk ``name`` of ``denoiser`` and compile it into the package file ``package``; returns the
+    package's path and the input signature it was exported for."""
+    compiler = _compiler()
+    with torch.no_grad():
+        example = example_inputs(denoiser, name, 8)
+        dynamic, inputs = _export_spec(denoiser, name, example, max_rows)
+        exported = torch.export.export(_Eager(getattr(denoiser, name)), example, dynamic_shapes=dynamic)
+        try:
+            path = torch._inductor.aoti_compile_and_package(
+                exported, package_path=str(package), inductor_configs=INDUCTOR_CONFIGS
+            )
+        except Exception as error:  # inductor's compile errors have no common base class
+            first = str(error).strip().splitlines()[0] if str(error).strip() else ""
+            kind = type(error).__name__
+            raise CompiledBuildError(f"{name}: AOTInductor failed with {compiler}: {kind}: {first}") from error
+    return path, inputs
+
+
 def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool = False) -> Path:
     """Compile the trunks of the model in ``directory`` for this machine; returns the build's directory.
 
@@ -238,9 +272,7 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
     flags = isa_flags()
     if not flags:
         raise CompiledBuildError("this platform does not report its CPU's instruction-set flags (/proc/cpuinfo)")
-    compiler = os.environ.get("CXX") or shutil.which("g++") or shutil.which("clang++") or shutil.which("c++")
-    if not compiler:
-        raise CompiledBuildError("AOTInductor needs a C++ compiler: none on PATH (Debian: apt-get install g++)")
+    _compiler()  # before any work
     key = build_key(weights, torch.__version__, flags, torch.get_num_threads())
     target = directory / COMPILED_DIR / key
     if target.exists() and not force:
@@ -260,22 +292,12 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
         "max_rows": max_rows,
         "tolerance": TOLERANCE,
         "built_with_threads": torch.get_num_threads(),
+        "graph_revision": GRAPH_REVISION,
         "packages": {},
     }
-    for name, module in trunks(denoiser).items():
+    for name in trunks(denoiser):
         began = time.perf_counter()
-        with torch.no_grad():
-            example = example_inputs(denoiser, name, 8)
-            dynamic, inputs = _export_spec(denoiser, name, example, max_rows)
-            exported = torch.export.export(_Eager(module), example, dynamic_shapes=dynamic)
-            try:
-                path = torch._inductor.aoti_compile_and_package(
-                    exported, package_path=str(staging / f"{name}.pt2"), inductor_configs=INDUCTOR_CONFIGS
-                )
-            except Exception as error:  # inductor's compile errors have no common base class
-                first = str(error).strip().splitlines()[0] if str(error).strip() else ""
-                kind = type(error).__name__
-                raise CompiledBuildError(f"{name}: AOTInductor failed with {compiler}: {kind}: {first}") from error
+        path, inputs = compile_trunk(denoiser, name, staging / f"{name}.pt2", max_rows)
         runner = torch._inductor.aoti_load_package(path)
         worst = _verify(denoiser, name, runner, sorted(r for r in {1, 3, 8, 61, 256} if r <= max_rows) or [1])
         record["packages"][name] = {
@@ -303,15 +325,23 @@ class _Eager(nn.Module):
         return self.module.eager_forward(first, second)
 
 
+def revision(record: dict) -> int:
+    """A build record's graph revision (records before revisions were recorded are revision 1)."""
+    value = record.get("graph_revision", 1)
+    return value if isinstance(value, int) else 0
+
+
 def _matching(directory: Path, weights: str) -> tuple[Path | None, dict | None, str]:
     """The build under ``directory/compiled/`` this process may use: made from these weights with this PyTorch
-    on this architecture, on a CPU whose instruction-set flags this one all has. Returns (its directory, its
-    record, "") or (None, None, why none applies)."""
+    on this architecture, on a CPU whose instruction-set flags this one all has, with the same torch thread
+    count; of several, the newest graph revision (``GRAPH_REVISION``). Returns (its directory, its record, "")
+    or (None, None, why none applies)."""
     root = directory / COMPILED_DIR
     if not root.is_dir():
         return None, None, f"no {COMPILED_DIR}/ builds (python -m compdiffuser.compiled build {directory})"
     flags = set(isa_flags())
     reasons = []
+    usable = []
     for candidate in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
         try:
             record = _read_record(candidate)
@@ -332,8 +362,16 @@ def _matching(directory: Path, weights: str) -> tuple[Path | None, dict | None, 
                 f"{candidate.name}: built for {record.get('built_with_threads')} torch threads, this process has "
                 f"{torch.get_num_threads()} (build with --threads {torch.get_num_threads()})"
             )
+        elif not 1 <= revision(record) <= GRAPH_REVISION:
+            reasons.append(
+                f"{candidate.name}: graph revision {record.get('graph_revision')!r}, this code reads "
+                f"1 to {GRAPH_REVISION}"
+            )
         else:
-            return candidate, record, ""
+            usable.append((revision(record), candidate.name, candidate, record))
+    if usable:
+        _, _, candidate, record = max(usable)
+        return candidate, record, ""
     return None, None, "; ".join(reasons) or f"no build in {root}"
 
 
@@ -406,6 +444,16 @@ def attach(denoiser: nn.Module, directory: Path, weights_sha256: str, mode: str)
         getattr(denoiser, name).compiled = CompiledTrunk(
             runner, packages[name]["inputs"], record["max_rows"], record["built_with_threads"]
         )
+    if revision(record) < GRAPH_REVISION:
+        log.info(
+            "%s: using build %s, graph revision %d; `python -m compdiffuser.compiled build %s` makes "
+            "revision %d (faster)",
+            directory,
+            found.name,
+            revision(record),
+            directory,
+            GRAPH_REVISION,
+        )
     return Build(found, record, "")
 
 
@@ -445,8 +493,14 @@ def main(argv: list[str] | None = None) -> int:
     for versions in find_model_dirs(args.root).values():
         for directory in versions:
             weights = read_manifest(directory).files[PLANNER_WEIGHTS]
-            found, _, reason = _matching(directory, weights)
-            text = f"compiled {found.name} (its record matches; hashes and one call are checked at load)"
+            found, record, reason = _matching(directory, weights)
+            if found:
+                older = revision(record) < GRAPH_REVISION
+                text = (
+                    f"compiled {found.name}, graph revision {revision(record)}"
+                    + (f" (build again for revision {GRAPH_REVISION}, faster)" if older else "")
+                    + " (its record matches; hashes and one call are checked at load)"
+                )
             print(f"{directory}: {text if found else 'eager (' + reason + ')'}")
     return 0
 

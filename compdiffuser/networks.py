@@ -74,19 +74,38 @@ class Mish(nn.Module):
     passes. PyTorch's CPU Mish kernel is 8-9x slower than its SiLU; on tensors of a few thousand
     elements and more this form is 2-2.5x faster than it (``python -m bench.plan_latency`` times whole plans
     with both). Smaller tensors (the conditioning MLPs), and training, where autograd needs the intermediate
-    values, use ``F.mish``, as do bfloat16 inputs. No parameters, so checkpoints are unaffected.
+    values, use ``F.mish``, as do bfloat16 inputs. Traced for a compiled trunk (``compdiffuser.compiled``), it is
+    the same formula out of place (``mish_fusable_form``, at every size), which inductor fuses into the loop of
+    the GroupNorm before it with one exponential per element; ``F.mish`` lowers to three transcendental
+    functions there, and took 1.25-1.46x the time of a U-Net call (``python -m bench.compiled_graphs``). No
+    parameters, so checkpoints are unaffected.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.requires_grad and torch.is_grad_enabled():  # training: autograd keeps what F.mish needs
+            return F.mish(x)
+        if torch.compiler.is_compiling():  # traced for a compiled trunk; no size test (it would constrain shapes)
+            return TRACED_MISH(x) if x.dtype == torch.float32 else F.mish(x)
         if (
-            torch.compiler.is_compiling()  # a compiler fuses F.mish (and a size test would constrain its shapes)
-            or not SHORTCUTS.mish
+            not SHORTCUTS.mish
             or x.dtype != torch.float32  # bfloat16 would round at every one of the five passes
             or x.numel() < MISH_MIN_ELEMENTS
-            or (x.requires_grad and torch.is_grad_enabled())
         ):
             return F.mish(x)
         return mish_sigmoid_form(x)
+
+
+def mish_fusable_form(x: torch.Tensor) -> torch.Tensor:
+    """``mish_sigmoid_form`` out of place, for a compiler to fuse into one loop: one exponential per element
+    where ``F.mish`` lowers to three (exp, log1p, tanh)."""
+    s = torch.sigmoid(x)
+    n = s * (2.0 - s)
+    return x * n / (2.0 - n)
+
+
+TRACED_MISH = mish_fusable_form
+"""What a compiled trunk's graph computes Mish with (``compdiffuser.compiled.GRAPH_REVISION`` 2);
+``bench.compiled_graphs`` sets ``F.mish`` here to build revision 1's graph beside it."""
 
 
 def mish_sigmoid_form(x: torch.Tensor) -> torch.Tensor:

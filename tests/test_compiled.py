@@ -74,6 +74,7 @@ def test_build_records_what_it_was_made_from(built):
     assert record["weights_sha256"] == manifest["files"]["planner.safetensors"]
     assert record["torch"] == torch.__version__ and record["isa_flags"] == compiled.isa_flags()
     assert set(record["packages"]) == TRUNKS and record["max_rows"] == MAX_ROWS
+    assert record["graph_revision"] == compiled.GRAPH_REVISION
     for name, entry in record["packages"].items():
         assert (build / entry["file"]).is_file() and entry["max_abs_diff"] <= compiled.TOLERANCE, name
     assert not [p for p in build.parent.iterdir() if p.name.startswith(".")]  # no staging left behind
@@ -146,6 +147,10 @@ def edit_record(directory: Path, **changes) -> None:
         (lambda d: edit_record(d, weights_sha256="0" * 64), "built from other weights"),
         (lambda d: edit_record(d, built_with_threads=torch.get_num_threads() + 1), r"built for \d+ torch threads"),
         (lambda d: edit_record(d, format=7), "build record format: expected 1, got 7"),
+        (
+            lambda d: edit_record(d, graph_revision=compiled.GRAPH_REVISION + 1),
+            rf"graph revision {compiled.GRAPH_REVISION + 1}, this code reads 1 to {compiled.GRAPH_REVISION}",
+        ),
         (lambda d: edit_record(d, packages={"unet": {"file": "unet.pt2"}}), r"packages with \['file', 'inputs'"),
         (
             lambda d: (the_build(d) / compiled.BUILD_RECORD).write_text("[1, 2]"),
@@ -155,7 +160,19 @@ def edit_record(directory: Path, **changes) -> None:
         (lambda d: (the_build(d) / "end_encoder.pt2").unlink(), r"end_encoder\.pt2: listed in build\.json but missing"),
         (lambda d: shutil.rmtree(d / compiled.COMPILED_DIR), r"no compiled/ builds \(python -m compdiffuser"),
     ],
-    ids=["torch", "isa", "weights", "threads", "format", "fields", "not-an-object", "tampered", "missing", "none"],
+    ids=[
+        "torch",
+        "isa",
+        "weights",
+        "threads",
+        "format",
+        "revision",
+        "fields",
+        "not-an-object",
+        "tampered",
+        "missing",
+        "none",
+    ],
 )
 def test_a_build_that_does_not_apply_runs_eager_or_is_refused(copy, damage, reason):
     damage(copy)
@@ -165,6 +182,39 @@ def test_a_build_that_does_not_apply_runs_eager_or_is_refused(copy, damage, reas
     assert planner.plan(START, GOAL, seed=0).trajectory.shape[1] == 2
     with pytest.raises(ModelLoadError, match=reason):
         Planner.load(copy, compiled="require")
+
+
+def test_the_newest_graph_revision_is_taken_and_an_older_one_still_used(copy, caplog):
+    # A build from before graph revisions were recorded (revision 1) beside this code's: the newer is taken
+    # whichever sorts first; alone, the older still runs (it computes the same function) and the log and
+    # status say that a rebuild makes the newer graph.
+    new = the_build(copy)
+    for name in ("0" * 16, "f" * 16):  # sorts before and after the new build's key
+        old = new.parent / name
+        shutil.copytree(new, old)
+        record = json.loads((old / compiled.BUILD_RECORD).read_text())
+        del record["graph_revision"]
+        (old / compiled.BUILD_RECORD).write_text(json.dumps(record))
+    assert Planner.load(copy, compiled="require").compiled.key == new.name
+    shutil.rmtree(new)
+    with caplog.at_level("INFO", logger="compdiffuser.compiled"):
+        planner = Planner.load(copy, compiled="require")
+    assert planner.compiled.key in {"0" * 16, "f" * 16} and compiled.revision(planner.compiled.record) == 1
+    assert f"graph revision 1; `python -m compdiffuser.compiled build {copy}` makes revision" in caplog.text
+    status = subprocess.run(
+        [sys.executable, "-m", "compdiffuser.compiled", "status", str(copy.parent.parent)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    newer = compiled.GRAPH_REVISION
+    expected = f"compiled {planner.compiled.key}, graph revision 1 (build again for revision {newer}, faster)"
+    assert expected in status.stdout, status.stdout
+    assert np.allclose(
+        planner.plan(START, GOAL, seed=0).trajectory,
+        Planner.load(copy, compiled="off").plan(START, GOAL, seed=0).trajectory,
+        atol=2e-3,
+    )
 
 
 def test_a_package_that_disagrees_with_eager_is_refused(copy):
@@ -267,6 +317,25 @@ def test_plan_latency_puts_eager_and_compiled_side_by_side(copy, tmp_path):
     # the FLOPs are the plan's whole work, not only what runs outside the packages
     eager = Planner.load(copy, compiled="off")
     assert tiny["utilisation"]["gsc"]["flops"] == plan_latency.plan_flops(eager, route="off", mode="gsc")
+
+
+def test_compiled_graphs_puts_both_revisions_side_by_side(built, tmp_path):
+    # bench.compiled_graphs compiles the U-Net with each revision's Mish in a temporary directory (two more
+    # tiny builds) and times them at the rows a GSC plan and 8 batched ones call the U-Net with.
+    from bench import compiled_graphs
+
+    out = tmp_path / "graphs.json"
+    assert compiled_graphs.main(["--models", str(built.parent.parent), "--repeats", "1", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["graph_revision"] == compiled.GRAPH_REVISION
+    tiny = report["models"]["tiny"]
+    planner = Planner.load(built, compiled="off")
+    gsc = planner.settings(route="off", mode="gsc")
+    assert str(gsc.num_chunks * gsc.num_candidates) in tiny["rows"]
+    assert len(tiny["rows"]) >= 2  # and the batched pass's
+    for entry in tiny["rows"].values():
+        assert entry["flops"] > 0 and all(0 < entry[f"{k}_utilisation"] < 1 for k in ("eager", "r1", "r2"))
+    assert not list(built.glob("**/unet-r*.pt2"))  # the model directory is not touched
 
 
 def test_a_build_without_a_compiler_says_so(copy, monkeypatch, tmp_path):

@@ -4,6 +4,7 @@ import pytest
 import torch
 from conftest import HORIZON, OVERLAP, tiny_denoiser
 
+from compdiffuser import networks
 from compdiffuser.networks import (
     ChunkConditions,
     ChunkDenoiser,
@@ -134,6 +135,22 @@ def test_inference_mish_is_torchs_mish():
         assert torch.equal(Mish()(small), torch.nn.functional.mish(small))
         half = x.to(torch.bfloat16)  # bfloat16 too
         assert torch.equal(Mish()(half), torch.nn.functional.mish(half))
+
+
+def test_a_traced_mish_is_the_one_sigmoid_form():
+    # What a compiled trunk's graph computes (compdiffuser.compiled, graph revision 2): the same function as
+    # F.mish to float rounding, as one sigmoid and elementwise arithmetic a compiler fuses, at any size.
+    x = torch.cat([torch.linspace(-60.0, 60.0, 200_001), torch.tensor([0.0, -0.0, 1e-30, -1e-30, 88.0, -104.0])])
+    exact = torch.nn.functional.mish(x)
+    traced = networks.mish_fusable_form(x)
+    assert (traced - exact).abs().max().item() <= 2e-6
+    far = (x.abs() > 1e-3) & (x.abs() < 20.0)
+    assert ((traced - exact).abs()[far] / exact.abs()[far]).max().item() <= 1e-5
+    with torch.no_grad():
+        graph = torch.export.export(Mish(), (torch.randn(2, 8),)).graph_module.code
+    training = torch.export.export(Mish(), (torch.randn(2, 8, requires_grad=True),)).graph_module.code
+    assert "sigmoid" in graph and "mish" not in graph
+    assert "mish" in training  # with gradients (training) it stays F.mish
 
 
 def test_mish_gradients_are_torchs_and_the_input_is_untouched():

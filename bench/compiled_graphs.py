@@ -1,0 +1,150 @@
+"""The compiled U-Net by graph revision (``compdiffuser.compiled.GRAPH_REVISION``): what the traced network code
+gives one call of the package, side by side in one run.
+
+    python -m bench.compiled_graphs [--models models] [--repeats 15] [--json OUT.json]
+
+For each model's newest version, its U-Net is exported and compiled twice into a temporary directory (the model
+directory is not touched): with Mish traced as ``F.mish`` (revision 1, session 17's builds) and as
+``networks.mish_fusable_form`` (revision 2, what ``python -m compdiffuser.compiled build`` makes now), each
+checked against eager. Then eager and both packages are called at the row counts the U-Net sees in the model's
+GSC plan and in 8 such plans batched (recorded from real plans), interleaved: medians of ``repeats`` rounds of
+5 calls each. Utilisation is the call's FLOPs (counted on eager) over the time, against the fp32 matmul peak
+measured just before and after each model's rows. The U-Net is nearly all of a composed plan (89 % of a medium
+GSC plan, docs/BENCHMARKS.md); ``python -m bench.plan_latency --sections flops`` times whole plans.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import statistics
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch.utils.flop_counter import FlopCounterMode
+
+from bench import write_report
+from bench.plan_latency import problem
+from compdiffuser import networks
+from compdiffuser.checkpoint import find_model_dirs
+from compdiffuser.compiled import DEFAULT_MAX_ROWS, GRAPH_REVISION, TOLERANCE, compile_trunk, example_inputs
+from compdiffuser.planner import Planner
+from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
+
+TRACED_MISH = {1: F.mish, 2: networks.mish_fusable_form}
+"""How each graph revision's trace computes Mish (the only difference between revisions 1 and 2)."""
+
+
+def unet_rows(planner: Planner) -> list[int]:
+    """The U-Net's rows per call in the model's GSC plan and in 8 such plans batched (route off)."""
+    seen: Counter = Counter()
+    hook = planner.denoiser.unet.register_forward_hook(lambda module, inputs, out: seen.update([len(inputs[0])]))
+    try:
+        start, goal = problem(planner)
+        planner.plan(start, goal, seed=0, return_chunks=False, route="off", mode="gsc")
+        batch = [planner.problem(start, goal, seed) for seed in range(8)]
+        planner.plan_batch(batch, planner.settings(route="off", mode="gsc"), return_chunks=False)
+    finally:
+        hook.remove()
+    return sorted(seen)
+
+
+def compile_revision(planner: Planner, revision: int, directory: Path):
+    """The U-Net's package with ``revision``'s graph, loaded; checked against eager at 3 and 61 rows."""
+    saved = networks.TRACED_MISH
+    networks.TRACED_MISH = TRACED_MISH[revision]
+    try:
+        path, _ = compile_trunk(planner.denoiser, "unet", directory / f"unet-r{revision}.pt2", DEFAULT_MAX_ROWS)
+    finally:
+        networks.TRACED_MISH = saved
+    runner = torch._inductor.aoti_load_package(path)
+    unet = planner.denoiser.unet
+    with torch.inference_mode():
+        for rows in (3, 61):
+            inputs = example_inputs(planner.denoiser, "unet", rows, seed=rows)
+            diff = float((runner(*inputs) - unet.eager_forward(*inputs)).abs().max())
+            if not diff <= TOLERANCE:
+                raise SystemExit(f"{planner.name}: revision {revision} differs from eager by {diff:.3g}")
+    return runner
+
+
+def timed(fns: dict, repeats: int, calls: int = 5) -> dict[str, float]:
+    """Median seconds per call of each function, rounds interleaved."""
+    for fn in fns.values():
+        fn()
+        fn()
+    samples: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for key, fn in fns.items():
+            began = time.perf_counter()
+            for _ in range(calls):
+                fn()
+            samples[key].append((time.perf_counter() - began) / calls)
+    return {k: statistics.median(v) for k, v in samples.items()}
+
+
+def model_rows(planner: Planner, repeats: int, workdir: Path, peak_before: float) -> tuple[dict, float]:
+    unet = planner.denoiser.unet
+    packages, build_s = {}, {}
+    for revision in sorted(TRACED_MISH):
+        began = time.perf_counter()
+        packages[revision] = compile_revision(planner, revision, workdir)
+        build_s[revision] = round(time.perf_counter() - began, 1)
+    rows_seen = unet_rows(planner)
+    measured = {}
+    with torch.inference_mode():
+        for rows in rows_seen:
+            inputs = example_inputs(planner.denoiser, "unet", rows)
+            with FlopCounterMode(display=False) as counter:
+                unet.eager_forward(*inputs)
+            fns = {"eager": functools.partial(unet.eager_forward, *inputs)}
+            fns |= {f"r{r}": functools.partial(run, *inputs) for r, run in packages.items()}
+            measured[rows] = (counter.get_total_flops(), timed(fns, repeats))
+    peak_after = matmul_peak()
+    peak = (peak_before + peak_after) / 2
+    print(f"{planner.name} (peak beside these rows: {peak / 1e9:.1f} GFLOP/s; built in {build_s[1]} / {build_s[2]} s)")
+    entry = {"peak_flops": peak, "build_s": build_s, "rows": {}}
+    for rows, (flops, times) in measured.items():
+        cells = "  ".join(f"{times[k] * 1e3:8.2f} ms {flops / times[k] / peak:4.0%}" for k in times)
+        print(f"  {rows:5d} rows  {flops / 1e9:7.3f} GFLOP  {cells}  {times['r1'] / times['r2']:5.2f}x")
+        entry["rows"][str(rows)] = {
+            "flops": flops,
+            **{f"{k}_s": v for k, v in times.items()},
+            **{f"{k}_utilisation": flops / v / peak for k, v in times.items()},
+            "r2_over_r1": times["r1"] / times["r2"],
+        }
+    return entry, peak_after
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.compiled_graphs", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--models", type=Path, default=Path("models"))
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(available_cpus())
+    directories = [versions[-1] for versions in find_model_dirs(args.models).values()]
+    if not directories:
+        parser.error(f"--models: no model directories under {args.models}")
+    peak = matmul_peak()
+    print(machine_line(peak))
+    print(
+        f"one U-Net call: eager, compiled revision 1 (Mish as F.mish) and revision 2 (one sigmoid; this code builds "
+        f"revision {GRAPH_REVISION}), medians of {args.repeats} interleaved rounds of 5 calls; x = r1 / r2 time"
+    )
+    print(f"  {'rows':>10}  {'GFLOP':>13}  {'eager':>16}  {'revision 1':>16}  {'revision 2':>16}")
+    report: dict = {"matmul_peak_flops": peak, "graph_revision": GRAPH_REVISION, "models": {}}
+    with tempfile.TemporaryDirectory(prefix="compiled-graphs-") as workdir:
+        for directory in directories:
+            planner = Planner.load(directory, compiled="off")
+            report["models"][planner.name], peak = model_rows(planner, args.repeats, Path(workdir), peak)
+    write_report(args.json, report)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
