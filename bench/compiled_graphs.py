@@ -8,8 +8,8 @@ directory is not touched): with Mish traced as ``F.mish`` (revision 1, session 1
 ``networks.mish_fusable_form`` (revision 2, what ``python -m compdiffuser.compiled build`` makes now), each
 checked against eager. Then eager and both packages are called at the row counts the U-Net sees in the model's
 GSC plan and in 8 such plans batched (recorded from real plans), interleaved: medians of ``repeats`` rounds of
-5 calls each. Utilisation is the call's FLOPs (counted on eager) over the time, against the fp32 matmul peak
-measured just before and after each model's rows. The U-Net is nearly all of a composed plan (89 % of a medium
+5 calls each. Utilisation is the call's FLOPs (counted on eager) over the time, against the median of the fp32
+matmul peaks sampled in the same rounds. The U-Net is nearly all of a composed plan (89 % of a medium
 GSC plan, docs/BENCHMARKS.md); ``python -m bench.plan_latency --sections flops`` times whole plans.
 """
 
@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 from bench import write_report
-from bench.plan_latency import problem
+from bench.plan_latency import PEAK_SAMPLE_S, problem
 from compdiffuser import networks
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.compiled import DEFAULT_MAX_ROWS, GRAPH_REVISION, TOLERANCE, compile_trunk, example_inputs
@@ -72,13 +72,15 @@ def compile_revision(planner: Planner, revision: int, directory: Path):
     return runner
 
 
-def timed(fns: dict, repeats: int, calls: int = 5) -> dict[str, float]:
-    """Median seconds per call of each function, rounds interleaved."""
+def timed(fns: dict, repeats: int, peaks: list[float], calls: int = 5) -> dict[str, float]:
+    """Median seconds per call of each function, rounds interleaved; each round also samples the matmul peak
+    into ``peaks``."""
     for fn in fns.values():
         fn()
         fn()
     samples: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
+        peaks.append(matmul_peak(seconds=PEAK_SAMPLE_S))
         for key, fn in fns.items():
             began = time.perf_counter()
             for _ in range(calls):
@@ -87,7 +89,7 @@ def timed(fns: dict, repeats: int, calls: int = 5) -> dict[str, float]:
     return {k: statistics.median(v) for k, v in samples.items()}
 
 
-def model_rows(planner: Planner, repeats: int, workdir: Path, peak_before: float) -> tuple[dict, float]:
+def model_rows(planner: Planner, repeats: int, workdir: Path) -> dict:
     unet = planner.denoiser.unet
     packages, build_s = {}, {}
     for revision in sorted(TRACED_MISH):
@@ -95,7 +97,7 @@ def model_rows(planner: Planner, repeats: int, workdir: Path, peak_before: float
         packages[revision] = compile_revision(planner, revision, workdir)
         build_s[revision] = round(time.perf_counter() - began, 1)
     rows_seen = unet_rows(planner)
-    measured = {}
+    measured, peaks = {}, []
     with torch.inference_mode():
         for rows in rows_seen:
             inputs = example_inputs(planner.denoiser, "unet", rows)
@@ -103,11 +105,13 @@ def model_rows(planner: Planner, repeats: int, workdir: Path, peak_before: float
                 unet.eager_forward(*inputs)
             fns = {"eager": functools.partial(unet.eager_forward, *inputs)}
             fns |= {f"r{r}": functools.partial(run, *inputs) for r, run in packages.items()}
-            measured[rows] = (counter.get_total_flops(), timed(fns, repeats))
-    peak_after = matmul_peak()
-    peak = (peak_before + peak_after) / 2
-    print(f"{planner.name} (peak beside these rows: {peak / 1e9:.1f} GFLOP/s; built in {build_s[1]} / {build_s[2]} s)")
-    entry = {"peak_flops": peak, "build_s": build_s, "rows": {}}
+            measured[rows] = (counter.get_total_flops(), timed(fns, repeats, peaks))
+    peak = statistics.median(peaks)
+    print(
+        f"{planner.name} (peak in these rounds: median {peak / 1e9:.1f} GFLOP/s, {min(peaks) / 1e9:.0f}-"
+        f"{max(peaks) / 1e9:.0f} over {len(peaks)} samples; built in {build_s[1]} / {build_s[2]} s)"
+    )
+    entry = {"peak_flops": peak, "peak_samples": peaks, "build_s": build_s, "rows": {}}
     for rows, (flops, times) in measured.items():
         cells = "  ".join(f"{times[k] * 1e3:8.2f} ms {flops / times[k] / peak:4.0%}" for k in times)
         print(f"  {rows:5d} rows  {flops / 1e9:7.3f} GFLOP  {cells}  {times['r1'] / times['r2']:5.2f}x")
@@ -117,7 +121,7 @@ def model_rows(planner: Planner, repeats: int, workdir: Path, peak_before: float
             **{f"{k}_utilisation": flops / v / peak for k, v in times.items()},
             "r2_over_r1": times["r1"] / times["r2"],
         }
-    return entry, peak_after
+    return entry
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -141,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="compiled-graphs-") as workdir:
         for directory in directories:
             planner = Planner.load(directory, compiled="off")
-            report["models"][planner.name], peak = model_rows(planner, args.repeats, Path(workdir), peak)
+            report["models"][planner.name] = model_rows(planner, args.repeats, Path(workdir))
     write_report(args.json, report)
     return 0
 

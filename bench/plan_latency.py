@@ -6,9 +6,10 @@ speed-up over a reference-size network on the same plan — all measured side by
 1. For every model and mode: latency over num_chunks 1…16 at the model's default candidates and steps,
    median and p95 over interleaved repetitions, and the least-squares slope (seconds per extra chunk).
 2. For every model's default mode and chunk count: candidates {1, 5, 10, 40} × denoising steps {10, 20, 50}.
-3. Achieved FLOP/s of the denoiser during a default plan against this CPU's fp32 matmul peak, measured in
-   the same run (utilisation %), with eager trunks and with the model's compiled build (compdiffuser.compiled)
-   side by side, and the default plan in float32 against bfloat16 autocast.
+3. Achieved FLOP/s of the denoiser during a default plan against this CPU's fp32 matmul peak, sampled in
+   the same interleaved rounds as each model's plans (utilisation %), with eager trunks and with the model's
+   compiled build (compdiffuser.compiled) side by side, and the default plan in float32 against bfloat16
+   autocast.
    Interleaved with the default plan as well: the same plan with map-aware planning (``obstacle_guidance``
    1, compdiffuser.obstacles), and the same plan without, with some and with all of the inference shortcuts
    (compdiffuser.runtime.InferenceShortcuts), alone and as 8 batched problems (what the batcher builds).
@@ -61,12 +62,23 @@ def time_plan(planner: Planner, batch: int = 0, **settings) -> float:
     return time.perf_counter() - began
 
 
-def measure(configs: list[tuple[Planner, dict]], repeats: int) -> list[list[float]]:
-    """Interleaved repetitions: every config once per round, so machine noise hits all alike."""
+PEAK_SAMPLE_S = 0.5
+"""Seconds of each matmul-peak sample taken inside the rounds of ``measure``."""
+
+
+def measure(
+    configs: list[tuple[Planner, dict]], repeats: int, peaks: list[float] | None = None, device: str = "cpu"
+) -> list[list[float]]:
+    """Interleaved repetitions: every config once per round, so machine noise hits all alike. With ``peaks``
+    (a list), each round also samples the fp32 matmul peak (``PEAK_SAMPLE_S``) into it, so that the peak a
+    utilisation is set against is measured in the same rounds as the plans (this VM's speed drifts by tens
+    of percent over minutes)."""
     for planner, settings in configs:
         time_plan(planner, **settings)  # warm-up
     times: list[list[float]] = [[] for _ in configs]
     for _ in range(repeats):
+        if peaks is not None:
+            peaks.append(matmul_peak(seconds=PEAK_SAMPLE_S, device=device))
         for index, (planner, settings) in enumerate(configs):
             times[index].append(time_plan(planner, **settings))
     return times
@@ -142,7 +154,7 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
     machine, interleaved. Every other shortcut is on in both."""
     device = planners[0].device if planners else "cpu"
     peak = matmul_peak(device=str(device))  # a GPU run's utilisation is against the GPU's peak
-    report["matmul_peak_flops"] = peak_before_rows = peak
+    report["matmul_peak_flops"] = peak
     print(f"\n{machine_line(peak, str(device))}")
     print(
         "utilisation of the composed plans (route off, the model's candidates and steps; 8 batched: one pass), "
@@ -158,12 +170,13 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
             print(f"{planner.name:<28} (no compiled build: both columns eager; {build.reason})")
         cases = [{"route": "off", "mode": mode} for mode in planner.modes] + [{"batch": 8, "route": "off"}]
         configs = [(WithShortcuts(planner, True, True, True, fast), case) for case in cases for fast in (False, True)]
-        times = iter(measure(configs, repeats))
-        # This VM's speed drifts over minutes: each model's rows are set against the mean of the peaks
-        # measured just before and just after them.
-        peak_after_rows = matmul_peak(device=str(device))
-        peak, peak_before_rows = (peak_before_rows + peak_after_rows) / 2, peak_after_rows
-        print(f"{'':<28} (peak beside these rows: {peak / 1e9:.1f} GFLOP/s)")
+        peaks: list[float] = []
+        times = iter(measure(configs, repeats, peaks=peaks, device=str(device)))
+        peak = statistics.median(peaks)  # sampled in the same rounds as these rows' plans
+        print(
+            f"{'':<28} (peak in these rows' rounds: median {peak / 1e9:.1f} GFLOP/s, "
+            f"{min(peaks) / 1e9:.0f}-{max(peaks) / 1e9:.0f} over {len(peaks)} samples)"
+        )
         rows = {}
         for settings in cases:
             eager, fast = statistics.median(next(times)), statistics.median(next(times))
@@ -183,6 +196,7 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
             )
         report["models"][planner.name]["utilisation"] = rows
         report["models"][planner.name]["utilisation_peak_flops"] = peak
+        report["models"][planner.name]["utilisation_peak_samples"] = peaks
 
 
 def bfloat16_section(planners: list[Planner], report: dict, repeats: int) -> None:

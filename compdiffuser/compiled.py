@@ -11,9 +11,9 @@ rows dynamic, and for a monolithic model's U-Net the plan length too, then
 with its Mish (traced in its one-sigmoid form, ``GRAPH_REVISION`` 2) and the adds around them into one pass
 over memory and calls the convolutions without PyTorch's per-op dispatch; ``python -m bench.plan_latency
 --sections flops`` measures what that gives each model and mode, eager and compiled side by side, and
-``python -m bench.compiled_graphs`` one U-Net call per graph revision. The data-dependent parts of the forward (which rows use an
-overlap encoder) stay in eager Python around the compiled pieces, so plans compute what eager computes, to
-float rounding (checked at build and again at every load).
+``python -m bench.compiled_graphs`` one U-Net call per graph revision. The data-dependent parts of the
+forward (which rows use an overlap encoder) stay in eager Python around the compiled pieces, so plans compute
+what eager computes, to float rounding (checked at build and again at every load).
 
 Where it lives: ``<model>/compiled/<key>/`` holds one ``<module>.pt2`` per trunk and ``build.json``, the build
 record: each package's sha256, the sha256 of the weights it was built from, the PyTorch version, the CPU's
@@ -67,9 +67,9 @@ RECORD_FORMAT = 1
 GRAPH_REVISION = 2
 """What the exported graph computes with, raised whenever the network code traced for a build changes how it
 computes (not what): 1, session 17's builds (``F.mish``, which inductor lowers to exp, log1p and tanh); 2, Mish
-in its one-sigmoid form (``networks.mish_fusable_form``), 1.25-1.46x per U-Net call. Part of the build key, so
-builds of two revisions sit side by side; a loader takes the newest revision that applies and says when a newer
-one could be built."""
+in its one-sigmoid form (``networks.mish_fusable_form``), 1.29-1.60x per U-Net call
+(``python -m bench.compiled_graphs``). Part of the build key, so builds of two revisions sit side by side; a
+loader takes the newest revision that applies and says when a newer one could be built."""
 MODES = ("auto", "require", "off")
 DEFAULT_MAX_ROWS = 16384
 """The server's largest pass is max_batch_candidates (256) x max_num_chunks x 2 (guidance) rows; more than
@@ -104,8 +104,7 @@ def isa_flags() -> list[str]:
 
 
 def build_key(weights_sha256: str, torch_version: str, flags: list[str], threads: int) -> str:
-    fields = [weights_sha256, torch_version, platform.machine(), sorted(flags), threads]
-    text = json.dumps([*fields, GRAPH_REVISION])
+    text = json.dumps([weights_sha256, torch_version, platform.machine(), sorted(flags), threads, GRAPH_REVISION])
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

@@ -77,8 +77,8 @@ class Mish(nn.Module):
     values, use ``F.mish``, as do bfloat16 inputs. Traced for a compiled trunk (``compdiffuser.compiled``), it is
     the same formula out of place (``mish_fusable_form``, at every size), which inductor fuses into the loop of
     the GroupNorm before it with one exponential per element; ``F.mish`` lowers to three transcendental
-    functions there, and took 1.25-1.46x the time of a U-Net call (``python -m bench.compiled_graphs``). No
-    parameters, so checkpoints are unaffected.
+    functions there, which made a compiled U-Net call 1.29-1.60x slower (``python -m bench.compiled_graphs``).
+    No parameters, so checkpoints are unaffected.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -26,6 +26,11 @@ ROOT = Path(__file__).resolve().parent.parent
 START, GOAL = [1.0, 1.0], [18.0, 17.0]
 MAX_ROWS = 64
 TRUNKS = {"unet", "start_encoder", "end_encoder"}
+PLAN_ATOL = 1e-2
+"""How far a compiled plan may lie from eager's (maze units; the tiny maze is 20 across): float rounding, which
+20 denoising steps amplify. Eager alone moves as far on a change of rounding: its 1-D layout against the
+channels-last one differs by up to 9e-3 on these problems (4 modes x seeds 0-3); a wrong kernel moves plans by
+whole units."""
 
 
 @pytest.fixture(scope="module")
@@ -89,8 +94,8 @@ def test_compiled_plans_are_eager_plans(built, mode):
     counters = count_calls(fast)
     a = fast.plan(START, GOAL, seed=3, mode=mode, num_chunks=3)
     b = eager.plan(START, GOAL, seed=3, mode=mode, num_chunks=3)
-    # float rounding only, through the sampler's steps (the same bound as a row batched with others)
-    np.testing.assert_allclose(a.trajectory, b.trajectory, atol=2e-3)
+    # float rounding only, amplified through the sampler's steps
+    np.testing.assert_allclose(a.trajectory, b.trajectory, atol=PLAN_ATOL)
     np.testing.assert_allclose(a.candidate_scores, b.candidate_scores, rtol=1e-3, atol=1e-3)
     assert counters["unet"].calls > 0
     # GSC conditions on no overlap, so its encoders never run; the other modes use them
@@ -213,7 +218,7 @@ def test_the_newest_graph_revision_is_taken_and_an_older_one_still_used(copy, ca
     assert np.allclose(
         planner.plan(START, GOAL, seed=0).trajectory,
         Planner.load(copy, compiled="off").plan(START, GOAL, seed=0).trajectory,
-        atol=2e-3,
+        atol=PLAN_ATOL,
     )
 
 
@@ -297,7 +302,7 @@ def test_the_server_serves_and_reports_the_build(copy, setting):
     finally:
         server.stop(grace=0)
     reference = Planner.load(copy, compiled="off").plan(START, GOAL, seed=1, num_chunks=3, mode="gsc")
-    np.testing.assert_allclose(result.trajectory, reference.trajectory, atol=2e-3)
+    np.testing.assert_allclose(result.trajectory, reference.trajectory, atol=PLAN_ATOL)
     if setting == "auto":
         assert info.compiled_build == the_build(copy).name and info.compiled_reason == ""
     else:
@@ -363,5 +368,5 @@ def test_a_monolithic_model_builds_and_plans_as_eager(tmp_path):
     counters = count_calls(fast)
     a = fast.plan(START, GOAL, seed=2)
     b = Planner.load(directory, compiled="off").plan(START, GOAL, seed=2)
-    np.testing.assert_allclose(a.trajectory, b.trajectory, atol=2e-3)
+    np.testing.assert_allclose(a.trajectory, b.trajectory, atol=PLAN_ATOL)
     assert counters["unet"].calls > 0
