@@ -31,12 +31,20 @@ from bench import write_report
 from bench.plan_latency import PEAK_SAMPLE_S, problem
 from compdiffuser import networks
 from compdiffuser.checkpoint import find_model_dirs
-from compdiffuser.compiled import DEFAULT_MAX_ROWS, GRAPH_REVISION, TOLERANCE, compile_trunk, example_inputs
+from compdiffuser.compiled import (
+    DEFAULT_MAX_ROWS,
+    GRAPH_REVISION,
+    CompiledBuildError,
+    _verify,
+    compile_trunk,
+    example_inputs,
+)
 from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
 
 TRACED_MISH = {1: F.mish, 2: networks.mish_fusable_form}
 """How each graph revision's trace computes Mish (the only difference between revisions 1 and 2)."""
+OLDER, NEWER = sorted(TRACED_MISH)[-2:]  # the ratio column: the newest revision against the one before
 
 
 def unet_rows(planner: Planner) -> list[int]:
@@ -62,13 +70,10 @@ def compile_revision(planner: Planner, revision: int, directory: Path):
     finally:
         networks.TRACED_MISH = saved
     runner = torch._inductor.aoti_load_package(path)
-    unet = planner.denoiser.unet
-    with torch.inference_mode():
-        for rows in (3, 61):
-            inputs = example_inputs(planner.denoiser, "unet", rows, seed=rows)
-            diff = float((runner(*inputs) - unet.eager_forward(*inputs)).abs().max())
-            if not diff <= TOLERANCE:
-                raise SystemExit(f"{planner.name}: revision {revision} differs from eager by {diff:.3g}")
+    try:
+        _verify(planner.denoiser, "unet", runner, [3, 61])
+    except CompiledBuildError as error:
+        raise SystemExit(f"{planner.name}: revision {revision}: {error}") from None
     return runner
 
 
@@ -107,19 +112,21 @@ def model_rows(planner: Planner, repeats: int, workdir: Path) -> dict:
             fns |= {f"r{r}": functools.partial(run, *inputs) for r, run in packages.items()}
             measured[rows] = (counter.get_total_flops(), timed(fns, repeats, peaks))
     peak = statistics.median(peaks)
+    built = " / ".join(str(build_s[r]) for r in sorted(build_s))
     print(
         f"{planner.name} (peak in these rounds: median {peak / 1e9:.1f} GFLOP/s, {min(peaks) / 1e9:.0f}-"
-        f"{max(peaks) / 1e9:.0f} over {len(peaks)} samples; built in {build_s[1]} / {build_s[2]} s)"
+        f"{max(peaks) / 1e9:.0f} over {len(peaks)} samples; built in {built} s)"
     )
     entry = {"peak_flops": peak, "peak_samples": peaks, "build_s": build_s, "rows": {}}
     for rows, (flops, times) in measured.items():
         cells = "  ".join(f"{times[k] * 1e3:8.2f} ms {flops / times[k] / peak:4.0%}" for k in times)
-        print(f"  {rows:5d} rows  {flops / 1e9:7.3f} GFLOP  {cells}  {times['r1'] / times['r2']:5.2f}x")
+        gain = times[f"r{OLDER}"] / times[f"r{NEWER}"]
+        print(f"  {rows:5d} rows  {flops / 1e9:7.3f} GFLOP  {cells}  {gain:5.2f}x")
         entry["rows"][str(rows)] = {
             "flops": flops,
             **{f"{k}_s": v for k, v in times.items()},
             **{f"{k}_utilisation": flops / v / peak for k, v in times.items()},
-            "r2_over_r1": times["r1"] / times["r2"],
+            f"r{NEWER}_over_r{OLDER}": gain,
         }
     return entry
 
@@ -138,13 +145,17 @@ def main(argv: list[str] | None = None) -> int:
     print(machine_line(peak))
     print(
         f"one U-Net call: eager, compiled revision 1 (Mish as F.mish) and revision 2 (one sigmoid; this code builds "
-        f"revision {GRAPH_REVISION}), medians of {args.repeats} interleaved rounds of 5 calls; x = r1 / r2 time"
+        f"revision {GRAPH_REVISION}), medians of {args.repeats} interleaved rounds of 5 calls; "
+        f"x = r{OLDER} / r{NEWER} time"
     )
     print(f"  {'rows':>10}  {'GFLOP':>13}  {'eager':>16}  {'revision 1':>16}  {'revision 2':>16}")
     report: dict = {"matmul_peak_flops": peak, "graph_revision": GRAPH_REVISION, "models": {}}
     with tempfile.TemporaryDirectory(prefix="compiled-graphs-") as workdir:
         for directory in directories:
             planner = Planner.load(directory, compiled="off")
+            if "gsc" not in planner.modes:  # a monolithic model: its U-Net takes whole plans, not chunks
+                print(f"{planner.name}: skipped (no chunk composition)")
+                continue
             report["models"][planner.name] = model_rows(planner, args.repeats, Path(workdir))
     write_report(args.json, report)
     return 0

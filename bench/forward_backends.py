@@ -17,6 +17,10 @@ cost (compilation, tracing, first calls) is printed: a server pays it at every l
 prints how eager cost grows from the smallest to the largest row count, the ceiling on what batching
 requests can gain for a compute-bound plan. The last
 line is the headline: the best backend's speed-up over eager at the largest row count.
+
+Since session 18, anything traced (``torch.compile`` here, the compiled trunks of ``compdiffuser.compiled``)
+computes Mish in its one-sigmoid form (``networks.TRACED_MISH``), so the ``compile`` column measured before
+then (``results/bench/forward_backends*``) traced ``F.mish`` instead.
 """
 
 from __future__ import annotations

@@ -18,12 +18,16 @@ what eager computes, to float rounding (checked at build and again at every load
 Where it lives: ``<model>/compiled/<key>/`` holds one ``<module>.pt2`` per trunk and ``build.json``, the build
 record: each package's sha256, the sha256 of the weights it was built from, the PyTorch version, the CPU's
 instruction-set flags, the torch thread count, the largest row count exported, and the verification figures.
-``key`` is a hash of the weights' sha256, the PyTorch version, those flags and the thread count, so one model
-directory can hold builds for several machines. A build is a machine-specific native library: a process uses
-it only when the record matches this process (same weights, same PyTorch, every instruction-set flag of the
-build machine present here, the same torch thread count), its hashes match, and one call agrees with eager;
-otherwise the trunks run eager (``compiled="auto"``, the default) or the load fails naming the reason
-(``compiled="require"``). ``compiled="off"`` never loads native code from a model directory.
+``key`` is a hash of the weights' sha256, the PyTorch version, those flags, the thread count and the graph
+revision (``GRAPH_REVISION``), so one model directory can hold builds for several machines. A build is a
+machine-specific native library: a process uses it only when the record matches this process (same weights,
+same PyTorch, every instruction-set flag of the build machine present here, the same torch thread count, a
+graph revision this code knows), its hashes match, and one call agrees with eager; of several such builds the
+newest revision is tried first (then one made on a CPU with exactly this one's flags), and the next where one
+fails its checks. Otherwise the trunks run eager (``compiled="auto"``, the default) or the load fails naming
+the reasons (``compiled="require"``). ``compiled="off"`` never loads native code from a model directory. A new
+build removes the builds it supersedes: older graph revisions made for the same weights, PyTorch, CPU flags and
+thread count.
 
 Eager is still used, per call, for whatever the package was not built for: gradients (training), other dtypes
 (bfloat16 autocast), other devices, more rows than ``max_rows``, and benchmarks that switch the shortcut off
@@ -67,7 +71,7 @@ RECORD_FORMAT = 1
 GRAPH_REVISION = 2
 """What the exported graph computes with, raised whenever the network code traced for a build changes how it
 computes (not what): 1, session 17's builds (``F.mish``, which inductor lowers to exp, log1p and tanh); 2, Mish
-in its one-sigmoid form (``networks.mish_fusable_form``), 1.29-1.60x per U-Net call
+in its one-sigmoid form (``networks.mish_fusable_form``), 1.29-1.60x faster per U-Net call
 (``python -m bench.compiled_graphs``). Part of the build key, so builds of two revisions sit side by side; a
 loader takes the newest revision that applies and says when a newer one could be built."""
 MODES = ("auto", "require", "off")
@@ -310,7 +314,30 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
     (staging / BUILD_RECORD).write_text(json.dumps(record, indent=2) + "\n")
     shutil.rmtree(target, ignore_errors=True)
     staging.rename(target)
+    _remove_superseded(directory, record, target)
     return target
+
+
+def _remove_superseded(directory: Path, record: dict, kept: Path) -> None:
+    """Delete the builds that ``record``'s supersedes: older graph revisions made from the same weights with the
+    same PyTorch, architecture, CPU flags and thread count (each holds a copy of the weights)."""
+    same = ("weights_sha256", "torch", "machine", "isa_flags", "built_with_threads")
+    for other in sorted((directory / COMPILED_DIR).iterdir()):
+        if other == kept or not other.is_dir() or other.name.startswith("."):
+            continue
+        try:
+            old = _read_record(other)
+        except ModelLoadError:
+            continue  # not ours to judge: a malformed build is left as it is
+        if all(old.get(k) == record[k] for k in same) and revision(old) < revision(record):
+            shutil.rmtree(other)
+            log.info(
+                "%s: removed build %s (graph revision %d, superseded by %s)",
+                directory,
+                other.name,
+                revision(old),
+                kept.name,
+            )
 
 
 class _Eager(nn.Module):
@@ -325,19 +352,31 @@ class _Eager(nn.Module):
 
 
 def revision(record: dict) -> int:
-    """A build record's graph revision (records before revisions were recorded are revision 1)."""
+    """A build record's graph revision: records from before revisions were recorded are revision 1; anything
+    but an integer (a bool, a string, null) is 0, which no code reads."""
     value = record.get("graph_revision", 1)
-    return value if isinstance(value, int) else 0
+    return value if type(value) is int else 0
+
+
+def _rebuild_hint(directory: Path) -> str:
+    return f"python -m compdiffuser.compiled build {directory} --threads {torch.get_num_threads()}"
 
 
 def _matching(directory: Path, weights: str) -> tuple[Path | None, dict | None, str]:
-    """The build under ``directory/compiled/`` this process may use: made from these weights with this PyTorch
-    on this architecture, on a CPU whose instruction-set flags this one all has, with the same torch thread
-    count; of several, the newest graph revision (``GRAPH_REVISION``). Returns (its directory, its record, "")
-    or (None, None, why none applies)."""
+    """The build under ``directory/compiled/`` this process tries first (see ``_usable``): (its directory, its
+    record, "") or (None, None, why none applies)."""
+    usable, reason = _usable(directory, weights)
+    return (*usable[0], "") if usable else (None, None, reason)
+
+
+def _usable(directory: Path, weights: str) -> tuple[list[tuple[Path, dict]], str]:
+    """The builds under ``directory/compiled/`` this process may use, in the order to try them: made from these
+    weights with this PyTorch on this architecture, on a CPU whose instruction-set flags this one all has, with
+    the same torch thread count and a known graph revision; newest revision first, then one built on a CPU with
+    exactly this one's flags. Returns them and why the others do not apply."""
     root = directory / COMPILED_DIR
     if not root.is_dir():
-        return None, None, f"no {COMPILED_DIR}/ builds (python -m compdiffuser.compiled build {directory})"
+        return [], f"no {COMPILED_DIR}/ builds ({_rebuild_hint(directory)})"
     flags = set(isa_flags())
     reasons = []
     usable = []
@@ -367,11 +406,9 @@ def _matching(directory: Path, weights: str) -> tuple[Path | None, dict | None, 
                 f"1 to {GRAPH_REVISION}"
             )
         else:
-            usable.append((revision(record), candidate.name, candidate, record))
-    if usable:
-        _, _, candidate, record = max(usable)
-        return candidate, record, ""
-    return None, None, "; ".join(reasons) or f"no build in {root}"
+            usable.append((candidate, record))
+    usable.sort(key=lambda u: (revision(u[1]), set(u[1]["isa_flags"]) == flags, u[0].name), reverse=True)
+    return usable, "; ".join(reasons) or f"no build in {root}"
 
 
 def _read_record(build_dir: Path) -> dict:
@@ -411,27 +448,18 @@ def attach(denoiser: nn.Module, directory: Path, weights_sha256: str, mode: str)
     if mode == "off":
         return Build(None, None, "off")
     try:
-        found, record, reason = _matching(directory, weights_sha256)
-        if found is None:
+        usable, reason = _usable(directory, weights_sha256)
+        if not usable:
             raise ModelLoadError(f"{directory}: no compiled build applies here: {reason}")
-        names = set(trunks(denoiser))
-        packages = record.get("packages", {})
-        if set(packages) != names:
-            raise ModelLoadError(f"{found / BUILD_RECORD}: packages {sorted(packages)}, the model has {sorted(names)}")
-        runners = {}
-        for name, entry in packages.items():
-            path = found / entry["file"]
-            if not path.is_file():
-                raise ModelLoadError(f"{path}: listed in {BUILD_RECORD} but missing")
-            actual = sha256_file(path)
-            if actual != entry["sha256"]:
-                expected = entry["sha256"]
-                raise ModelLoadError(f"{path}: sha256 mismatch, {BUILD_RECORD} says {expected}, file has {actual}")
+        failures = []
+        for found, record in usable:  # the next build where one fails its checks
             try:
-                runners[name] = torch._inductor.aoti_load_package(str(path))
-                _verify(denoiser, name, runners[name], [3])
-            except Exception as error:  # whatever a foreign package raises, the load must name it, not crash
-                raise ModelLoadError(f"{path}: does not run as eager does here: {error}") from None
+                runners = _load_packages(denoiser, found, record)
+                break
+            except ModelLoadError as error:
+                failures.append(str(error))
+        else:
+            raise ModelLoadError("; ".join(failures))
     except (ModelLoadError, OSError) as error:
         if mode == "require" and isinstance(error, ModelLoadError):
             raise
@@ -441,19 +469,43 @@ def attach(denoiser: nn.Module, directory: Path, weights_sha256: str, mode: str)
         return Build(None, None, str(error))
     for name, runner in runners.items():
         getattr(denoiser, name).compiled = CompiledTrunk(
-            runner, packages[name]["inputs"], record["max_rows"], record["built_with_threads"]
+            runner, record["packages"][name]["inputs"], record["max_rows"], record["built_with_threads"]
         )
+    if failures:
+        log.info("%s: using build %s; passed over: %s", directory, found.name, "; ".join(failures))
     if revision(record) < GRAPH_REVISION:
         log.info(
-            "%s: using build %s, graph revision %d; `python -m compdiffuser.compiled build %s` makes "
-            "revision %d (faster)",
+            "%s: using build %s, graph revision %d; `%s` makes revision %d (faster)",
             directory,
             found.name,
             revision(record),
-            directory,
+            _rebuild_hint(directory),
             GRAPH_REVISION,
         )
     return Build(found, record, "")
+
+
+def _load_packages(denoiser: nn.Module, found: Path, record: dict) -> dict[str, Callable]:
+    """The build's packages, loaded after their hashes and one call against eager are checked."""
+    names = set(trunks(denoiser))
+    packages = record.get("packages", {})
+    if set(packages) != names:
+        raise ModelLoadError(f"{found / BUILD_RECORD}: packages {sorted(packages)}, the model has {sorted(names)}")
+    runners = {}
+    for name, entry in packages.items():
+        path = found / entry["file"]
+        if not path.is_file():
+            raise ModelLoadError(f"{path}: listed in {BUILD_RECORD} but missing")
+        actual = sha256_file(path)
+        if actual != entry["sha256"]:
+            expected = entry["sha256"]
+            raise ModelLoadError(f"{path}: sha256 mismatch, {BUILD_RECORD} says {expected}, file has {actual}")
+        try:
+            runners[name] = torch._inductor.aoti_load_package(str(path))
+            _verify(denoiser, name, runners[name], [3])
+        except Exception as error:  # whatever a foreign package raises, the load must name it, not crash
+            raise ModelLoadError(f"{path}: does not run as eager does here: {error}") from None
+    return runners
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -496,9 +548,9 @@ def main(argv: list[str] | None = None) -> int:
             if found:
                 older = revision(record) < GRAPH_REVISION
                 text = (
-                    f"compiled {found.name}, graph revision {revision(record)}"
-                    + (f" (build again for revision {GRAPH_REVISION}, faster)" if older else "")
-                    + " (its record matches; hashes and one call are checked at load)"
+                    f"compiled {found.name}, graph revision {revision(record)} (its record matches; hashes and "
+                    "one call are checked at load"
+                    + (f"; `{_rebuild_hint(directory)}` makes revision {GRAPH_REVISION}, faster)" if older else ")")
                 )
             print(f"{directory}: {text if found else 'eager (' + reason + ')'}")
     return 0

@@ -96,8 +96,9 @@ class Mish(nn.Module):
 
 
 def mish_fusable_form(x: torch.Tensor) -> torch.Tensor:
-    """``mish_sigmoid_form`` out of place, for a compiler to fuse into one loop: one exponential per element
-    where ``F.mish`` lowers to three (exp, log1p, tanh)."""
+    """``mish_sigmoid_form``'s formula out of place (x n / (2 - n), n = s (2 - s); the same function, rounded
+    in another order), for a compiler to fuse into one loop: one exponential per element where ``F.mish``
+    lowers to three (exp, log1p, tanh)."""
     s = torch.sigmoid(x)
     n = s * (2.0 - s)
     return x * n / (2.0 - n)

@@ -26,11 +26,11 @@ ROOT = Path(__file__).resolve().parent.parent
 START, GOAL = [1.0, 1.0], [18.0, 17.0]
 MAX_ROWS = 64
 TRUNKS = {"unet", "start_encoder", "end_encoder"}
-PLAN_ATOL = 1e-2
+PLAN_ATOL = 2e-2
 """How far a compiled plan may lie from eager's (maze units; the tiny maze is 20 across): float rounding, which
-20 denoising steps amplify. Eager alone moves as far on a change of rounding: its 1-D layout against the
-channels-last one differs by up to 9e-3 on these problems (4 modes x seeds 0-3); a wrong kernel moves plans by
-whole units."""
+20 denoising steps amplify. Measured in session 18 (a throwaway loop over the 4 modes x seeds 0-3 on this tiny
+model): eager alone moves up to 8.9e-3 on a change of rounding (its 1-D layout against the channels-last one),
+the compiled plans up to 1.0e-2 from eager; a wrong kernel moves plans by whole units."""
 
 
 @pytest.fixture(scope="module")
@@ -156,6 +156,9 @@ def edit_record(directory: Path, **changes) -> None:
             lambda d: edit_record(d, graph_revision=compiled.GRAPH_REVISION + 1),
             rf"graph revision {compiled.GRAPH_REVISION + 1}, this code reads 1 to {compiled.GRAPH_REVISION}",
         ),
+        (lambda d: edit_record(d, graph_revision=True), "graph revision True, this code reads"),
+        (lambda d: edit_record(d, graph_revision="2"), "graph revision '2', this code reads"),
+        (lambda d: edit_record(d, graph_revision=None), "graph revision None, this code reads"),
         (lambda d: edit_record(d, packages={"unet": {"file": "unet.pt2"}}), r"packages with \['file', 'inputs'"),
         (
             lambda d: (the_build(d) / compiled.BUILD_RECORD).write_text("[1, 2]"),
@@ -172,6 +175,9 @@ def edit_record(directory: Path, **changes) -> None:
         "threads",
         "format",
         "revision",
+        "revision-bool",
+        "revision-text",
+        "revision-null",
         "fields",
         "not-an-object",
         "tampered",
@@ -205,21 +211,57 @@ def test_the_newest_graph_revision_is_taken_and_an_older_one_still_used(copy, ca
     with caplog.at_level("INFO", logger="compdiffuser.compiled"):
         planner = Planner.load(copy, compiled="require")
     assert planner.compiled.key in {"0" * 16, "f" * 16} and compiled.revision(planner.compiled.record) == 1
-    assert f"graph revision 1; `python -m compdiffuser.compiled build {copy}` makes revision" in caplog.text
+    hint = f"`python -m compdiffuser.compiled build {copy} --threads {torch.get_num_threads()}`"
+    assert f"graph revision 1; {hint} makes revision {compiled.GRAPH_REVISION} (faster)" in caplog.text
     status = subprocess.run(
         [sys.executable, "-m", "compdiffuser.compiled", "status", str(copy.parent.parent)],
         capture_output=True,
         text=True,
         cwd=ROOT,
     )
-    newer = compiled.GRAPH_REVISION
-    expected = f"compiled {planner.compiled.key}, graph revision 1 (build again for revision {newer}, faster)"
-    assert expected in status.stdout, status.stdout
+    assert status.returncode == 0, status.stderr
+    assert f"compiled {planner.compiled.key}, graph revision 1 (its record matches" in status.stdout, status.stdout
+    assert f"{hint} makes revision {compiled.GRAPH_REVISION}, faster)" in status.stdout
     assert np.allclose(
         planner.plan(START, GOAL, seed=0).trajectory,
         Planner.load(copy, compiled="off").plan(START, GOAL, seed=0).trajectory,
         atol=PLAN_ATOL,
     )
+
+
+def test_a_build_that_fails_its_checks_passes_to_the_next(copy, caplog):
+    # The newest build's package is damaged: the load passes over it to an older build beside it, and says so.
+    new = the_build(copy)
+    old = new.parent / ("0" * 16)
+    shutil.copytree(new, old)
+    record = json.loads((old / compiled.BUILD_RECORD).read_text())
+    record["graph_revision"] = 1
+    (old / compiled.BUILD_RECORD).write_text(json.dumps(record))
+    (new / "unet.pt2").write_bytes(b"damaged")
+    with caplog.at_level("INFO", logger="compdiffuser.compiled"):
+        planner = Planner.load(copy, compiled="require")
+    assert planner.compiled.key == old.name
+    assert f"using build {old.name}; passed over: {new / 'unet.pt2'}: sha256 mismatch" in caplog.text
+    (old / "unet.pt2").write_bytes(b"damaged too")  # none left: both reasons are named
+    with pytest.raises(ModelLoadError, match=rf"{new.name}/unet\.pt2: sha256 mismatch.*; .*{old.name}/unet\.pt2"):
+        Planner.load(copy, compiled="require")
+    assert not Planner.load(copy).compiled.used
+
+
+def test_a_new_build_removes_only_the_builds_it_supersedes(copy):
+    new = the_build(copy)
+    record = json.loads((new / compiled.BUILD_RECORD).read_text())
+    variants = {
+        "0" * 16: {"graph_revision": 1},  # superseded: removed
+        "1" * 16: {"graph_revision": 1, "built_with_threads": record["built_with_threads"] + 1},  # other threads
+        "2" * 16: {"graph_revision": 1, "torch": "1.0.0"},  # another PyTorch
+    }
+    for name, changes in variants.items():
+        shutil.copytree(new, new.parent / name)
+        (new.parent / name / compiled.BUILD_RECORD).write_text(json.dumps(record | changes))
+    (new.parent / ("3" * 16)).mkdir()  # no record: not ours to judge
+    compiled._remove_superseded(copy, record, new)
+    assert sorted(p.name for p in new.parent.iterdir()) == sorted([new.name, "1" * 16, "2" * 16, "3" * 16])
 
 
 def test_a_package_that_disagrees_with_eager_is_refused(copy):
@@ -329,6 +371,10 @@ def test_compiled_graphs_puts_both_revisions_side_by_side(built, tmp_path):
     # tiny builds) and times them at the rows a GSC plan and 8 batched ones call the U-Net with.
     from bench import compiled_graphs
 
+    def listing() -> dict:
+        return {str(p): p.stat().st_mtime_ns for p in built.parent.parent.rglob("*")}
+
+    before = listing()
     out = tmp_path / "graphs.json"
     assert compiled_graphs.main(["--models", str(built.parent.parent), "--repeats", "1", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
@@ -340,7 +386,7 @@ def test_compiled_graphs_puts_both_revisions_side_by_side(built, tmp_path):
     assert len(tiny["rows"]) >= 2  # and the batched pass's
     for entry in tiny["rows"].values():
         assert entry["flops"] > 0 and all(0 < entry[f"{k}_utilisation"] < 1 for k in ("eager", "r1", "r2"))
-    assert not list(built.glob("**/unet-r*.pt2"))  # the model directory is not touched
+    assert listing() == before  # the models directory is not touched
 
 
 def test_a_build_without_a_compiler_says_so(copy, monkeypatch, tmp_path):
