@@ -15,7 +15,6 @@ GSC plan, docs/BENCHMARKS.md); ``python -m bench.plan_latency --sections flops``
 
 from __future__ import annotations
 
-import argparse
 import functools
 import statistics
 import tempfile
@@ -27,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
-from bench import write_report
+from bench import models_parser, write_report
 from bench.plan_latency import PEAK_SAMPLE_S, problem
 from compdiffuser import networks
 from compdiffuser.checkpoint import find_model_dirs
@@ -132,10 +131,7 @@ def model_rows(planner: Planner, repeats: int, workdir: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.compiled_graphs", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--models", type=Path, default=Path("models"))
-    parser.add_argument("--repeats", type=int, default=15)
-    parser.add_argument("--json", type=Path, default=None)
+    parser = models_parser("bench.compiled_graphs", __doc__, repeats=15)
     args = parser.parse_args(argv)
     torch.set_num_threads(available_cpus())
     directories = [versions[-1] for versions in find_model_dirs(args.models).values()]

@@ -10,14 +10,12 @@ remote / in-process of each model's default plan (target ≤ 1.05).
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
-from pathlib import Path
 
 import torch
 
-from bench import write_report
+from bench import models_parser, write_report
 from client.client import PlannerClient
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.planner import Planner
@@ -29,10 +27,7 @@ PAUSE_S = 0.3
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.service_overhead", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--models", type=Path, default=Path("models"))
-    parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--json", type=Path, default=None)
+    parser = models_parser("bench.service_overhead", __doc__, repeats=20)
     args = parser.parse_args(argv)
     torch.set_num_threads(available_cpus())
 
