@@ -26,8 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
-from bench import models_parser, write_report
-from bench.plan_latency import PEAK_SAMPLE_S, problem
+from bench import interleaved, models_parser, peak_text, write_report
+from bench.plan_latency import problem
 from compdiffuser import networks
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.compiled import (
@@ -76,23 +76,6 @@ def compile_revision(planner: Planner, revision: int, directory: Path):
     return runner
 
 
-def timed(fns: dict, repeats: int, peaks: list[float], calls: int = 5) -> dict[str, float]:
-    """Median seconds per call of each function, rounds interleaved; each round also samples the matmul peak
-    into ``peaks``."""
-    for fn in fns.values():
-        fn()
-        fn()
-    samples: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeats):
-        peaks.append(matmul_peak(seconds=PEAK_SAMPLE_S))
-        for key, fn in fns.items():
-            began = time.perf_counter()
-            for _ in range(calls):
-                fn()
-            samples[key].append((time.perf_counter() - began) / calls)
-    return {k: statistics.median(v) for k, v in samples.items()}
-
-
 def model_rows(planner: Planner, repeats: int, workdir: Path) -> dict:
     unet = planner.denoiser.unet
     packages, build_s = {}, {}
@@ -109,13 +92,10 @@ def model_rows(planner: Planner, repeats: int, workdir: Path) -> dict:
                 unet.eager_forward(*inputs)
             fns = {"eager": functools.partial(unet.eager_forward, *inputs)}
             fns |= {f"r{r}": functools.partial(run, *inputs) for r, run in packages.items()}
-            measured[rows] = (counter.get_total_flops(), timed(fns, repeats, peaks))
+            measured[rows] = (counter.get_total_flops(), interleaved(fns, repeats, calls=5, peaks=peaks))
     peak = statistics.median(peaks)
     built = " / ".join(str(build_s[r]) for r in sorted(build_s))
-    print(
-        f"{planner.name} (peak in these rounds: median {peak / 1e9:.1f} GFLOP/s, {min(peaks) / 1e9:.0f}-"
-        f"{max(peaks) / 1e9:.0f} over {len(peaks)} samples; built in {built} s)"
-    )
+    print(f"{planner.name} (peak in these rounds: {peak_text(peaks)}; built in {built} s)")
     entry = {"peak_flops": peak, "peak_samples": peaks, "build_s": build_s, "rows": {}}
     for rows, (flops, times) in measured.items():
         cells = "  ".join(f"{times[k] * 1e3:8.2f} ms {flops / times[k] / peak:4.0%}" for k in times)

@@ -17,15 +17,13 @@ speed-up there.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch.profiler import profile
 
-from bench import write_report
+from bench import interleaved, write_report
 from bench.forward_backends import inputs
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.networks import ChunkConditions, ChunkDenoiser, mish_sigmoid_form
@@ -33,19 +31,6 @@ from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus, inference_shortcuts
 
 SIZES = (1024, 2048, 4096, 8192, 32768, 131072, 307200)
-
-
-def interleaved(fns: dict, repeats: int) -> dict[str, float]:
-    for fn in fns.values():
-        fn()
-        fn()
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, fn in fns.items():
-            began = time.perf_counter()
-            fn()
-            times[k].append(time.perf_counter() - began)
-    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def op_shares(fn, calls: int = 5, top: int = 6) -> dict[str, float]:

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from bench import write_report
+from bench import peak_text, sample_peak, write_report
 from compdiffuser.checkpoint import find_model_dirs
 from compdiffuser.networks import ChunkDenoiser, DenoiserConfig
 from compdiffuser.planner import Planner
@@ -62,23 +62,17 @@ def time_plan(planner: Planner, batch: int = 0, **settings) -> float:
     return time.perf_counter() - began
 
 
-PEAK_SAMPLE_S = 0.5
-"""Seconds of each matmul-peak sample taken inside the rounds of ``measure``."""
-
-
 def measure(
     configs: list[tuple[Planner, dict]], repeats: int, peaks: list[float] | None = None, device: str = "cpu"
 ) -> list[list[float]]:
     """Interleaved repetitions: every config once per round, so machine noise hits all alike. With ``peaks``
-    (a list), each round also samples the fp32 matmul peak (``PEAK_SAMPLE_S``) into it, so that the peak a
-    utilisation is set against is measured in the same rounds as the plans (this VM's speed drifts by tens
-    of percent over minutes)."""
+    (a list), each round also takes a ``bench.sample_peak`` into it."""
     for planner, settings in configs:
         time_plan(planner, **settings)  # warm-up
     times: list[list[float]] = [[] for _ in configs]
     for _ in range(repeats):
         if peaks is not None:
-            peaks.append(matmul_peak(seconds=PEAK_SAMPLE_S, device=device))
+            sample_peak(peaks, device)
         for index, (planner, settings) in enumerate(configs):
             times[index].append(time_plan(planner, **settings))
     return times
@@ -173,10 +167,7 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
         peaks: list[float] = []
         times = iter(measure(configs, repeats, peaks=peaks, device=str(device)))
         peak = statistics.median(peaks)  # sampled in the same rounds as these rows' plans
-        print(
-            f"{'':<28} (peak in these rows' rounds: median {peak / 1e9:.1f} GFLOP/s, "
-            f"{min(peaks) / 1e9:.0f}-{max(peaks) / 1e9:.0f} over {len(peaks)} samples)"
-        )
+        print(f"{'':<28} (peak in these rows' rounds: {peak_text(peaks)})")
         rows = {}
         for settings in cases:
             eager, fast = statistics.median(next(times)), statistics.median(next(times))

@@ -362,13 +362,6 @@ def _rebuild_hint(directory: Path) -> str:
     return f"python -m compdiffuser.compiled build {directory} --threads {torch.get_num_threads()}"
 
 
-def _matching(directory: Path, weights: str) -> tuple[Path | None, dict | None, str]:
-    """The build under ``directory/compiled/`` this process tries first (see ``_usable``): (its directory, its
-    record, "") or (None, None, why none applies)."""
-    usable, reason = _usable(directory, weights)
-    return (*usable[0], "") if usable else (None, None, reason)
-
-
 def _usable(directory: Path, weights: str) -> tuple[list[tuple[Path, dict]], str]:
     """The builds under ``directory/compiled/`` this process may use, in the order to try them: made from these
     weights with this PyTorch on this architecture, on a CPU whose instruction-set flags this one all has, with
@@ -544,15 +537,15 @@ def main(argv: list[str] | None = None) -> int:
     for versions in find_model_dirs(args.root).values():
         for directory in versions:
             weights = read_manifest(directory).files[PLANNER_WEIGHTS]
-            found, record, reason = _matching(directory, weights)
-            if found:
-                older = revision(record) < GRAPH_REVISION
-                text = (
-                    f"compiled {found.name}, graph revision {revision(record)} (its record matches; hashes and "
-                    "one call are checked at load"
-                    + (f"; `{_rebuild_hint(directory)}` makes revision {GRAPH_REVISION}, faster)" if older else ")")
-                )
-            print(f"{directory}: {text if found else 'eager (' + reason + ')'}")
+            usable, reason = _usable(directory, weights)
+            if not usable:
+                print(f"{directory}: eager ({reason})")
+                continue
+            found, record = usable[0]  # the one a load tries first
+            checks = "its record matches; hashes and one call are checked at load"
+            if revision(record) < GRAPH_REVISION:
+                checks += f"; `{_rebuild_hint(directory)}` makes revision {GRAPH_REVISION}, faster"
+            print(f"{directory}: compiled {found.name}, graph revision {revision(record)} ({checks})")
     return 0
 
 
