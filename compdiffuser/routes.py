@@ -12,7 +12,12 @@ consecutive states of one episode are reachable within their step distance. A ``
   distance / ``link_speed``).
 
 Nothing here reads the maze's wall map; ``tests/test_routes.py`` measures with it that no edge cuts a wall.
-``RouteGraph.route`` links a start and a goal to their nearest nodes and runs Dijkstra; the planner then
+``RouteGraph.route`` links a start and a goal to their nearest nodes and finds the shortest route between them.
+The search runs backwards from the goal over the reversed edges (Dijkstra), and the tree it finds, every
+node's cost to that goal and its next node on the way, is kept for the goal's last ``GOAL_TREES`` values:
+a controller replans from a new start toward the same goal many times, and every plan after its first
+only attaches the start and walks the tree (tenths of a millisecond instead of a search over the whole
+graph; ``bench.plan_latency --sections routes``). The planner then
 places waypoints along the route (``waypoints_along``) and plans every segment between them with the chunk
 model (``compdiffuser.planner``), or follows the route itself (the ablation). ``retime`` re-times a path by
 arc length, so that a plan of many short segments keeps a speed the agent can follow.
@@ -25,6 +30,8 @@ Build the graph for an existing model (a new version directory beside it) with `
 from __future__ import annotations
 
 import json
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +47,7 @@ from compdiffuser.errors import PlanArgumentError
 ROUTES_FILE = "routes.safetensors"
 ROUTES_FORMAT = "compdiffuser-routes-1"
 GRAPH_KINDS = ("dense", "sparse")
+GOAL_TREES = 16  # goals whose search trees a graph keeps (each: a float64 and an int32 per node)
 
 
 class RouteError(PlanArgumentError):
@@ -98,6 +106,10 @@ class RouteGraph:
         self.tree = cKDTree(self.nodes.astype(np.float64))
         # Weakly connected components, to tell "not connected" from "too far from the graph".
         self.components = connected_components(self.matrix, directed=True, connection="weak")[1]
+        self.reversed = self.matrix.transpose().tocsr()  # edge u -> v as v -> u: searches run from the goal
+        self.goal_trees = GOAL_TREES
+        self._trees: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._trees_lock = threading.Lock()  # the server searches on several handler threads
 
     @property
     def num_nodes(self) -> int:
@@ -139,35 +151,51 @@ class RouteGraph:
                 "episode joins)",
                 np.round(goal, 4).tolist(),
             )
-        # The start joins the graph as one extra node with edges to its nearest nodes: a row appended to the
-        # CSR arrays (the other rows are untouched, so nothing is re-sorted). The goal's links are added after
-        # the search: its distance is the best of (distance to a linked node + the link's cost).
-        n, base = self.num_nodes, self.matrix
-        source = n
-        order = np.argsort(s_idx, kind="stable")
-        graph = csr_matrix(
-            (
-                np.concatenate([base.data, (s_dist / speed + 1.0)[order]]),
-                np.concatenate([base.indices, s_idx[order].astype(base.indices.dtype)]),
-                np.concatenate([base.indptr, np.array([base.nnz + len(s_idx)], dtype=base.indptr.dtype)]),
-            ),
-            shape=(n + 1, n + 1),
-        )
-        distances, predecessors = dijkstra(graph, directed=True, indices=source, return_predecessors=True)
-        arrivals = distances[g_idx] + g_dist / speed + 1.0
+        to_goal, successor = self._tree_to(goal, g_idx, g_dist)
+        arrivals = s_dist / speed + 1.0 + to_goal[s_idx]
         best = int(np.argmin(arrivals))
         if not np.isfinite(arrivals[best]):
             raise RouteError("goal", "a state reachable from the start through the route graph", goal.tolist())
         total = float(arrivals[best])
         path = []
-        node = int(g_idx[best])
-        while node != source:
+        node, end = int(s_idx[best]), self.num_nodes
+        while node != end:
             path.append(node)
-            node = predecessors[node]
-        path = np.asarray(path[::-1], dtype=np.int64)
+            node = int(successor[node])
+        path = np.asarray(path, dtype=np.int64)
         points = np.concatenate([start[None], self.nodes[path].astype(np.float64), goal[None]])
-        cost = np.concatenate([[0.0], distances[path], [total]])
+        cost = np.concatenate([[0.0], total - to_goal[path], [total]])
         return GraphRoute(points, cost, path)
+
+    def _tree_to(self, goal: np.ndarray, g_idx: np.ndarray, g_dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every node's route cost to ``goal`` and its next node on that route (the goal itself: index
+        ``num_nodes``; -9999 where none leads there), from one search over the reversed edges, kept for the
+        last ``goal_trees`` goals. The goal joins the reversed graph as one extra node with edges to its
+        nearest nodes: a row appended to the CSR arrays (the other rows are untouched, so nothing is
+        re-sorted)."""
+        key = goal.tobytes()
+        with self._trees_lock:
+            tree = self._trees.get(key)
+            if tree is not None:
+                self._trees.move_to_end(key)
+                return tree
+        n, base = self.num_nodes, self.reversed
+        order = np.argsort(g_idx, kind="stable")
+        graph = csr_matrix(
+            (
+                np.concatenate([base.data, (g_dist / self.spec.link_speed + 1.0)[order]]),
+                np.concatenate([base.indices, g_idx[order].astype(base.indices.dtype)]),
+                np.concatenate([base.indptr, np.array([base.nnz + len(g_idx)], dtype=base.indptr.dtype)]),
+            ),
+            shape=(n + 1, n + 1),
+        )
+        to_goal, successor = dijkstra(graph, directed=True, indices=n, return_predecessors=True)
+        tree = (to_goal, successor)
+        with self._trees_lock:  # two threads may have searched for one new goal: either tree is the same
+            self._trees[key] = tree
+            while len(self._trees) > self.goal_trees:
+                self._trees.popitem(last=False)
+        return tree
 
     # ------------------------------------------------------------------ storage
     def save(self, path: Path) -> None:

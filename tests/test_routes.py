@@ -7,12 +7,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import threading
 
 import numpy as np
 import pytest
 import torch
 
-from compdiffuser import data
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from compdiffuser import data, routes
 from compdiffuser.build_routes import build_for_model
 from compdiffuser.checkpoint import ModelLoadError, sha256_file
 from compdiffuser.compose import MODES
@@ -113,6 +117,107 @@ def test_waypoints_are_evenly_spaced_in_route_cost(dense):
     assert len(waypoints) - 1 == int(np.ceil(route.total_cost / 40.0))
     np.testing.assert_array_equal(waypoints[0], START)
     np.testing.assert_array_equal(waypoints[-1], GOAL)
+
+
+def fresh_copy(graph: RouteGraph) -> RouteGraph:
+    """The same graph with no goal searched yet."""
+    m = graph.matrix
+    return RouteGraph(graph.nodes, m.indptr, m.indices, m.data, graph.spec)
+
+
+def one_forward_search(graph: RouteGraph, start: np.ndarray, goal: np.ndarray) -> float:
+    """The reference: the route's cost from one Dijkstra search from the start over the graph with the start
+    and the goal added as two nodes, each linked to its nearest nodes within the attach radius."""
+    spec, n = graph.spec, graph.num_nodes
+    links = []
+    for point in (start, goal):
+        distances, indices = graph.tree.query(point, k=spec.attach_neighbours)
+        keep = distances <= spec.attach_radius
+        links.append((indices[keep], distances[keep] / spec.link_speed + 1.0))
+    (s_idx, s_cost), (g_idx, g_cost) = links
+    m = graph.matrix.tocoo()
+    rows = np.concatenate([m.row, np.full(len(s_idx), n), g_idx])
+    cols = np.concatenate([m.col, s_idx, np.full(len(g_idx), n + 1)])
+    full = coo_matrix((np.concatenate([m.data, s_cost, g_cost]), (rows, cols)), shape=(n + 2, n + 2)).tocsr()
+    return float(dijkstra(full, indices=n)[n + 1])
+
+
+def problems_toward(graph: RouteGraph, goals: int, starts: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``starts`` starts near random nodes for each of ``goals`` goals near random nodes, more than a link apart."""
+    rng = np.random.default_rng(seed)
+    near = lambda: graph.nodes[rng.integers(graph.num_nodes)].astype(np.float64) + rng.normal(0, 0.2, 2)  # noqa: E731
+    pairs = []
+    for _ in range(goals):
+        goal, count = near(), 0
+        while count < starts:
+            start = near()
+            if np.linalg.norm(start - goal) > graph.spec.link_radius:
+                pairs.append((start, goal))
+                count += 1
+    return pairs
+
+
+def test_routes_are_shortest_and_their_costs_add_up_along_the_edges(dense):
+    graph = fresh_copy(dense)
+    for start, goal in problems_toward(graph, goals=4, starts=10, seed=3):  # the later starts reuse a goal's tree
+        route = graph.route(start, goal)
+        assert route.total_cost == pytest.approx(one_forward_search(graph, start, goal), rel=1e-12)
+        nodes, speed = route.nodes, graph.spec.link_speed
+        steps = np.diff(route.cost)
+        assert steps[0] == pytest.approx(np.linalg.norm(graph.nodes[nodes[0]] - start) / speed + 1.0)
+        assert steps[-1] == pytest.approx(np.linalg.norm(graph.nodes[nodes[-1]] - goal) / speed + 1.0, rel=1e-6)
+        np.testing.assert_allclose(steps[1:-1], np.asarray(graph.matrix[nodes[:-1], nodes[1:]]).ravel(), rtol=1e-9)
+        np.testing.assert_array_equal(route.points[1:-1], graph.nodes[nodes])
+
+
+def test_replans_toward_one_goal_reuse_its_search(dense, monkeypatch):
+    graph = fresh_copy(dense)
+    searches = []
+    real = routes.dijkstra
+    monkeypatch.setattr(routes, "dijkstra", lambda *a, **k: searches.append(1) or real(*a, **k))
+    pairs = problems_toward(graph, goals=3, starts=5, seed=7)
+    (first_goal, second_goal, third_goal) = (pairs[0][1], pairs[5][1], pairs[10][1])
+    routed = [graph.route(start, goal) for start, goal in pairs[:5]]
+    assert len(searches) == 1  # five starts, one goal: one search
+    graph.route(START, np.array(second_goal.tolist()))  # the same goal given as another array object
+    graph.route(pairs[6][0], second_goal)
+    assert len(searches) == 2
+    graph.goal_trees = 2  # keep two: the third goal pushes out the one used longest ago
+    graph.route(pairs[10][0], third_goal)
+    graph.route(pairs[0][0], first_goal)
+    assert len(searches) == 4
+    graph.route(pairs[11][0], third_goal)
+    assert len(searches) == 4 and len(graph._trees) == 2
+    monkeypatch.setattr(routes, "dijkstra", real)
+    fresh = fresh_copy(dense)
+    for (start, goal), route in zip(pairs[:5], routed, strict=True):
+        again = fresh.route(start, goal)
+        np.testing.assert_array_equal(again.nodes, route.nodes)
+        np.testing.assert_array_equal(again.cost, route.cost)
+
+
+def test_routes_from_several_threads_match_routes_found_one_by_one(dense):
+    pairs = problems_toward(dense, goals=3, starts=12, seed=11)
+    serial = [fresh_copy(dense).route(start, goal).nodes for start, goal in pairs]
+    graph, found, errors = fresh_copy(dense), [None] * len(pairs), []
+    barrier = threading.Barrier(4)
+
+    def work(offset: int) -> None:
+        try:
+            barrier.wait()
+            for i in range(offset, len(pairs), 4):
+                found[i] = graph.route(*pairs[i]).nodes
+        except BaseException as error:  # noqa: BLE001 - reported below
+            errors.append(error)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not errors
+    for a, b in zip(found, serial, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_retime_keeps_ends_and_spacing():
