@@ -1,20 +1,22 @@
 """What a controller pays for a plan: MuJoCo steps, then Plan, back to back, in process and served.
 
-    python -m bench.controller_loop [--models models] [--model NAME ...] [--cycles 24] [--steps 300]
-                                    [--plans composed default] [--json OUT.json]
+    python -m bench.controller_loop [--models models] [--model NAME ...] [--cycles 40] [--steps 300]
+                                    [--block 1] [--plans composed default] [--json OUT.json]
 
 A controller's loop, as our users run it: step the OGBench point maze ``--steps`` times following the
 current plan with the waypoint controller (the episode runner's), then plan again from where the point is,
 with no pause. The same loop runs with an in-process ``Planner`` and with a ``PlannerClient`` against a
-server process on loopback (``python -m server``, as in production), in alternating blocks of four cycles
-so that both see the same machine state. ``composed`` plans with the route off (the model's composition
+server process on loopback (``python -m server``, as in production), alternating call by call (``--block``
+cycles per side) so that both see the same machine state. ``composed`` plans with the route off (the model's composition
 mode, candidates and steps: what the diffusion model costs); ``default`` is the model's own default (the
 route where the model has a graph). Point-maze models only: without ``--model`` the others are skipped with
 a note, and naming one is an error.
 
 Each row gives the plan call's p50 in process and served and their ratio (target ≤ 1.05), the served
 call's parts from the server's own timings (queue, compute) and what is left for the transport and the
-two conversions, and the whole cycle's p50. The first line is the machine: its fp32 matmul peak on the
+two conversions, and the whole cycle's p50; under it, the same p50s over each episode's first plan and over
+the replans after it (toward the same goal: a route graph keeps the goal's search tree, so a routed
+replan skips the search). The first line is the machine: its fp32 matmul peak on the
 threads the planner uses, so that figures from two machines can be compared.
 """
 
@@ -37,7 +39,7 @@ from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
 from server.launch import ServerProcess
 
-BLOCK = 4  # cycles per side before switching
+BLOCK = 1  # cycles per side before switching (the machine drifts over seconds: BENCHMARKS.md)
 PLANS = {"composed": {"route": "off"}, "default": {}}
 
 
@@ -56,6 +58,7 @@ class Controller:
         self.xy = np.asarray(observation, dtype=np.float64)
         self.goal = np.asarray(info["goal"], dtype=np.float64)
         self.targets = self.xy[None]
+        self.new_goal = True  # the next plan is this episode's first (a route graph has no tree for its goal yet)
 
     def follow(self, steps: int) -> None:
         unwrapped = self.env.unwrapped
@@ -69,6 +72,7 @@ class Controller:
 
     def take(self, result) -> None:
         self.targets = densify(result.trajectory, result.stride)
+        self.new_goal = False
 
     def close(self) -> None:
         self.env.close()
@@ -78,6 +82,7 @@ def run_block(call, controller: Controller, cycles: int, steps: int, seed: int, 
     for cycle in range(cycles):
         began = time.perf_counter()
         controller.follow(steps)
+        rows["first"].append(controller.new_goal)
         planned = time.perf_counter()
         result = call(controller.xy, controller.goal, seed=seed + cycle)
         done = time.perf_counter()
@@ -90,7 +95,7 @@ def run_block(call, controller: Controller, cycles: int, steps: int, seed: int, 
 
 def measure(planner: Planner, client: PlannerClient, plan: dict, cycles: int, steps: int, block: int = BLOCK) -> dict:
     sides = {"in_process": planner.plan, "served": client.plan}
-    rows = {side: {"plan_s": [], "cycle_s": [], "queue_s": [], "compute_s": []} for side in sides}
+    rows = {side: {"plan_s": [], "cycle_s": [], "queue_s": [], "compute_s": [], "first": []} for side in sides}
     controllers = {side: Controller(planner.manifest.data.maze, seed=1000) for side in sides}
     try:
         for side, call in sides.items():  # warm-up, not counted
@@ -128,7 +133,31 @@ def measure(planner: Planner, client: PlannerClient, plan: dict, cycles: int, st
         ),
         "in_process_cycle_p50_s": p50(local["cycle_s"]),
         "served_cycle_p50_s": p50(served["cycle_s"]),
+        **{f"{kind}_{key}": value for kind, first in SUBSETS.items() for key, value in subset(rows, first).items()},
         "samples": rows,
+    }
+
+
+SUBSETS = {"first_plans": True, "replans": False}  # an episode's first plan; the plans after it (same goal)
+
+
+def subset(rows: dict, first: bool) -> dict:
+    """p50s and their ratio over an episode's first plans (``first``) or over the replans after them. Both
+    sides see the same episodes (the same seeds and reset order), so the two subsets hold the same plans
+    as long as the two controllers keep step; the counts are reported."""
+    picked = {
+        side: [t for t, f in zip(rows[side]["plan_s"], rows[side]["first"], strict=True) if f == first]
+        for side in rows
+    }
+    if not picked["in_process"] or not picked["served"]:
+        return {"n": 0}
+    local, served = (statistics.median(picked[side]) for side in ("in_process", "served"))
+    return {
+        "n": min(len(v) for v in picked.values()),
+        "in_process_p50_s": local,
+        "served_p50_s": served,
+        "ratio": served / local,
+        "served_extra_p50_s": served - local,
     }
 
 
@@ -151,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.controller_loop", description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", type=Path, default=Path("models"))
     parser.add_argument("--model", nargs="+", default=None, help="model names (default: every point-maze model)")
-    parser.add_argument("--cycles", type=int, default=24, help="plans per side and row")
+    parser.add_argument("--cycles", type=int, default=40, help="plans per side and row")
     parser.add_argument("--steps", type=int, default=300, help="env steps between two plans")
     parser.add_argument("--block", type=int, default=BLOCK, help="cycles per side before switching")
     parser.add_argument("--plans", nargs="+", choices=tuple(PLANS), default=list(PLANS))
@@ -193,6 +222,17 @@ def main(argv: list[str] | None = None) -> int:
                         f"{row['served_queue_p50_s']:>6.4f} {row['served_compute_p50_s']:>8.4f} "
                         f"{row['served_rest_p50_s']:>6.4f} | "
                         f"{row['in_process_cycle_p50_s']:>7.3f}/{row['served_cycle_p50_s']:.3f}",
+                        flush=True,
+                    )
+                    print(
+                        "    "
+                        + "; ".join(
+                            f"{kind.replace('_', ' ')} (n={row[kind + '_n']}): in process "
+                            f"{row[kind + '_in_process_p50_s']:.4f} s, served {row[kind + '_served_p50_s']:.4f} s, "
+                            f"ratio {row[kind + '_ratio']:.2f}"
+                            for kind in SUBSETS
+                            if row[kind + "_n"]
+                        ),
                         flush=True,
                     )
     finally:

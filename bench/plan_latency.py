@@ -18,8 +18,11 @@ speed-up over a reference-size network on the same plan — all measured side by
    mode, candidates and steps (the model's defaults; --reference-candidates / --reference-steps shrink both
    sides alike where a reference-size plan would take too long): our speed-up.
 5. Routes (compdiffuser.routes), for every model with a route graph: the default plan beside plain
-   composition, the route with composed segments and the route alone, interleaved; and every model's default
-   plan side by side with the giant's, as a ratio to the large maze's (the giant target is at most 1.2x).
+   composition, the route with composed segments and the route alone, interleaved; the default plan both as
+   a replan (the goal's search tree kept from the plan before, as a controller replanning toward one goal
+   meets it) and as the first plan to a goal (the kept trees dropped before each call); and every model's
+   default plan side by side with the giant's, as a ratio to the large maze's (the giant target is at most
+   1.2x).
 The last line is the headline: the shipped giant default plan's p50 and the speed-up.
 """
 
@@ -97,6 +100,21 @@ class WithShortcuts:
     def plan_batch(self, *args, **kwargs):
         with inference_shortcuts(**self.flags):
             return self.planner.plan_batch(*args, **kwargs)
+
+
+class NewGoal:
+    """A planner whose every plan is its first toward the goal: the route graph's kept goal trees
+    (compdiffuser.routes) are dropped before each call, so the route search runs whole."""
+
+    def __init__(self, planner: Planner):
+        self.planner = planner
+
+    def __getattr__(self, name: str):
+        return getattr(self.planner, name)
+
+    def plan(self, *args, **kwargs):
+        getattr(self.planner.routes, "forget_goals", lambda: None)()  # a manipulation graph keeps none
+        return self.planner.plan(*args, **kwargs)
 
 
 def time_batch(planner: Planner, problems: int, **settings) -> float:
@@ -217,27 +235,32 @@ def map_aware_section(planners: list[Planner], report: dict, repeats: int) -> No
 
 
 def routes_section(planners: list[Planner], report: dict, repeats: int) -> None:
-    print("\nroutes: default plan vs plain composition, route + segments, route alone (p50 s, interleaved)")
+    print(
+        "\nroutes: default plan (a replan toward the goal, and the first plan to it) vs plain composition, "
+        "route + segments, route alone (p50 s, interleaved)"
+    )
+    labels = ("default", "default, new goal", "off", "segments", "direct")
     for planner in planners:
         if planner.routes is None:
             continue
-        labels = ("default", "off", "segments", "direct")
-        configs = [(planner, {} if label == "default" else {"route": label}) for label in labels]
+        configs = [(planner, {}), (NewGoal(planner), {})] + [(planner, {"route": r}) for r in labels[2:]]
         p50 = [statistics.median(t) for t in measure(configs, repeats)]
         report["models"][planner.name]["routes"] = dict(zip(labels, p50, strict=True))
-        cells = ", ".join(f"{label} {value:.3f}" for label, value in zip(labels, p50, strict=True))
+        cells = ", ".join(f"{label} {value:.4f}" for label, value in zip(labels, p50, strict=True))
         print(f"{planner.name:<28} {cells} (default route {planner.limits.route})")
     large = next((p for p in planners if p.manifest.data.maze == "large"), None)
     if large is None:
         return
-    configs = [(planner, {}) for planner in planners]
-    p50 = [statistics.median(t) for t in measure(configs, repeats)]
-    base = p50[planners.index(large)]
-    report["default_plans"] = {p.name: {"p50_s": v, "vs_large": v / base} for p, v in zip(planners, p50, strict=True)}
-    print(
-        "default plans side by side, as a ratio to large's: "
-        + ", ".join(f"{p.name} {v:.3f} s ({v / base:.2f}x)" for p, v in zip(planners, p50, strict=True))
-    )
+    report["default_plans"] = {p.name: {} for p in planners}
+    for kind, wrap in (("replan", lambda p: p), ("new goal", NewGoal)):
+        p50 = [statistics.median(t) for t in measure([(wrap(p), {}) for p in planners], repeats)]
+        base = p50[planners.index(large)]
+        for p, v in zip(planners, p50, strict=True):
+            report["default_plans"][p.name][kind] = {"p50_s": v, "vs_large": v / base}
+        print(
+            f"default plans side by side ({kind}), as a ratio to large's: "
+            + ", ".join(f"{p.name} {v:.4f} s ({v / base:.2f}x)" for p, v in zip(planners, p50, strict=True))
+        )
 
 
 SHORTCUT_SETS = {  # mish, skip_unused_encoders, channels_last, compiled

@@ -197,6 +197,11 @@ class RouteGraph:
                 self._trees.popitem(last=False)
         return tree
 
+    def forget_goals(self) -> None:
+        """Drop the kept goal trees: the next route to any goal searches again (what a first plan costs)."""
+        with self._trees_lock:
+            self._trees.clear()
+
     # ------------------------------------------------------------------ storage
     def save(self, path: Path) -> None:
         write_graph_file(path, ROUTES_FORMAT, self.nodes, self.matrix, spec=json.dumps(self.spec.__dict__))

@@ -141,6 +141,9 @@ def test_controller_loop_runs_real_episodes(tmp_path):
     assert row["model"] == "tiny" and row["plan"] == "composed" and report["matmul_peak_flops"] > 0
     assert len(row["samples"]["served"]["plan_s"]) == len(row["samples"]["in_process"]["plan_s"]) == 2
     assert row["served_compute_p50_s"] > 0 and row["ratio"] > 0
+    # the warm-up took each episode's first plan (20 steps cannot reach task 1's goal): the counted ones replan
+    assert row["samples"]["served"]["first"] == row["samples"]["in_process"]["first"] == [False, False]
+    assert row["replans_n"] == 2 and row["first_plans_n"] == 0 and row["replans_ratio"] > 0
 
 
 def test_soak_runs_mixed_traffic_and_reloads_halfway(tmp_path, capsys):

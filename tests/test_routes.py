@@ -472,4 +472,20 @@ def test_plan_latency_times_every_route_side_by_side(routed_dir, tmp_path):
     args = ["--models", str(routed_dir.parent.parent), "--sections", "routes", "--repeats", "1", "--json", str(out)]
     assert plan_latency.main(args) == 0
     timings = json.loads(out.read_text())["models"]["tiny"]["routes"]
-    assert set(timings) == {"default", "off", "segments", "direct"} and all(v > 0 for v in timings.values())
+    assert set(timings) == {"default", "default, new goal", "off", "segments", "direct"}
+    assert all(v > 0 for v in timings.values())
+
+
+def test_a_replan_reuses_the_goal_search_and_the_bench_can_make_every_plan_a_first(routed, monkeypatch):
+    from bench.plan_latency import NewGoal
+
+    searches = []
+    real = routes.dijkstra
+    monkeypatch.setattr(routes, "dijkstra", lambda *a, **k: searches.append(1) or real(*a, **k))
+    routed.routes.forget_goals()
+    plans = [routed.plan(start, GOAL, route="direct", seed=0) for start in (START, np.asarray(START) + 0.2)]
+    assert len(searches) == 1
+    again = [NewGoal(routed).plan(start, GOAL, route="direct", seed=0) for start in (START, np.asarray(START) + 0.2)]
+    assert len(searches) == 3
+    for a, b in zip(plans, again, strict=True):
+        np.testing.assert_array_equal(a.trajectory, b.trajectory)
