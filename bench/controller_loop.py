@@ -93,8 +93,20 @@ def run_block(call, controller: Controller, cycles: int, steps: int, seed: int, 
         rows["compute_s"].append(result.timings.get("compute_s", done - planned))
 
 
-def measure(planner: Planner, client: PlannerClient, plan: dict, cycles: int, steps: int, block: int = BLOCK) -> dict:
+def measure(
+    planner: Planner,
+    client: PlannerClient,
+    plan: dict,
+    cycles: int,
+    steps: int,
+    block: int = BLOCK,
+    compared: PlannerClient | None = None,
+) -> dict:
+    """The loop in process and against ``client``'s server (and ``compared``'s, a second server started
+    differently, when given), the sides taking turns ``block`` cycles at a time."""
     sides = {"in_process": planner.plan, "served": client.plan}
+    if compared is not None:
+        sides["compared"] = compared.plan
     rows = {side: {"plan_s": [], "cycle_s": [], "queue_s": [], "compute_s": [], "first": []} for side in sides}
     controllers = {side: Controller(planner.manifest.data.maze, seed=1000) for side in sides}
     try:
@@ -120,10 +132,26 @@ def measure(planner: Planner, client: PlannerClient, plan: dict, cycles: int, st
     finally:
         for controller in controllers.values():
             controller.close()
-    local, served = rows["in_process"], rows["served"]
+    row = {
+        "in_process_plan_p50_s": statistics.median(rows["in_process"]["plan_s"]),
+        "in_process_cycle_p50_s": statistics.median(rows["in_process"]["cycle_s"]),
+        **served_summary(rows, "served"),
+    }
+    if compared is not None:
+        row["compared"] = served_summary(rows, "compared")
+    row["samples"] = rows
+    return row
+
+
+SUBSETS = {"first_plans": True, "replans": False}  # an episode's first plan; the plans after it (same goal)
+
+
+def served_summary(rows: dict, side: str) -> dict:
+    """One served side against the in-process one: plan p50s and their ratio, the server's own parts of the
+    call, the cycle, and the same p50s over each episode's first plans and over the replans after them."""
+    local, served = rows["in_process"], rows[side]
     p50 = statistics.median
     return {
-        "in_process_plan_p50_s": p50(local["plan_s"]),
         "served_plan_p50_s": p50(served["plan_s"]),
         "ratio": p50(served["plan_s"]) / p50(local["plan_s"]),
         "served_queue_p50_s": p50(served["queue_s"]),
@@ -131,27 +159,26 @@ def measure(planner: Planner, client: PlannerClient, plan: dict, cycles: int, st
         "served_rest_p50_s": p50(
             [a - b - c for a, b, c in zip(served["plan_s"], served["queue_s"], served["compute_s"], strict=True)]
         ),
-        "in_process_cycle_p50_s": p50(local["cycle_s"]),
         "served_cycle_p50_s": p50(served["cycle_s"]),
-        **{f"{kind}_{key}": value for kind, first in SUBSETS.items() for key, value in subset(rows, first).items()},
-        "samples": rows,
+        **{
+            f"{kind}_{key}": value
+            for kind, first in SUBSETS.items()
+            for key, value in subset(rows, side, first).items()
+        },
     }
 
 
-SUBSETS = {"first_plans": True, "replans": False}  # an episode's first plan; the plans after it (same goal)
-
-
-def subset(rows: dict, first: bool) -> dict:
+def subset(rows: dict, side: str, first: bool) -> dict:
     """p50s and their ratio over an episode's first plans (``first``) or over the replans after them. Both
     sides see the same episodes (the same seeds and reset order), so the two subsets hold the same plans
     as long as the two controllers keep step; the counts are reported."""
     picked = {
-        side: [t for t, f in zip(rows[side]["plan_s"], rows[side]["first"], strict=True) if f == first]
-        for side in rows
+        name: [t for t, f in zip(rows[name]["plan_s"], rows[name]["first"], strict=True) if f == first]
+        for name in ("in_process", side)
     }
-    if not picked["in_process"] or not picked["served"]:
+    if not all(picked.values()):
         return {"n": 0}
-    local, served = (statistics.median(picked[side]) for side in ("in_process", "served"))
+    local, served = (statistics.median(picked[name]) for name in ("in_process", side))
     return {
         "n": min(len(v) for v in picked.values()),
         "in_process_p50_s": local,
@@ -159,6 +186,28 @@ def subset(rows: dict, first: bool) -> dict:
         "ratio": served / local,
         "served_extra_p50_s": served - local,
     }
+
+
+def subsets_line(summary: dict) -> str:
+    return "; ".join(
+        f"{kind.replace('_', ' ')} (n={summary[kind + '_n']}): in process {summary[kind + '_in_process_p50_s']:.4f} s, "
+        f"served {summary[kind + '_served_p50_s']:.4f} s, ratio {summary[kind + '_ratio']:.2f}"
+        for kind in SUBSETS
+        if summary[kind + "_n"]
+    )
+
+
+def parse_env(pairs: list[str] | None) -> dict[str, str] | None:
+    """``NAME=VALUE`` pairs as a dict (None for None); a pair without ``=`` or a name is refused."""
+    if pairs is None:
+        return None
+    env = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or not name:
+            raise SystemExit(f"--compare-server-env: expected NAME=VALUE, got {pair!r}")
+        env[name] = value
+    return env
 
 
 def point_maze_models(found: dict[str, list[Path]], named: list[str] | None) -> list[str]:
@@ -185,9 +234,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--block", type=int, default=BLOCK, help="cycles per side before switching")
     parser.add_argument("--plans", nargs="+", choices=tuple(PLANS), default=list(PLANS))
     parser.add_argument("--device", default="cpu", help="where the denoisers run: cpu, cuda, cuda:N, auto")
+    parser.add_argument(
+        "--compare-server-env",
+        nargs="+",
+        default=None,
+        metavar="NAME=VALUE",
+        help="also start a second server with these environment variables and run its side in the same "
+        "turns (e.g. GOMP_SPINCOUNT=300000, libgomp's own default, against the server's shorter spin)",
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     torch.set_num_threads(available_cpus())
+    compare_env = parse_env(args.compare_server_env)
 
     found = find_model_dirs(args.models)
     names = point_maze_models(found, args.model)
@@ -197,24 +255,34 @@ def main(argv: list[str] | None = None) -> int:
     peak = matmul_peak()
     print(machine_line(peak))
     print(f"{args.steps} env steps then one Plan, back to back; {args.cycles} plans per side, blocks of {args.block}")
-    server = ServerProcess(args.models, "--device", args.device, metrics_port=None).start()
+    servers = [ServerProcess(args.models, "--device", args.device, metrics_port=None).start(wait=False)]
+    if compare_env is not None:
+        servers.append(ServerProcess(args.models, "--device", args.device, metrics_port=None, env=compare_env))
+        servers[1].start(wait=False)
+        print(f"compared: a second server with {' '.join(args.compare_server_env)}")
     report: dict = {
         "matmul_peak_flops": peak,
         "steps": args.steps,
         "cycles": args.cycles,
         "block": args.block,
+        "compare_server_env": compare_env,
         "rows": [],
     }
     try:
+        for server in servers:
+            server.wait_started()
         header = (
             f"{'model':<25} {'plan':<9} {'in-proc p50':>11} {'served p50':>10} {'ratio':>6} | "
             f"{'queue':>6} {'compute':>8} {'rest':>6} | {'cycle in/served':>16}"
         )
         print(header)
         for planner in planners:
-            with PlannerClient(server.target, model=planner.name, timeout=300, retries=0) as client:
+            clients = [PlannerClient(s.target, model=planner.name, timeout=300, retries=0) for s in servers]
+            try:
                 for plan_name in args.plans:
-                    row = measure(planner, client, PLANS[plan_name], args.cycles, args.steps, args.block)
+                    row = measure(
+                        planner, clients[0], PLANS[plan_name], args.cycles, args.steps, args.block, *clients[1:]
+                    )
                     report["rows"].append({"model": planner.name, "plan": plan_name, **row})
                     print(
                         f"{planner.name:<25} {plan_name:<9} {row['in_process_plan_p50_s']:>11.4f} "
@@ -224,19 +292,20 @@ def main(argv: list[str] | None = None) -> int:
                         f"{row['in_process_cycle_p50_s']:>7.3f}/{row['served_cycle_p50_s']:.3f}",
                         flush=True,
                     )
-                    print(
-                        "    "
-                        + "; ".join(
-                            f"{kind.replace('_', ' ')} (n={row[kind + '_n']}): in process "
-                            f"{row[kind + '_in_process_p50_s']:.4f} s, served {row[kind + '_served_p50_s']:.4f} s, "
-                            f"ratio {row[kind + '_ratio']:.2f}"
-                            for kind in SUBSETS
-                            if row[kind + "_n"]
-                        ),
-                        flush=True,
-                    )
+                    print("    " + subsets_line(row), flush=True)
+                    if "compared" in row:
+                        other = row["compared"]
+                        print(
+                            f"    compared server: served p50 {other['served_plan_p50_s']:.4f} s, ratio "
+                            f"{other['ratio']:.3f}; {subsets_line(other)}",
+                            flush=True,
+                        )
+            finally:
+                for client in clients:
+                    client.close()
     finally:
-        server.stop()
+        for server in servers:
+            server.stop()
     composed = [r for r in report["rows"] if r["plan"] == "composed"] or report["rows"]
     worst = max(composed, key=lambda r: r["ratio"])
     print(

@@ -132,6 +132,8 @@ def test_controller_loop_runs_real_episodes(tmp_path):
         "20",
         "--plans",
         "composed",
+        "--compare-server-env",
+        "GOMP_SPINCOUNT=300000",
         "--json",
         str(out),
     ]
@@ -144,6 +146,11 @@ def test_controller_loop_runs_real_episodes(tmp_path):
     # the warm-up took each episode's first plan (20 steps cannot reach task 1's goal): the counted ones replan
     assert row["samples"]["served"]["first"] == row["samples"]["in_process"]["first"] == [False, False]
     assert row["replans_n"] == 2 and row["first_plans_n"] == 0 and row["replans_ratio"] > 0
+    assert report["compare_server_env"] == {"GOMP_SPINCOUNT": "300000"}
+    assert len(row["samples"]["compared"]["plan_s"]) == 2 and row["compared"]["ratio"] > 0
+    assert row["compared"]["replans_n"] == 2
+    with pytest.raises(SystemExit, match="NAME=VALUE, got 'GOMP_SPINCOUNT'"):
+        controller_loop.parse_env(["GOMP_SPINCOUNT"])
 
 
 def test_soak_runs_mixed_traffic_and_reloads_halfway(tmp_path, capsys):
