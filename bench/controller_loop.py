@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         metavar="NAME=VALUE",
         help="also start a second server with these environment variables and run its side in the same "
-        "turns (e.g. GOMP_SPINCOUNT=300000, libgomp's own default, against the server's shorter spin)",
+        "turns (e.g. GOMP_SPINCOUNT=100000: a shorter OpenMP spin than libgomp's 300,000)",
     )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)

@@ -113,7 +113,7 @@ class NewGoal:
         return getattr(self.planner, name)
 
     def plan(self, *args, **kwargs):
-        getattr(self.planner.routes, "forget_goals", lambda: None)()  # a manipulation graph keeps none
+        self.planner.routes.forget_goals()
         return self.planner.plan(*args, **kwargs)
 
 

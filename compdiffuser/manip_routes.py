@@ -30,16 +30,17 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.sparse import coo_matrix, csr_matrix, hstack, vstack
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.spatial import cKDTree
 
 from compdiffuser import cube
 from compdiffuser.routes import (
+    GoalTrees,
     GraphRoute,
     RouteError,
     check_graph_tensors,
     cross_episode_links,
+    follow,
     read_graph_file,
     write_graph_file,
 )
@@ -93,6 +94,7 @@ class ManipulationGraph:
         self._arm = self.features[:, 0:3]
         self.tree = cKDTree(self._cube)
         self._full_tree = cKDTree(self.features)  # over every part: attaching a start mid-task (every route asks)
+        self.trees = GoalTrees(self.matrix)  # per goal cube: every state's cost to it (a replan skips the search)
 
     @property
     def num_nodes(self) -> int:
@@ -111,8 +113,37 @@ class ManipulationGraph:
         cube, as a time-indexed trajectory from ``start`` (see the module docstring). Raises ``RouteError``
         naming ``start`` (no dataset state has the cube where ours is, at rest, ready to grasp) or ``goal``
         (no dataset state has the cube there, or none is reachable)."""
-        spec = self.spec
         start, goal = np.asarray(start, dtype=np.float64), np.asarray(goal, dtype=np.float64)
+        ready, approach = self._attach_start(start)
+        goal_cube = self._world(goal, "cube_pos")
+        targets = np.asarray(self.tree.query_ball_point(goal_cube, self.spec.goal_radius), dtype=np.int64)
+        if len(targets) == 0:
+            raise RouteError(
+                "goal",
+                f"a cube position the play data reaches (no dataset state within {self.spec.goal_radius * 100:g} cm)",
+                np.round(goal_cube, 4).tolist(),
+            )
+        # One search from the goal's states backwards, kept for this goal cube (compdiffuser.routes.GoalTrees).
+        to_goal, successor = self.trees.toward(goal_cube.tobytes(), targets, np.zeros(len(targets)))
+        arrivals = approach + to_goal[ready]
+        best = int(np.argmin(arrivals))
+        if not np.isfinite(arrivals[best]):
+            raise RouteError(
+                "goal",
+                "a cube position reachable from the start in the play data's graph (none of the "
+                f"{len(targets)} dataset states with the cube there is connected to the start)",
+                np.round(goal_cube, 4).tolist(),
+            )
+        path = follow(successor, int(ready[best]))
+        first_cost = float(approach[best])
+        return self._trajectory(start, path, first_cost)
+
+    def _attach_start(self, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The nodes a route from ``start`` may begin at, each once, and the env steps to reach each: the
+        resting cubes ready to grasp near ours (the arm's distance / ``arm_speed`` + 1), and states close to
+        ours in every part (as a link). A node that is both costs the cheaper of the two. ``RouteError``
+        naming ``start`` when there is none."""
+        spec = self.spec
         our_cube, our_arm = self._world(start, "cube_pos"), self._world(start, "effector_pos")
         for radius in spec.attach_cube * np.array([1.0, 2.0, 4.0]):  # the nearest resting cubes first
             near = np.asarray(self.tree.query_ball_point(our_cube, radius), dtype=np.int64)
@@ -136,32 +167,13 @@ class ManipulationGraph:
                 f"({len(near)} dataset states have the cube that close, none of them such a state)",
                 np.round(our_cube, 4).tolist(),
             )
-        goal_cube = self._world(goal, "cube_pos")
-        targets = np.asarray(self.tree.query_ball_point(goal_cube, spec.goal_radius), dtype=np.int64)
-        if len(targets) == 0:
-            raise RouteError(
-                "goal",
-                f"a cube position the play data reaches (no dataset state within {spec.goal_radius * 100:g} cm)",
-                np.round(goal_cube, 4).tolist(),
-            )
-        n = self.num_nodes
-        source = csr_matrix((approach, (np.zeros(len(ready), dtype=np.int64), ready)), shape=(1, n + 1))
-        matrix = vstack([hstack([self.matrix, csr_matrix((n, 1))]), source]).tocsr()
-        distance, previous = dijkstra(matrix, indices=n, return_predecessors=True)
-        end = targets[np.argmin(distance[targets])]
-        if not np.isfinite(distance[end]):
-            raise RouteError(
-                "goal",
-                "a cube position reachable from the start in the play data's graph (none of the "
-                f"{len(targets)} dataset states with the cube there is connected to the start)",
-                np.round(goal_cube, 4).tolist(),
-            )
-        path = [int(end)]
-        while previous[path[-1]] != n:
-            path.append(int(previous[path[-1]]))
-        path.reverse()
-        first_cost = float(approach[ready == path[0]].min())
-        return self._trajectory(start, np.asarray(path), first_cost)
+        order = np.lexsort((approach, ready))  # by node, the cheapest approach first
+        nodes, first = np.unique(ready[order], return_index=True)
+        return nodes, approach[order][first]
+
+    def forget_goals(self) -> None:
+        """Drop the kept goal trees: the next route to any goal searches again (what a first plan costs)."""
+        self.trees.clear()
 
     def _close(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         point = features(state[None], self.columns, self.spec)[0]

@@ -93,6 +93,62 @@ class GraphRoute:
         return float(self.cost[-1])
 
 
+class GoalTrees:
+    """Shortest-route trees toward goals over a graph's reversed edges, kept for the last ``capacity`` goals
+    (a controller replans toward one goal from many starts; each tree is a float64 and an int32 per node).
+    Safe to share between threads (the server searches on several handler threads)."""
+
+    def __init__(self, matrix: csr_matrix, capacity: int = GOAL_TREES):
+        self.reversed = matrix.transpose().tocsr()  # edge u -> v as v -> u: one search from the goal
+        self.capacity = capacity
+        self._trees: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._trees)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._trees.clear()
+
+    def toward(self, key: bytes, ends: np.ndarray, end_costs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For the goal ``key`` (reached from the nodes ``ends`` at ``end_costs``, >= 0): every node's route
+        cost to it and its next node on that route (the goal itself: index N; -9999 where none leads there).
+        The goal joins the reversed graph as one extra node: a row appended to the CSR arrays (the other rows
+        are untouched, so nothing is re-sorted), searched once and kept."""
+        with self._lock:
+            tree = self._trees.get(key)
+            if tree is not None:
+                self._trees.move_to_end(key)
+                return tree
+        base = self.reversed
+        n = base.shape[0]
+        order = np.argsort(ends, kind="stable")
+        graph = csr_matrix(
+            (
+                np.concatenate([base.data, np.asarray(end_costs, dtype=np.float64)[order]]),
+                np.concatenate([base.indices, np.asarray(ends)[order].astype(base.indices.dtype)]),
+                np.concatenate([base.indptr, np.array([base.nnz + len(ends)], dtype=base.indptr.dtype)]),
+            ),
+            shape=(n + 1, n + 1),
+        )
+        tree = dijkstra(graph, directed=True, indices=n, return_predecessors=True)
+        with self._lock:  # two threads may have searched for one new goal: either tree is the same
+            self._trees[key] = tree
+            while len(self._trees) > self.capacity:
+                self._trees.popitem(last=False)
+        return tree
+
+
+def follow(successor: np.ndarray, node: int) -> np.ndarray:
+    """The nodes from ``node`` to the goal of a ``GoalTrees`` tree (the goal, index N, left out)."""
+    path, end = [], len(successor) - 1
+    while node != end:
+        path.append(node)
+        node = int(successor[node])
+    return np.asarray(path, dtype=np.int64)
+
+
 class RouteGraph:
     """Nodes (N, D) and a directed edge list in CSR form; see the module docstring."""
 
@@ -106,10 +162,7 @@ class RouteGraph:
         self.tree = cKDTree(self.nodes.astype(np.float64))
         # Weakly connected components, to tell "not connected" from "too far from the graph".
         self.components = connected_components(self.matrix, directed=True, connection="weak")[1]
-        self.reversed = self.matrix.transpose().tocsr()  # edge u -> v as v -> u: searches run from the goal
-        self.goal_trees = GOAL_TREES
-        self._trees: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
-        self._trees_lock = threading.Lock()  # the server searches on several handler threads
+        self.trees = GoalTrees(self.matrix)
 
     @property
     def num_nodes(self) -> int:
@@ -151,56 +204,20 @@ class RouteGraph:
                 "episode joins)",
                 np.round(goal, 4).tolist(),
             )
-        to_goal, successor = self._tree_to(goal, g_idx, g_dist)
+        to_goal, successor = self.trees.toward(goal.tobytes(), g_idx, g_dist / speed + 1.0)
         arrivals = s_dist / speed + 1.0 + to_goal[s_idx]
         best = int(np.argmin(arrivals))
         if not np.isfinite(arrivals[best]):
             raise RouteError("goal", "a state reachable from the start through the route graph", goal.tolist())
         total = float(arrivals[best])
-        path = []
-        node, end = int(s_idx[best]), self.num_nodes
-        while node != end:
-            path.append(node)
-            node = int(successor[node])
-        path = np.asarray(path, dtype=np.int64)
+        path = follow(successor, int(s_idx[best]))
         points = np.concatenate([start[None], self.nodes[path].astype(np.float64), goal[None]])
         cost = np.concatenate([[0.0], total - to_goal[path], [total]])
         return GraphRoute(points, cost, path)
 
-    def _tree_to(self, goal: np.ndarray, g_idx: np.ndarray, g_dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every node's route cost to ``goal`` and its next node on that route (the goal itself: index
-        ``num_nodes``; -9999 where none leads there), from one search over the reversed edges, kept for the
-        last ``goal_trees`` goals. The goal joins the reversed graph as one extra node with edges to its
-        nearest nodes: a row appended to the CSR arrays (the other rows are untouched, so nothing is
-        re-sorted)."""
-        key = goal.tobytes()
-        with self._trees_lock:
-            tree = self._trees.get(key)
-            if tree is not None:
-                self._trees.move_to_end(key)
-                return tree
-        n, base = self.num_nodes, self.reversed
-        order = np.argsort(g_idx, kind="stable")
-        graph = csr_matrix(
-            (
-                np.concatenate([base.data, (g_dist / self.spec.link_speed + 1.0)[order]]),
-                np.concatenate([base.indices, g_idx[order].astype(base.indices.dtype)]),
-                np.concatenate([base.indptr, np.array([base.nnz + len(g_idx)], dtype=base.indptr.dtype)]),
-            ),
-            shape=(n + 1, n + 1),
-        )
-        to_goal, successor = dijkstra(graph, directed=True, indices=n, return_predecessors=True)
-        tree = (to_goal, successor)
-        with self._trees_lock:  # two threads may have searched for one new goal: either tree is the same
-            self._trees[key] = tree
-            while len(self._trees) > self.goal_trees:
-                self._trees.popitem(last=False)
-        return tree
-
     def forget_goals(self) -> None:
         """Drop the kept goal trees: the next route to any goal searches again (what a first plan costs)."""
-        with self._trees_lock:
-            self._trees.clear()
+        self.trees.clear()
 
     # ------------------------------------------------------------------ storage
     def save(self, path: Path) -> None:

@@ -3,29 +3,17 @@
 from __future__ import annotations
 
 import json
-import logging
 import os
 import signal
 import sys
 import threading
 
-# OpenMP (libgomp, PyTorch's CPU threads on Linux) keeps a worker spinning after each parallel region, for
-# GOMP_SPINCOUNT spins: 300,000 by default, milliseconds on the machines measured. Inside a plan the spin
-# keeps the denoiser's back-to-back kernels from waking sleeping threads; after the plan the still-spinning
-# worker holds a core while the handler answers the caller, which on two cores doubled a served route replan
-# (docs/BENCHMARKS.md, "A controller's loop"). 100,000 spins keep the first and drop most of the second. Set
-# here, before torch loads libgomp; an operator's GOMP_SPINCOUNT or OMP_WAIT_POLICY is left as it is.
-SERVER_SPIN_COUNT = "100000"
-SPIN_SET_HERE = "GOMP_SPINCOUNT" not in os.environ and "OMP_WAIT_POLICY" not in os.environ
-if SPIN_SET_HERE:
-    os.environ["GOMP_SPINCOUNT"] = SERVER_SPIN_COUNT
+from pydantic import ValidationError
 
-from pydantic import ValidationError  # noqa: E402  (after the OpenMP setting, which must precede torch)
-
-from server.app import PlanningServer  # noqa: E402
-from server.errors import StartupError  # noqa: E402
-from server.logs import configure  # noqa: E402
-from server.settings import parse_settings  # noqa: E402
+from server.app import PlanningServer
+from server.errors import StartupError
+from server.logs import configure
+from server.settings import parse_settings
 
 SIGNAL_POLL_S = 0.2  # how long a signal delivered to another thread may wait for its handler (see main)
 
@@ -47,11 +35,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"server: invalid settings: {_settings_error(error)}", file=sys.stderr)
         return 2
     configure(settings.log_level, settings.log_format)
-    logging.getLogger("compdiffuser.server").info(
-        "openmp spin",
-        extra={name: os.environ.get(name) for name in ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY")}
-        | {"set_by": "the server's default" if SPIN_SET_HERE else "the environment"},
-    )
     server = PlanningServer(settings)
 
     # Until start() returns nothing is in flight, so a signal may end the process the default way.

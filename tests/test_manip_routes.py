@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from client.client import InvalidArgument, PlannerClient
 from client.cube_episodes import CubeReplan, run_cube_episode
@@ -92,6 +94,51 @@ def test_unroutable_starts_and_goals_name_the_field(play):
     with pytest.raises(RouteError, match=r"^goal: expected a cube position the play data reaches"):
         graph.route(episodes[e][t], far)
     assert issubclass(RouteError, PlanArgumentError)  # the service answers INVALID_ARGUMENT
+
+
+def test_routes_are_the_cheapest_and_a_node_attached_twice_costs_its_cheaper_approach(play):
+    episodes, built = play
+    m = built.matrix
+    graph = ManipulationGraph(built.nodes, m.indptr, m.indices, m.data, built.spec, built.fields)  # no trees kept
+    e, _, later = _pick_and_place(episodes)
+    goal = episodes[e][later]
+    # a dataset node with its cube at rest and the arm open above it: ready to grasp, and close in every part
+    opening = graph.nodes[:, COLUMNS["gripper_opening"].start]
+    ready = (
+        (graph._cube[:, 2] < REST_HEIGHT) & (opening < SPEC.open_gripper) & (graph._arm[:, 2] > SPEC.pregrasp_height)
+    )
+    searches = 0  # routes checked
+    for k in np.flatnonzero(ready):
+        start = graph.nodes[k].astype(np.float64)
+        nodes, costs = graph._attach_start(start)
+        assert len(np.unique(nodes)) == len(nodes)
+        assert costs[nodes == k] == pytest.approx(1.0)  # 0 away both ways: 1 step, not the two approaches' sum
+        try:
+            route = graph.route(start, goal)
+        except RouteError:
+            continue
+        # the route's cost in env steps before rounding, against one forward search from the start's nodes
+        path = route.nodes
+        edges = np.asarray(m[path[:-1], path[1:]]).ravel() if len(path) > 1 else np.zeros(0)
+        cost = costs[nodes == path[0]][0] + edges.sum()
+        n = graph.num_nodes
+        targets = np.asarray(graph.tree.query_ball_point(_world(goal, "cube_pos"), SPEC.goal_radius))
+        coo = m.tocoo()
+        full = coo_matrix(
+            (
+                np.concatenate([coo.data, costs, np.zeros(len(targets))]),
+                (
+                    np.concatenate([coo.row, np.full(len(nodes), n), targets]),
+                    np.concatenate([coo.col, nodes, np.full(len(targets), n + 1)]),
+                ),
+            ),
+            shape=(n + 2, n + 2),
+        ).tocsr()
+        assert cost == pytest.approx(dijkstra(full, indices=n)[n + 1], rel=1e-12)
+        searches += 1
+        if searches == 6:
+            break
+    assert searches == 6 and len(graph.trees) == 1  # one goal: one search kept, whatever the start
 
 
 def test_a_saved_graph_loads_to_the_same_routes_and_refuses_another_state(play, tmp_path):

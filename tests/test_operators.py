@@ -162,29 +162,3 @@ def test_an_unreadable_models_directory_fails_fast(tmp_path):
     finally:
         locked.chmod(0o755)
 
-
-SEE_SPIN_AT_TORCH_IMPORT = """
-import builtins, os
-seen = []
-real = builtins.__import__
-def hook(name, *args, **kwargs):
-    if name == "torch" and not seen:
-        seen.append(os.environ.get("GOMP_SPINCOUNT"))
-    return real(name, *args, **kwargs)
-builtins.__import__ = hook
-import server.__main__
-print(seen[0] if seen else "torch was not imported")
-"""
-
-
-@pytest.mark.parametrize(
-    ("given", "seen"),
-    [({}, "100000"), ({"GOMP_SPINCOUNT": "5000"}, "5000"), ({"OMP_WAIT_POLICY": "PASSIVE"}, "None")],
-)
-def test_the_server_shortens_openmp_spinning_before_torch_loads_unless_the_operator_set_it(given, seen):
-    env = {k: v for k, v in os.environ.items() if k not in ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY")} | given
-    out = subprocess.run(
-        [sys.executable, "-c", SEE_SPIN_AT_TORCH_IMPORT], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120
-    )
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == seen

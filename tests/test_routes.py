@@ -12,7 +12,6 @@ import threading
 import numpy as np
 import pytest
 import torch
-
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -182,12 +181,12 @@ def test_replans_toward_one_goal_reuse_its_search(dense, monkeypatch):
     graph.route(START, np.array(second_goal.tolist()))  # the same goal given as another array object
     graph.route(pairs[6][0], second_goal)
     assert len(searches) == 2
-    graph.goal_trees = 2  # keep two: the third goal pushes out the one used longest ago
+    graph.trees.capacity = 2  # keep two: the third goal pushes out the one used longest ago
     graph.route(pairs[10][0], third_goal)
     graph.route(pairs[0][0], first_goal)
     assert len(searches) == 4
     graph.route(pairs[11][0], third_goal)
-    assert len(searches) == 4 and len(graph._trees) == 2
+    assert len(searches) == 4 and len(graph.trees) == 2
     monkeypatch.setattr(routes, "dijkstra", real)
     fresh = fresh_copy(dense)
     for (start, goal), route in zip(pairs[:5], routed, strict=True):
@@ -207,7 +206,7 @@ def test_routes_from_several_threads_match_routes_found_one_by_one(dense):
             barrier.wait()
             for i in range(offset, len(pairs), 4):
                 found[i] = graph.route(*pairs[i]).nodes
-        except BaseException as error:  # noqa: BLE001 - reported below
+        except BaseException as error:
             errors.append(error)
 
     threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
