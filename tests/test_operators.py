@@ -161,4 +161,3 @@ def test_an_unreadable_models_directory_fails_fast(tmp_path):
         assert_one_line(result, f"models: {locked} cannot be read (permission denied)")
     finally:
         locked.chmod(0o755)
-
