@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
-import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -198,23 +198,9 @@ def test_replans_toward_one_goal_reuse_its_search(dense, monkeypatch):
 def test_routes_from_several_threads_match_routes_found_one_by_one(dense):
     pairs = problems_toward(dense, goals=3, starts=12, seed=11)
     serial = [fresh_copy(dense).route(start, goal).nodes for start, goal in pairs]
-    graph, found, errors = fresh_copy(dense), [None] * len(pairs), []
-    barrier = threading.Barrier(4)
-
-    def work(offset: int) -> None:
-        try:
-            barrier.wait()
-            for i in range(offset, len(pairs), 4):
-                found[i] = graph.route(*pairs[i]).nodes
-        except BaseException as error:
-            errors.append(error)
-
-    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    assert not errors
+    graph = fresh_copy(dense)
+    with ThreadPoolExecutor(4) as pool:  # four threads searching one graph's goals at once; errors re-raised
+        found = list(pool.map(lambda pair: graph.route(*pair).nodes, pairs))
     for a, b in zip(found, serial, strict=True):
         np.testing.assert_array_equal(a, b)
 
