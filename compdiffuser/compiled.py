@@ -53,6 +53,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from compdiffuser import networks
 from compdiffuser.checkpoint import (
     COMPILED_DIR,
     MANIFEST,
@@ -241,17 +242,29 @@ def _compiler() -> str:
     return compiler
 
 
-def compile_trunk(denoiser: nn.Module, name: str, package: Path, max_rows: int) -> tuple[str, list[list]]:
+def compile_trunk(
+    denoiser: nn.Module,
+    name: str,
+    package: Path,
+    max_rows: int,
+    *,
+    mish: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    inductor_configs: dict | None = None,
+) -> tuple[str, list[list]]:
     """Export the trunk ``name`` of ``denoiser`` and compile it into the package file ``package``; returns the
-    package's path and the input signature it was exported for."""
+    package's path and the input signature it was exported for. ``mish``: what the graph computes Mish with
+    (default: this revision's, ``networks.TRACED_MISH``); ``inductor_configs``: more inductor settings over
+    ``INDUCTOR_CONFIGS`` (``bench.compiled_graphs`` builds other revisions and profiling builds with them; a
+    model's builds use neither)."""
     compiler = _compiler()
-    with torch.no_grad():
+    configs = INDUCTOR_CONFIGS | (inductor_configs or {})
+    with torch.no_grad(), networks.traced_mish(mish or networks.TRACED_MISH):
         example = example_inputs(denoiser, name, 8)
         dynamic, inputs = _export_spec(denoiser, name, example, max_rows)
         exported = torch.export.export(_Eager(getattr(denoiser, name)), example, dynamic_shapes=dynamic)
         try:
             path = torch._inductor.aoti_compile_and_package(
-                exported, package_path=str(package), inductor_configs=INDUCTOR_CONFIGS
+                exported, package_path=str(package), inductor_configs=configs
             )
         except Exception as error:  # inductor's compile errors have no common base class
             first = str(error).strip().splitlines()[0] if str(error).strip() else ""

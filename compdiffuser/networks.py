@@ -7,7 +7,9 @@ rebuilds the reference's 92.9M-parameter network, and the tests pin its paramete
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import pairwise
 
@@ -105,8 +107,19 @@ def mish_fusable_form(x: torch.Tensor) -> torch.Tensor:
 
 
 TRACED_MISH = mish_fusable_form
-"""What a compiled trunk's graph computes Mish with (``compdiffuser.compiled.GRAPH_REVISION`` 2);
-``bench.compiled_graphs`` sets ``F.mish`` here to build revision 1's graph beside it."""
+"""What a compiled trunk's graph computes Mish with (``compdiffuser.compiled.GRAPH_REVISION`` 2); ``traced_mish``
+swaps it for one export (``bench.compiled_graphs`` builds revision 1's graph, ``F.mish``, beside it)."""
+
+
+@contextlib.contextmanager
+def traced_mish(fn: Callable[[torch.Tensor], torch.Tensor]):
+    """Trace ``Mish`` as ``fn`` inside the block (an export for a compiled trunk), then as before."""
+    global TRACED_MISH
+    saved, TRACED_MISH = TRACED_MISH, fn
+    try:
+        yield
+    finally:
+        TRACED_MISH = saved
 
 
 def mish_sigmoid_form(x: torch.Tensor) -> torch.Tensor:

@@ -376,7 +376,9 @@ def test_compiled_graphs_puts_both_revisions_side_by_side(built, tmp_path):
 
     before = listing()
     out = tmp_path / "graphs.json"
-    assert compiled_graphs.main(["--models", str(built.parent.parent), "--repeats", "1", "--json", str(out)]) == 0
+    models = str(built.parent.parent)
+    args = ["--models", models, "--model", "tiny", "--repeats", "1", "--profile", "3", "--json", str(out)]
+    assert compiled_graphs.main(args) == 0
     report = json.loads(out.read_text())
     assert report["graph_revision"] == compiled.GRAPH_REVISION
     tiny = report["models"]["tiny"]
@@ -386,7 +388,16 @@ def test_compiled_graphs_puts_both_revisions_side_by_side(built, tmp_path):
     assert len(tiny["rows"]) >= 2  # and the batched pass's
     for entry in tiny["rows"].values():
         assert entry["flops"] > 0 and all(0 < entry[f"{k}_utilisation"] < 1 for k in ("eager", "r1", "r2"))
+    # --profile: two more builds whose kernels report to the profiler, their time split by kind of operator
+    profile = tiny["profile"]
+    assert profile["rows"] == min(int(r) for r in tiny["rows"]) and set(profile["revisions"]) == {"1", "2"}
+    for entry in profile["revisions"].values():
+        shares = entry["shares"]
+        assert sum(shares.values()) == pytest.approx(1.0) and all(v >= 0 for v in shares.values())
+        assert shares["convolutions"] > 0 and shares["fused loops"] > 0 and entry["top"]
     assert listing() == before  # the models directory is not touched
+    with pytest.raises(SystemExit):
+        compiled_graphs.main(["--models", models, "--model", "no-such-model"])
 
 
 def test_a_build_without_a_compiler_says_so(copy, monkeypatch, tmp_path):
