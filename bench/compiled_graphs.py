@@ -118,10 +118,11 @@ def model_rows(planner: Planner, repeats: int, workdir: Path) -> dict:
 
 
 OPERATOR_KINDS = (  # how a profile's events are grouped: the first kind whose test a name passes
+    ("fused loops", lambda name: "cpp_fused" in name),  # inductor's generated loops: graph_N_cpp_fused_...
     ("convolutions", lambda name: "conv" in name),
     ("linear layers", lambda name: any(k in name for k in ("linear", "addmm", "::mm", "matmul"))),
-    ("fused loops", lambda name: "cpp_fused" in name),  # inductor names them graph_N_cpp_fused_...
 )
+SHARE_ORDER = ("convolutions", "linear layers", "fused loops")  # as printed
 
 
 def operator_shares(runner, inputs: tuple, calls: int) -> tuple[dict[str, float], list[tuple[str, float]]]:
@@ -138,7 +139,7 @@ def operator_shares(runner, inputs: tuple, calls: int) -> tuple[dict[str, float]
         wall = time.perf_counter() - began
     events = [(e.key, e.self_cpu_time_total / 1e6) for e in prof.key_averages()]
     total = max(wall, sum(t for _, t in events))
-    shares = dict.fromkeys([kind for kind, _ in OPERATOR_KINDS] + ["other", "not attributed"], 0.0)
+    shares = dict.fromkeys([*SHARE_ORDER, "other", "not attributed"], 0.0)
     for name, seconds in events:
         kind = next((k for k, test in OPERATOR_KINDS if test(name.lower())), "other")
         shares[kind] += seconds / total

@@ -171,16 +171,19 @@ def served_summary(rows: dict, side: str) -> dict:
 def subset(rows: dict, side: str, first: bool) -> dict:
     """p50s and their ratio over an episode's first plans (``first``) or over the replans after them. Both
     sides see the same episodes (the same seeds and reset order), so the two subsets hold the same plans
-    as long as the two controllers keep step; the counts are reported."""
+    as long as the two controllers keep step; each side's count is reported, and printed where they differ
+    (then the two medians are over different plans)."""
     picked = {
         name: [t for t, f in zip(rows[name]["plan_s"], rows[name]["first"], strict=True) if f == first]
         for name in ("in_process", side)
     }
     if not all(picked.values()):
-        return {"n": 0}
+        return {"n": 0, "n_in_process": len(picked["in_process"]), "n_served": len(picked[side])}
     local, served = (statistics.median(picked[name]) for name in ("in_process", side))
     return {
         "n": min(len(v) for v in picked.values()),
+        "n_in_process": len(picked["in_process"]),
+        "n_served": len(picked[side]),
         "in_process_p50_s": local,
         "served_p50_s": served,
         "ratio": served / local,
@@ -189,8 +192,12 @@ def subset(rows: dict, side: str, first: bool) -> dict:
 
 
 def subsets_line(summary: dict) -> str:
+    def count(kind: str) -> str:
+        local, served = summary[kind + "_n_in_process"], summary[kind + "_n_served"]
+        return f"n={local}" if local == served else f"n={local} in process, {served} served"
+
     return "; ".join(
-        f"{kind.replace('_', ' ')} (n={summary[kind + '_n']}): in process {summary[kind + '_in_process_p50_s']:.4f} s, "
+        f"{kind.replace('_', ' ')} ({count(kind)}): in process {summary[kind + '_in_process_p50_s']:.4f} s, "
         f"served {summary[kind + '_served_p50_s']:.4f} s, ratio {summary[kind + '_ratio']:.2f}"
         for kind in SUBSETS
         if summary[kind + "_n"]
@@ -255,11 +262,6 @@ def main(argv: list[str] | None = None) -> int:
     peak = matmul_peak()
     print(machine_line(peak))
     print(f"{args.steps} env steps then one Plan, back to back; {args.cycles} plans per side, blocks of {args.block}")
-    servers = [ServerProcess(args.models, "--device", args.device, metrics_port=None).start(wait=False)]
-    if compare_env is not None:
-        servers.append(ServerProcess(args.models, "--device", args.device, metrics_port=None, env=compare_env))
-        servers[1].start(wait=False)
-        print(f"compared: a second server with {' '.join(args.compare_server_env)}")
     report: dict = {
         "matmul_peak_flops": peak,
         "steps": args.steps,
@@ -268,7 +270,13 @@ def main(argv: list[str] | None = None) -> int:
         "compare_server_env": compare_env,
         "rows": [],
     }
+    servers: list[ServerProcess] = []  # every one started is stopped below, whatever fails after it
     try:
+        servers.append(ServerProcess(args.models, "--device", args.device, metrics_port=None).start(wait=False))
+        if compare_env is not None:
+            compared = ServerProcess(args.models, "--device", args.device, metrics_port=None, env=compare_env)
+            servers.append(compared.start(wait=False))
+            print(f"compared: a second server with {' '.join(args.compare_server_env)}")
         for server in servers:
             server.wait_started()
         header = (

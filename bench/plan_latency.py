@@ -113,7 +113,8 @@ class NewGoal:
         return getattr(self.planner, name)
 
     def plan(self, *args, **kwargs):
-        self.planner.routes.forget_goals()
+        if self.planner.routes is not None:  # a model without a graph has no search to repeat
+            self.planner.routes.forget_goals()
         return self.planner.plan(*args, **kwargs)
 
 

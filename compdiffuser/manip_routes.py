@@ -124,7 +124,8 @@ class ManipulationGraph:
                 np.round(goal_cube, 4).tolist(),
             )
         # One search from the goal's states backwards, kept for this goal cube (compdiffuser.routes.GoalTrees).
-        to_goal, successor = self.trees.toward(goal_cube.tobytes(), targets, np.zeros(len(targets)))
+        key = (goal_cube.tobytes(), self.spec)  # the goal's states follow from its cube and the spec's goal radius
+        to_goal, successor = self.trees.toward(key, targets, np.zeros(len(targets)))
         arrivals = approach + to_goal[ready]
         best = int(np.argmin(arrivals))
         if not np.isfinite(arrivals[best]):

@@ -14,10 +14,10 @@ consecutive states of one episode are reachable within their step distance. A ``
 Nothing here reads the maze's wall map; ``tests/test_routes.py`` measures with it that no edge cuts a wall.
 ``RouteGraph.route`` links a start and a goal to their nearest nodes and finds the shortest route between them.
 The search runs backwards from the goal over the reversed edges (Dijkstra), and the tree it finds, every
-node's cost to that goal and its next node on the way, is kept for the goal's last ``GOAL_TREES`` values:
-a controller replans from a new start toward the same goal many times, and every plan after its first
-only attaches the start and walks the tree (tenths of a millisecond instead of a search over the whole
-graph; ``bench.plan_latency --sections routes``). The planner then
+node's cost to that goal and its next node on the way, is kept for the last ``GOAL_TREES`` goals: a
+controller replans from a new start toward the same goal many times, and every plan after its first only
+attaches the start and walks the tree (about 0.06 ms on the shipped graphs instead of 15-20 ms for a search
+over the whole graph; ``bench.plan_latency --sections routes`` times whole plans). The planner then
 places waypoints along the route (``waypoints_along``) and plans every segment between them with the chunk
 model (``compdiffuser.planner``), or follows the route itself (the ablation). ``retime`` re-times a path by
 arc length, so that a plan of many short segments keeps a speed the agent can follow.
@@ -32,6 +32,7 @@ from __future__ import annotations
 import json
 import threading
 from collections import OrderedDict
+from collections.abc import Hashable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,13 +96,15 @@ class GraphRoute:
 
 class GoalTrees:
     """Shortest-route trees toward goals over a graph's reversed edges, kept for the last ``capacity`` goals
-    (a controller replans toward one goal from many starts; each tree is a float64 and an int32 per node).
-    Safe to share between threads (the server searches on several handler threads)."""
+    (a controller replans toward one goal from many starts; each tree is a float64 and an int32 per node), the
+    one used longest ago dropped first. Safe to share between threads (the server searches on several handler
+    threads); two threads asking for one new goal at once may both search it (the same tree). The trees
+    are read-only arrays shared by every caller."""
 
     def __init__(self, matrix: csr_matrix, capacity: int = GOAL_TREES):
         self.reversed = matrix.transpose().tocsr()  # edge u -> v as v -> u: one search from the goal
         self.capacity = capacity
-        self._trees: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._trees: OrderedDict[Hashable, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
@@ -111,9 +114,10 @@ class GoalTrees:
         with self._lock:
             self._trees.clear()
 
-    def toward(self, key: bytes, ends: np.ndarray, end_costs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """For the goal ``key`` (reached from the nodes ``ends`` at ``end_costs``, >= 0): every node's route
-        cost to it and its next node on that route (the goal itself: index N; -9999 where none leads there).
+    def toward(self, key: Hashable, ends: np.ndarray, end_costs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For the goal ``key``, reached from the nodes ``ends`` at ``end_costs`` (>= 0): every node's route cost
+        to it and its next node on that route (the goal itself: index N; -9999 where none leads there). The key
+        must name all that ``ends`` and ``end_costs`` follow from (the goal and the settings that attach it).
         The goal joins the reversed graph as one extra node: a row appended to the CSR arrays (the other rows
         are untouched, so nothing is re-sorted), searched once and kept."""
         with self._lock:
@@ -133,8 +137,11 @@ class GoalTrees:
             shape=(n + 1, n + 1),
         )
         tree = dijkstra(graph, directed=True, indices=n, return_predecessors=True)
+        for array in tree:
+            array.setflags(write=False)
         with self._lock:  # two threads may have searched for one new goal: either tree is the same
             self._trees[key] = tree
+            self._trees.move_to_end(key)
             while len(self._trees) > self.capacity:
                 self._trees.popitem(last=False)
         return tree
@@ -204,7 +211,8 @@ class RouteGraph:
                 "episode joins)",
                 np.round(goal, 4).tolist(),
             )
-        to_goal, successor = self.trees.toward(goal.tobytes(), g_idx, g_dist / speed + 1.0)
+        # the goal's nodes and link costs follow from the goal and the spec's attach settings: both name the tree
+        to_goal, successor = self.trees.toward((goal.tobytes(), self.spec), g_idx, g_dist / speed + 1.0)
         arrivals = s_dist / speed + 1.0 + to_goal[s_idx]
         best = int(np.argmin(arrivals))
         if not np.isfinite(arrivals[best]):

@@ -392,9 +392,10 @@ def test_compiled_graphs_puts_both_revisions_side_by_side(built, tmp_path):
     profile = tiny["profile"]
     assert profile["rows"] == min(int(r) for r in tiny["rows"]) and set(profile["revisions"]) == {"1", "2"}
     for entry in profile["revisions"].values():
-        shares = entry["shares"]
-        assert sum(shares.values()) == pytest.approx(1.0) and all(v >= 0 for v in shares.values())
-        assert shares["convolutions"] > 0 and shares["fused loops"] > 0 and entry["top"]
+        shares, top = entry["shares"], dict(entry["top"])
+        assert all(0 <= v <= 1 for v in shares.values()) and shares["not attributed"] < 0.5
+        assert shares["convolutions"] > shares["other"] and shares["fused loops"] > 0
+        assert any("convolution" in name for name in top)  # the most self time: oneDNN's convolutions
     assert listing() == before  # the models directory is not touched
     with pytest.raises(SystemExit):
         compiled_graphs.main(["--models", models, "--model", "no-such-model"])

@@ -107,23 +107,15 @@ def test_routes_are_the_cheapest_and_a_node_attached_twice_costs_its_cheaper_app
     ready = (
         (graph._cube[:, 2] < REST_HEIGHT) & (opening < SPEC.open_gripper) & (graph._arm[:, 2] > SPEC.pregrasp_height)
     )
-    searches = 0  # routes checked
+    n, coo = graph.num_nodes, m.tocoo()
+    targets = np.asarray(graph.tree.query_ball_point(_world(goal, "cube_pos"), SPEC.goal_radius))
+    checked = 0  # routes of more than one node checked
     for k in np.flatnonzero(ready):
         start = graph.nodes[k].astype(np.float64)
         nodes, costs = graph._attach_start(start)
-        assert len(np.unique(nodes)) == len(nodes)
+        assert k in nodes and len(np.unique(nodes)) == len(nodes)
         assert costs[nodes == k] == pytest.approx(1.0)  # 0 away both ways: 1 step, not the two approaches' sum
-        try:
-            route = graph.route(start, goal)
-        except RouteError:
-            continue
-        # the route's cost in env steps before rounding, against one forward search from the start's nodes
-        path = route.nodes
-        edges = np.asarray(m[path[:-1], path[1:]]).ravel() if len(path) > 1 else np.zeros(0)
-        cost = costs[nodes == path[0]][0] + edges.sum()
-        n = graph.num_nodes
-        targets = np.asarray(graph.tree.query_ball_point(_world(goal, "cube_pos"), SPEC.goal_radius))
-        coo = m.tocoo()
+        # the reference: one forward search from the start's nodes (at their costs) to the goal's states
         full = coo_matrix(
             (
                 np.concatenate([coo.data, costs, np.zeros(len(targets))]),
@@ -134,11 +126,19 @@ def test_routes_are_the_cheapest_and_a_node_attached_twice_costs_its_cheaper_app
             ),
             shape=(n + 2, n + 2),
         ).tocsr()
-        assert cost == pytest.approx(dijkstra(full, indices=n)[n + 1], rel=1e-12)
-        searches += 1
-        if searches == 6:
+        best = dijkstra(full, indices=n)[n + 1]
+        if not np.isfinite(best):
+            with pytest.raises(RouteError) as error:
+                graph.route(start, goal)
+            assert error.value.field == "goal"  # the reference cannot route it either
+            continue
+        path = graph.route(start, goal).nodes  # the route's cost in env steps before rounding, against it
+        edges = np.asarray(m[path[:-1], path[1:]]).ravel() if len(path) > 1 else np.zeros(0)
+        assert costs[nodes == path[0]][0] + edges.sum() == pytest.approx(best, rel=1e-12)
+        checked += len(path) > 1
+        if checked == 6:
             break
-    assert searches == 6 and len(graph.trees) == 1  # one goal: one search kept, whatever the start
+    assert checked == 6 and len(graph.trees) == 1  # one goal: one search kept, whatever the start
 
 
 def test_a_saved_graph_loads_to_the_same_routes_and_refuses_another_state(play, tmp_path):

@@ -181,11 +181,13 @@ def test_replans_toward_one_goal_reuse_its_search(dense, monkeypatch):
     graph.route(START, np.array(second_goal.tolist()))  # the same goal given as another array object
     graph.route(pairs[6][0], second_goal)
     assert len(searches) == 2
-    graph.trees.capacity = 2  # keep two: the third goal pushes out the one used longest ago
-    graph.route(pairs[10][0], third_goal)
-    graph.route(pairs[0][0], first_goal)
-    assert len(searches) == 4
-    graph.route(pairs[11][0], third_goal)
+    graph.trees.capacity = 2  # keep two: a third goal pushes out the one used longest ago
+    graph.route(pairs[1][0], first_goal)  # kept: no search, and now the first goal is the one used last
+    assert len(searches) == 2
+    graph.route(pairs[10][0], third_goal)  # in goes the third, out the second (FIFO would drop the first)
+    graph.route(pairs[2][0], first_goal)
+    assert len(searches) == 3
+    graph.route(pairs[7][0], second_goal)  # dropped, so searched again
     assert len(searches) == 4 and len(graph.trees) == 2
     monkeypatch.setattr(routes, "dijkstra", real)
     fresh = fresh_copy(dense)
@@ -193,6 +195,20 @@ def test_replans_toward_one_goal_reuse_its_search(dense, monkeypatch):
         again = fresh.route(start, goal)
         np.testing.assert_array_equal(again.nodes, route.nodes)
         np.testing.assert_array_equal(again.cost, route.cost)
+
+
+def test_goal_trees_follow_edges_in_their_direction():
+    # 0 -> 1 -> 2 -> 3 one way, and a dearer way back 3 -> 0; the goal is reached from node 3 (cost 0.5)
+    rows, cols, costs = np.array([0, 1, 2, 3]), np.array([1, 2, 3, 0]), np.array([1.0, 2.0, 3.0, 10.0])
+    trees = routes.GoalTrees(coo_matrix((costs, (rows, cols)), shape=(4, 4)).tocsr())
+    to_goal, successor = trees.toward("goal", np.array([3]), np.array([0.5]))
+    np.testing.assert_allclose(to_goal[:4], [6.5, 5.5, 3.5, 0.5])  # with the arrows, never 3 -> 0 backwards
+    np.testing.assert_array_equal(routes.follow(successor, 0), [0, 1, 2, 3])
+    np.testing.assert_array_equal(routes.follow(successor, 2), [2, 3])
+    lone = routes.GoalTrees(coo_matrix(([1.0], ([0], [1])), shape=(3, 3)).tocsr())  # node 2 has no edge at all
+    to_goal, successor = lone.toward("goal", np.array([1]), np.array([0.0]))
+    assert to_goal[0] == 1.0 and to_goal[1] == 0.0 and np.isinf(to_goal[2]) and successor[2] < 0
+    assert not to_goal.flags.writeable and not successor.flags.writeable  # shared by every caller
 
 
 def test_routes_from_several_threads_match_routes_found_one_by_one(dense):
