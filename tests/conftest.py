@@ -5,8 +5,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from compdiffuser.checkpoint import write_model_dir
 from compdiffuser.networks import (
@@ -86,3 +89,25 @@ def model_dir(tmp_path: Path) -> Path:
 @pytest.fixture
 def monolithic_dir(tmp_path: Path) -> Path:
     return build_model_dir(tmp_path, name="tiny-dd", architecture="monolithic")
+
+
+def forward_route(graph, start: np.ndarray, goal: np.ndarray) -> tuple[float, list[int]]:
+    """The route's cost and nodes from one Dijkstra search from the start, over the graph with the start and the
+    goal added as two nodes linked to their nearest nodes (what routes were before the goal's tree was kept)."""
+    spec, n = graph.spec, graph.num_nodes
+    links = []
+    for point in (start, goal):
+        distances, indices = graph.tree.query(point, k=spec.attach_neighbours)
+        keep = distances <= spec.attach_radius
+        links.append((indices[keep], distances[keep] / spec.link_speed + 1.0))
+    (s_idx, s_cost), (g_idx, g_cost) = links
+    m = graph.matrix.tocoo()
+    rows = np.concatenate([m.row, np.full(len(s_idx), n), g_idx])
+    cols = np.concatenate([m.col, s_idx, np.full(len(g_idx), n + 1)])
+    full = coo_matrix((np.concatenate([m.data, s_cost, g_cost]), (rows, cols)), shape=(n + 2, n + 2)).tocsr()
+    distances, previous = dijkstra(full, indices=n, return_predecessors=True)
+    path, node = [], int(previous[n + 1])
+    while node != n:
+        path.append(node)
+        node = int(previous[node])
+    return float(distances[n + 1]), path[::-1]

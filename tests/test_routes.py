@@ -12,8 +12,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 import torch
+from conftest import forward_route
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from compdiffuser import data, routes
 from compdiffuser.build_routes import build_for_model
@@ -124,23 +124,6 @@ def fresh_copy(graph: RouteGraph) -> RouteGraph:
     return RouteGraph(graph.nodes, m.indptr, m.indices, m.data, graph.spec)
 
 
-def one_forward_search(graph: RouteGraph, start: np.ndarray, goal: np.ndarray) -> float:
-    """The reference: the route's cost from one Dijkstra search from the start over the graph with the start
-    and the goal added as two nodes, each linked to its nearest nodes within the attach radius."""
-    spec, n = graph.spec, graph.num_nodes
-    links = []
-    for point in (start, goal):
-        distances, indices = graph.tree.query(point, k=spec.attach_neighbours)
-        keep = distances <= spec.attach_radius
-        links.append((indices[keep], distances[keep] / spec.link_speed + 1.0))
-    (s_idx, s_cost), (g_idx, g_cost) = links
-    m = graph.matrix.tocoo()
-    rows = np.concatenate([m.row, np.full(len(s_idx), n), g_idx])
-    cols = np.concatenate([m.col, s_idx, np.full(len(g_idx), n + 1)])
-    full = coo_matrix((np.concatenate([m.data, s_cost, g_cost]), (rows, cols)), shape=(n + 2, n + 2)).tocsr()
-    return float(dijkstra(full, indices=n)[n + 1])
-
-
 def problems_toward(graph: RouteGraph, goals: int, starts: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """``starts`` starts near random nodes for each of ``goals`` goals near random nodes, more than a link apart."""
     rng = np.random.default_rng(seed)
@@ -160,7 +143,7 @@ def test_routes_are_shortest_and_their_costs_add_up_along_the_edges(dense):
     graph = fresh_copy(dense)
     for start, goal in problems_toward(graph, goals=4, starts=10, seed=3):  # the later starts reuse a goal's tree
         route = graph.route(start, goal)
-        assert route.total_cost == pytest.approx(one_forward_search(graph, start, goal), rel=1e-12)
+        assert route.total_cost == pytest.approx(forward_route(graph, start, goal)[0], rel=1e-12)
         nodes, speed = route.nodes, graph.spec.link_speed
         steps = np.diff(route.cost)
         assert steps[0] == pytest.approx(np.linalg.norm(graph.nodes[nodes[0]] - start) / speed + 1.0)

@@ -11,8 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import dijkstra
+from conftest import forward_route
 
 from compdiffuser.checkpoint import find_model_dirs, read_manifest
 from compdiffuser.mazes import get_maze
@@ -88,28 +87,6 @@ def test_a_shipped_route_graph_never_links_through_a_wall(directory: Path):
     assert depth[~links].max() < 0.1
     size = (directory / "routes.safetensors").stat().st_size
     assert size < 8e6, f"routes.safetensors is {size / 1e6:.1f} MB; keep the graph a few MB"
-
-
-def forward_route(graph, start: np.ndarray, goal: np.ndarray) -> tuple[float, list[int]]:
-    """The route's cost and nodes from one Dijkstra search from the start, over the graph with the start and the
-    goal added as two nodes linked to their nearest nodes (what routes were before the goal's tree was kept)."""
-    spec, n = graph.spec, graph.num_nodes
-    links = []
-    for point in (start, goal):
-        distances, indices = graph.tree.query(point, k=spec.attach_neighbours)
-        keep = distances <= spec.attach_radius
-        links.append((indices[keep], distances[keep] / spec.link_speed + 1.0))
-    (s_idx, s_cost), (g_idx, g_cost) = links
-    m = graph.matrix.tocoo()
-    rows = np.concatenate([m.row, np.full(len(s_idx), n), g_idx])
-    cols = np.concatenate([m.col, s_idx, np.full(len(g_idx), n + 1)])
-    full = coo_matrix((np.concatenate([m.data, s_cost, g_cost]), (rows, cols)), shape=(n + 2, n + 2)).tocsr()
-    distances, previous = dijkstra(full, indices=n, return_predecessors=True)
-    path, node = [], int(previous[n + 1])
-    while node != n:
-        path.append(node)
-        node = int(previous[node])
-    return float(distances[n + 1]), path[::-1]
 
 
 @pytest.mark.parametrize("directory", ROUTED_MAZES)
