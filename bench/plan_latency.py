@@ -165,12 +165,9 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
     diffusion plan; a route-direct default does no denoising), and for 8 default plans in one pass; eager
     trunks against the model's ahead-of-time compiled build (compdiffuser.compiled) where it has one for this
     machine, interleaved. Every other shortcut is on in both."""
-    device = planners[0].device if planners else "cpu"
-    peak = matmul_peak(device=str(device))  # a GPU run's utilisation is against the GPU's peak
-    report["matmul_peak_flops"] = peak
-    print(f"\n{machine_line(peak, str(device))}")
+    device = planners[0].device if planners else "cpu"  # a GPU run's utilisation is against the GPU's peak
     print(
-        "utilisation of the composed plans (route off, the model's candidates and steps; 8 batched: one pass), "
+        "\nutilisation of the composed plans (route off, the model's candidates and steps; 8 batched: one pass), "
         "eager trunks and the compiled build (python -m compdiffuser.compiled build), interleaved"
     )
     print(
@@ -402,7 +399,10 @@ def main(argv: list[str] | None = None) -> int:
     planners = [Planner.load(v[-1], device=args.device) for v in find_model_dirs(args.models).values()]
     if not planners:
         raise SystemExit(f"no models under {args.models}/")
-    report: dict = {"threads": threads, "repeats": args.repeats, "models": {}}
+    device = str(planners[0].device)
+    peak = matmul_peak(device=device)
+    report: dict = {"threads": threads, "repeats": args.repeats, "matmul_peak_flops": peak, "models": {}}
+    print(machine_line(peak, device))  # first, as in every benchmark's output: figures from two machines compare
     print(f"plan latency on {threads} CPU threads, medians of {args.repeats} interleaved repetitions")
 
     for planner in planners:

@@ -79,11 +79,13 @@ def test_plan_latency_runs(tmp_path):
     assert report["models"]["tiny"]["compiled_build"] is None  # no build here: both columns eager
 
 
-def test_plan_latency_runs_only_the_sections_asked_for(tmp_path):
+def test_plan_latency_runs_only_the_sections_asked_for(tmp_path, capsys):
     build_model_dir(tmp_path / "models")
     out = tmp_path / "latency.json"
     args = ["--models", str(tmp_path / "models"), "--repeats", "1", "--sections", "map-aware", "--json", str(out)]
     assert plan_latency.main(args) == 0
+    assert capsys.readouterr().out.startswith("machine: fp32 matmul peak")  # first, whatever the sections
+    assert json.loads(out.read_text())["matmul_peak_flops"] > 0
     tiny = json.loads(out.read_text())["models"]["tiny"]
     assert "map_aware" in tiny
     assert not tiny["chunks"] and "shortcuts" not in tiny and "utilisation" not in tiny
