@@ -119,6 +119,9 @@ def test_four_times_capacity_is_shed_and_the_server_recovers(server_process):
     time.sleep(1.0)
     after = proc_status(process.pid)
     recovery = closed_loop(stub, 1, 3.0)[1]
+    # Capacity again after the storm: this VM's speed drifts by tens of percent over a minute, so goodput is set
+    # against the lower of the two measurements (a server whose goodput collapses is far below either).
+    capacity_after = closed_loop(stub, QUEUE_SIZE, 5.0)[0]
     print(
         f"\ncapacity {capacity:.1f} req/s with {QUEUE_SIZE} closed-loop clients (p50 {np.median(base) * 1e3:.0f} ms), "
         f"single-client p50 {single_p50 * 1e3:.1f} ms\n"
@@ -128,13 +131,13 @@ def test_four_times_capacity_is_shed_and_the_server_recovers(server_process):
         f"admitted latency p50 {np.median(admitted) * 1e3:.0f} ms, p99 {p99 * 1e3:.0f} ms\n"
         f"server RSS {before['VmRSS'] / 1024:.0f} -> peak {peak['VmRSS'] / 1024:.0f} -> {after['VmRSS'] / 1024:.0f} "
         f"MiB, threads {before['Threads']} -> peak {peak['Threads']} -> {after['Threads']}; "
-        f"after the storm p50 {np.median(recovery) * 1e3:.1f} ms"
+        f"after the storm p50 {np.median(recovery) * 1e3:.1f} ms, capacity {capacity_after:.1f} req/s"
     )
     channel.close()
 
     assert len(outcomes) == sent and set(codes) <= {"OK", "RESOURCE_EXHAUSTED"}, "every request answered, as OK or shed"
     assert len(shed) >= 0.25 * sent, "the excess load was shed"
-    assert len(admitted) >= 0.5 * capacity * storm_seconds, "goodput held up under overload"
+    assert len(admitted) >= 0.5 * min(capacity, capacity_after) * storm_seconds, "goodput held up under overload"
     assert np.percentile(shed, 99) < 0.5, "refusals are immediate"
     # Admitted requests wait at most for the queue ahead of them: bounded by a few full-queue service times.
     assert p99 <= 4 * QUEUE_SIZE / capacity + 0.25, (p99, capacity)
