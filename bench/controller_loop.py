@@ -288,9 +288,8 @@ def main(argv: list[str] | None = None) -> int:
             clients = [PlannerClient(s.target, model=planner.name, timeout=300, retries=0) for s in servers]
             try:
                 for plan_name in args.plans:
-                    row = measure(
-                        planner, clients[0], PLANS[plan_name], args.cycles, args.steps, args.block, *clients[1:]
-                    )
+                    second = clients[1] if len(clients) > 1 else None
+                    row = measure(planner, clients[0], PLANS[plan_name], args.cycles, args.steps, args.block, second)
                     report["rows"].append({"model": planner.name, "plan": plan_name, **row})
                     print(
                         f"{planner.name:<25} {plan_name:<9} {row['in_process_plan_p50_s']:>11.4f} "

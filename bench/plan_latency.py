@@ -114,7 +114,7 @@ class NewGoal:
 
     def plan(self, *args, **kwargs):
         if self.planner.routes is not None:  # a model without a graph has no search to repeat
-            self.planner.routes.forget_goals()
+            self.planner.routes.trees.clear()
         return self.planner.plan(*args, **kwargs)
 
 
@@ -165,7 +165,7 @@ def flops_section(planners: list[Planner], report: dict, repeats: int) -> None:
     diffusion plan; a route-direct default does no denoising), and for 8 default plans in one pass; eager
     trunks against the model's ahead-of-time compiled build (compdiffuser.compiled) where it has one for this
     machine, interleaved. Every other shortcut is on in both."""
-    device = planners[0].device if planners else "cpu"  # a GPU run's utilisation is against the GPU's peak
+    device = planners[0].device  # a GPU run's utilisation is against the GPU's peak
     print(
         "\nutilisation of the composed plans (route off, the model's candidates and steps; 8 batched: one pass), "
         "eager trunks and the compiled build (python -m compdiffuser.compiled build), interleaved"

@@ -172,10 +172,6 @@ class ManipulationGraph:
         nodes, first = np.unique(ready[order], return_index=True)
         return nodes, approach[order][first]
 
-    def forget_goals(self) -> None:
-        """Drop the kept goal trees: the next route to any goal searches again (what a first plan costs)."""
-        self.trees.clear()
-
     def _close(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         point = features(state[None], self.columns, self.spec)[0]
         distance, index = self._full_tree.query(

@@ -223,10 +223,6 @@ class RouteGraph:
         cost = np.concatenate([[0.0], total - to_goal[path], [total]])
         return GraphRoute(points, cost, path)
 
-    def forget_goals(self) -> None:
-        """Drop the kept goal trees: the next route to any goal searches again (what a first plan costs)."""
-        self.trees.clear()
-
     # ------------------------------------------------------------------ storage
     def save(self, path: Path) -> None:
         write_graph_file(path, ROUTES_FORMAT, self.nodes, self.matrix, spec=json.dumps(self.spec.__dict__))

@@ -466,7 +466,7 @@ def test_a_replan_reuses_the_goal_search_and_the_bench_can_make_every_plan_a_fir
     searches = []
     real = routes.dijkstra
     monkeypatch.setattr(routes, "dijkstra", lambda *a, **k: searches.append(1) or real(*a, **k))
-    routed.routes.forget_goals()
+    routed.routes.trees.clear()
     plans = [routed.plan(start, GOAL, route="direct", seed=0) for start in (START, np.asarray(START) + 0.2)]
     assert len(searches) == 1
     again = [NewGoal(routed).plan(start, GOAL, route="direct", seed=0) for start in (START, np.asarray(START) + 0.2)]
