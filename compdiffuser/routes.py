@@ -98,14 +98,16 @@ class GoalTrees:
     """Shortest-route trees toward goals over a graph's reversed edges, kept for the last ``capacity`` goals
     (a controller replans toward one goal from many starts; each tree is a float64 and an int32 per node), the
     one used longest ago dropped first. Safe to share between threads (the server searches on several handler
-    threads); two threads asking for one new goal at once may both search it (the same tree). The trees
-    are read-only arrays shared by every caller."""
+    threads): callers asking for one new goal at once wait for the first one's search instead of each running
+    their own (eight robots sent to one goal cost one search, not eight). The trees are read-only arrays shared
+    by every caller."""
 
     def __init__(self, matrix: csr_matrix, capacity: int = GOAL_TREES):
         self.reversed = matrix.transpose().tocsr()  # edge u -> v as v -> u: one search from the goal
         self.capacity = capacity
         self._trees: OrderedDict[Hashable, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._lock = threading.Lock()
+        self._searching: dict[Hashable, threading.Event] = {}  # goals being searched now, set when done
 
     def __len__(self) -> int:
         return len(self._trees)
@@ -119,12 +121,35 @@ class GoalTrees:
         to it and its next node on that route (the goal itself: index N; -9999 where none leads there). The key
         must name all that ``ends`` and ``end_costs`` follow from (the goal and the settings that attach it).
         The goal joins the reversed graph as one extra node: a row appended to the CSR arrays (the other rows
-        are untouched, so nothing is re-sorted), searched once and kept."""
-        with self._lock:
-            tree = self._trees.get(key)
-            if tree is not None:
+        are untouched, so nothing is re-sorted), searched once and kept. A caller who asks while another
+        searches the same key waits for that search and takes its tree."""
+        while True:
+            with self._lock:
+                tree = self._trees.get(key)
+                if tree is not None:
+                    self._trees.move_to_end(key)
+                    return tree
+                running = self._searching.get(key)
+                if running is None:
+                    done = self._searching[key] = threading.Event()
+                    break
+            # Another caller is searching this goal: wait for its tree, then look again (it may have failed, or
+            # been evicted already by other goals; then this caller searches, as the first one).
+            running.wait()
+        try:
+            tree = self._search(ends, end_costs)
+            with self._lock:
+                self._trees[key] = tree
                 self._trees.move_to_end(key)
-                return tree
+                while len(self._trees) > self.capacity:
+                    self._trees.popitem(last=False)
+        finally:
+            with self._lock:
+                del self._searching[key]
+            done.set()
+        return tree
+
+    def _search(self, ends: np.ndarray, end_costs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         base = self.reversed
         n = base.shape[0]
         order = np.argsort(ends, kind="stable")
@@ -139,11 +164,6 @@ class GoalTrees:
         tree = dijkstra(graph, directed=True, indices=n, return_predecessors=True)
         for array in tree:
             array.setflags(write=False)
-        with self._lock:  # two threads may have searched for one new goal: either tree is the same
-            self._trees[key] = tree
-            self._trees.move_to_end(key)
-            while len(self._trees) > self.capacity:
-                self._trees.popitem(last=False)
         return tree
 
 

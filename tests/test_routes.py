@@ -7,6 +7,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -192,6 +194,54 @@ def test_goal_trees_follow_edges_in_their_direction():
     to_goal, successor = lone.toward("goal", np.array([1]), np.array([0.0]))
     assert to_goal[0] == 1.0 and to_goal[1] == 0.0 and np.isinf(to_goal[2]) and successor[2] < 0
     assert not to_goal.flags.writeable and not successor.flags.writeable  # shared by every caller
+
+
+def test_callers_of_one_new_goal_at_once_share_one_search(monkeypatch):
+    # 0 -> 1 -> 2 one way; eight threads ask for one goal while the first search is held open
+    trees = routes.GoalTrees(coo_matrix(([1.0, 2.0], ([0, 1], [1, 2])), shape=(3, 3)).tocsr())
+    real, calls, release = routes.dijkstra, [], threading.Event()
+
+    def held(*args, **kwargs):
+        calls.append(threading.get_ident())
+        assert release.wait(10.0)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(routes, "dijkstra", held)
+    with ThreadPoolExecutor(8) as pool:
+        asked = [pool.submit(trees.toward, "goal", np.array([2]), np.array([0.5])) for _ in range(8)]
+        deadline = time.monotonic() + 10.0
+        while not calls and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)  # the other seven are in toward by now, waiting rather than searching
+        assert len(calls) == 1
+        release.set()
+        found = [future.result(timeout=10.0) for future in asked]
+    assert len(calls) == 1 and all(tree is found[0] for tree in found)  # one search, one shared tree
+    np.testing.assert_allclose(found[0][0][:3], [3.5, 2.5, 0.5])
+    assert not trees._searching  # nothing left marked as searching
+
+
+def test_a_failed_search_lets_the_waiting_callers_search_again(monkeypatch):
+    trees = routes.GoalTrees(coo_matrix(([1.0], ([0], [1])), shape=(2, 2)).tocsr())
+    real, calls, release = routes.dijkstra, [], threading.Event()
+
+    def first_fails(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            assert release.wait(10.0)
+            raise MemoryError("the first search ran out of memory")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(routes, "dijkstra", first_fails)
+    with ThreadPoolExecutor(4) as pool:
+        asked = [pool.submit(trees.toward, "goal", np.array([1]), np.array([0.0])) for _ in range(4)]
+        time.sleep(0.2)
+        release.set()
+        outcomes = [future.exception(timeout=10.0) for future in asked]
+    failed = [error for error in outcomes if error is not None]
+    assert len(failed) == 1 and isinstance(failed[0], MemoryError)  # only the caller whose search failed
+    assert len(calls) == 2  # one waiter searched again; the other two took its tree
+    assert len(trees) == 1 and not trees._searching
 
 
 def test_routes_from_several_threads_match_routes_found_one_by_one(dense):
