@@ -16,7 +16,10 @@ Each row gives the plan call's p50 in process and served and their ratio (target
 call's parts from the server's own timings (queue, compute) and what is left for the transport and the
 two conversions, and the whole cycle's p50; under it, the same p50s over each episode's first plan and over
 the replans after it (toward the same goal: a route graph keeps the goal's search tree, so a routed
-replan skips the search). The first line is the machine: its fp32 matmul peak on the
+replan skips the search). Beside them, unless ``--no-floor``, the floor of a served call: a bare grpcio
+server (``bench.echo_server``, its own process) answering with a reply of the served plan's size, called in
+the same turns after the same MuJoCo steps; what the served plan costs beyond the in-process one and that floor
+is our server's and client's own. The first line is the machine: its fp32 matmul peak on the
 threads the planner uses, so that figures from two machines can be compared.
 """
 
@@ -31,12 +34,14 @@ import numpy as np
 import torch
 
 from bench import write_report
+from bench.echo_server import EchoServer
 from client.client import PlannerClient
 from client.episodes import P_GAIN, densify
 from compdiffuser.checkpoint import find_model_dirs, read_manifest
 from compdiffuser.mazes import get_maze, make_env
 from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
+from compdiffuser_api.convert import plan_response
 from server.launch import ServerProcess
 
 BLOCK = 1  # cycles per side before switching (the machine drifts over seconds: BENCHMARKS.md)
@@ -101,12 +106,32 @@ def measure(
     steps: int,
     block: int = BLOCK,
     compared: PlannerClient | None = None,
+    floor: EchoServer | None = None,
 ) -> dict:
     """The loop in process and against ``client``'s server (and ``compared``'s, a second server started
-    differently, when given), the sides taking turns ``block`` cycles at a time."""
-    sides = {"in_process": planner.plan, "served": client.plan}
+    differently, when given), the sides taking turns ``block`` cycles at a time. With ``floor``, a fourth side
+    makes the same MuJoCo steps (following the last served plan) and then one call to the echo server for a
+    reply of the served plan's size (the warm-up's response, encoded as the server does)."""
+    last_served: list = []
+
+    def served(start, goal, **kwargs):
+        result = client.plan(start, goal, **kwargs)
+        last_served[:] = [result]
+        return result
+
+    sides = {"in_process": planner.plan, "served": served}
     if compared is not None:
         sides["compared"] = compared.plan
+    reply = {}
+    if floor is not None:
+
+        def echo(start, goal, **kwargs):
+            if "bytes" not in reply:  # the warm-up cycle (not counted) sizes the reply once
+                reply["bytes"] = plan_response(last_served[0], "", 0.0, 0.0, 1).ByteSize()
+            floor.call(reply["bytes"])
+            return last_served[0]
+
+        sides["floor"] = echo  # after "served" in the turns, so that a served plan exists when it first runs
     rows = {side: {"plan_s": [], "cycle_s": [], "queue_s": [], "compute_s": [], "first": []} for side in sides}
     controllers = {side: Controller(planner.manifest.data.maze, seed=1000) for side in sides}
     try:
@@ -139,8 +164,34 @@ def measure(
     }
     if compared is not None:
         row["compared"] = served_summary(rows, "compared")
+    if floor is not None:
+        row.update(floor_summary(row, rows["floor"]["plan_s"], reply["bytes"]))
     row["samples"] = rows
     return row
+
+
+def floor_summary(row: dict, floor_s: list[float], reply_bytes: int) -> dict:
+    """The echo call's p50 and what the served plans cost beyond the in-process ones and that floor (all
+    plans, and each subset that has plans on both sides)."""
+    floor = statistics.median(floor_s)
+    beyond = {"served_beyond_floor_p50_s": row["served_plan_p50_s"] - row["in_process_plan_p50_s"] - floor}
+    for kind in SUBSETS:
+        if row[kind + "_n"]:
+            beyond[kind + "_beyond_floor_p50_s"] = row[kind + "_served_extra_p50_s"] - floor
+    return {"floor_p50_s": floor, "floor_reply_bytes": reply_bytes, **beyond}
+
+
+def floor_line(row: dict) -> str:
+    parts = [f"all {row['served_beyond_floor_p50_s'] * 1e3:.1f} ms"]
+    parts += [
+        f"{kind.replace('_', ' ')} {row[kind + '_beyond_floor_p50_s'] * 1e3:.1f} ms"
+        for kind in SUBSETS
+        if kind + "_beyond_floor_p50_s" in row
+    ]
+    return (
+        f"gRPC floor (bare echo, {row['floor_reply_bytes']:,} B reply): p50 {row['floor_p50_s'] * 1e3:.2f} ms; "
+        f"served - in process - floor: {', '.join(parts)}"
+    )
 
 
 SUBSETS = {"first_plans": True, "replans": False}  # an episode's first plan; the plans after it (same goal)
@@ -249,6 +300,12 @@ def main(argv: list[str] | None = None) -> int:
         help="also start a second server with these environment variables and run its side in the same "
         "turns (e.g. GOMP_SPINCOUNT=100000: a shorter OpenMP spin than libgomp's 300,000)",
     )
+    parser.add_argument(
+        "--floor",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="time a bare grpcio echo (bench.echo_server) in the same turns: the floor of a served call",
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     torch.set_num_threads(available_cpus())
@@ -268,10 +325,14 @@ def main(argv: list[str] | None = None) -> int:
         "cycles": args.cycles,
         "block": args.block,
         "compare_server_env": compare_env,
+        "floor": args.floor,
         "rows": [],
     }
     servers: list[ServerProcess] = []  # every one started is stopped below, whatever fails after it
+    echo = EchoServer() if args.floor else None
     try:
+        if echo is not None:
+            echo.start()
         servers.append(ServerProcess(args.models, "--device", args.device, metrics_port=None).start(wait=False))
         if compare_env is not None:
             compared = ServerProcess(args.models, "--device", args.device, metrics_port=None, env=compare_env)
@@ -289,7 +350,9 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 for plan_name in args.plans:
                     second = clients[1] if len(clients) > 1 else None
-                    row = measure(planner, clients[0], PLANS[plan_name], args.cycles, args.steps, args.block, second)
+                    row = measure(
+                        planner, clients[0], PLANS[plan_name], args.cycles, args.steps, args.block, second, echo
+                    )
                     report["rows"].append({"model": planner.name, "plan": plan_name, **row})
                     print(
                         f"{planner.name:<25} {plan_name:<9} {row['in_process_plan_p50_s']:>11.4f} "
@@ -300,6 +363,8 @@ def main(argv: list[str] | None = None) -> int:
                         flush=True,
                     )
                     print("    " + subsets_line(row), flush=True)
+                    if echo is not None:
+                        print("    " + floor_line(row), flush=True)
                     if "compared" in row:
                         other = row["compared"]
                         print(
@@ -313,6 +378,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for server in servers:
             server.stop()
+        if echo is not None:
+            echo.stop()
     composed = [r for r in report["rows"] if r["plan"] == "composed"] or report["rows"]
     worst = max(composed, key=lambda r: r["ratio"])
     print(

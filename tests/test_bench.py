@@ -151,8 +151,31 @@ def test_controller_loop_runs_real_episodes(tmp_path):
     assert report["compare_server_env"] == {"GOMP_SPINCOUNT": "300000"}
     assert len(row["samples"]["compared"]["plan_s"]) == 2 and row["compared"]["ratio"] > 0
     assert row["compared"]["replans_n"] == 2
+    # the floor: a bare echo of the served plan's encoded size, in the same turns, and what is beyond it
+    assert report["floor"] and len(row["samples"]["floor"]["plan_s"]) == 2 and row["floor_p50_s"] > 0
+    assert row["floor_reply_bytes"] > 100  # a trajectory, actions and chunks of floats, not an empty message
+    extra = row["served_plan_p50_s"] - row["in_process_plan_p50_s"] - row["floor_p50_s"]
+    assert row["served_beyond_floor_p50_s"] == pytest.approx(extra)
+    assert row["replans_beyond_floor_p50_s"] == pytest.approx(row["replans_served_extra_p50_s"] - row["floor_p50_s"])
     with pytest.raises(SystemExit, match="NAME=VALUE, got 'GOMP_SPINCOUNT'"):
         controller_loop.parse_env(["GOMP_SPINCOUNT"])
+
+
+def test_the_echo_server_replies_with_the_size_asked_and_refuses_anything_else():
+    import grpc
+
+    from bench.echo_server import METHOD, EchoServer
+
+    with EchoServer() as echo:
+        assert echo.call(0) == 0 and echo.call(3000) == 3000
+        raw = echo.channel.unary_unary(METHOD)
+        for bad, said in ((b"three", "decimal byte count, got b'three'"), (b"-1", "in 0..67108864, got -1")):
+            with pytest.raises(grpc.RpcError) as caught:
+                raw(bad, timeout=10)
+            assert caught.value.code() == grpc.StatusCode.INVALID_ARGUMENT and said in caught.value.details()
+        assert echo.call(5) == 5  # still serving after the refusals
+        process = echo.process
+    assert process.poll() is not None  # stopped on leaving the block
 
 
 def test_soak_runs_mixed_traffic_and_reloads_halfway(tmp_path, capsys):
