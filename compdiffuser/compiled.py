@@ -488,7 +488,9 @@ def attach(denoiser: nn.Module, directory: Path, weights_sha256: str, mode: str)
             _rebuild_hint(directory),
             GRAPH_REVISION,
         )
-    return Build(found, record, "")
+    build = Build(found, record, "")
+    denoiser.compiled_build = build  # what a Planner made around this denoiser reports (Planner.compiled)
+    return build
 
 
 def _load_packages(denoiser: nn.Module, found: Path, record: dict) -> dict[str, Callable]:

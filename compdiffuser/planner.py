@@ -185,7 +185,10 @@ class Planner:
         # the dataset's waypoint graph, if the model directory has one (a manipulation graph for cube models)
         self.routes: RouteGraph | ManipulationGraph | None = None
         self._numpy_invdyn: NumpyInverseDynamics | None = None  # made on the first Act
-        self.compiled = CompiledBuild(None, None, "not loaded from a directory")  # the trunks' compiled build
+        # The trunks' compiled build: the one a denoiser was given before (another planner's), else none yet.
+        self.compiled = getattr(denoiser, "compiled_build", None) or CompiledBuild(
+            None, None, "not loaded from a directory"
+        )
 
     # ---------------------------------------------------------------- loading
     @classmethod

@@ -96,14 +96,19 @@ class Trainer:
         progress: bool = True,
         config_text: str | None = None,
         parallel: DataParallel | None = None,
-        device: str = "cpu",
+        device: str | None = None,
     ):
         """``device``: where the networks train (``cpu``, ``cuda``, ``cuda:N``, ``auto``; under torchrun each
         process takes its local rank's GPU, ``compdiffuser.distributed.device_for``). Batches, noise and
         conditions are drawn on the CPU from the same generators whatever the device, and checkpoints and
-        exports hold CPU tensors, so a run can be resumed or served on either. An explicit ``parallel``
-        brings its own device."""
-        self.parallel = DataParallel.from_environment(device) if parallel is None else parallel
+        exports hold CPU tensors, so a run can be resumed or served on either. Default: ``cpu``. An explicit
+        ``parallel`` brings its own device, so giving ``device`` too is refused (one of them would be ignored)."""
+        if parallel is not None and device is not None:
+            raise ValueError(
+                f"Trainer: expected either device or parallel, got both (device={device!r}, and a parallel on "
+                f"{parallel.device}); a DataParallel brings its own device: DataParallel.from_environment(device)"
+            )
+        self.parallel = DataParallel.from_environment(device or "cpu") if parallel is None else parallel
         self.device = self.parallel.device
         self.config, self.run_dir, self.progress = config, run_dir, progress and self.parallel.is_main
         self.config_text = config_text  # the TOML as written, exported beside the model

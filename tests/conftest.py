@@ -21,7 +21,18 @@ from compdiffuser.networks import (
     MonolithicDenoiser,
 )
 
-torch.set_num_threads(int(os.environ.get("COMPDIFFUSER_TEST_THREADS", "2")))
+TEST_THREADS = int(os.environ.get("COMPDIFFUSER_TEST_THREADS", "2"))
+torch.set_num_threads(TEST_THREADS)
+
+
+@pytest.fixture(autouse=True)
+def _torch_threads_as_they_were():
+    """Every test starts on the suite's torch thread count: a Trainer sets the process's count (its
+    config's threads), and a compiled build made afterwards would otherwise be keyed to that count, which a
+    fresh process (a CLI the test runs) does not have."""
+    yield
+    if torch.get_num_threads() != TEST_THREADS:
+        torch.set_num_threads(TEST_THREADS)
 
 TINY_DENOISER = DenoiserConfig(
     base_dim=8,

@@ -98,6 +98,10 @@ def test_compiled_plans_are_eager_plans(built, mode):
     np.testing.assert_allclose(a.trajectory, b.trajectory, atol=PLAN_ATOL)
     np.testing.assert_allclose(a.candidate_scores, b.candidate_scores, rtol=1e-3, atol=1e-3)
     assert counters["unet"].calls > 0
+    if mode == "gsc":  # a planner made around the loaded one's denoiser runs (and says) the same build
+        again = Planner(fast.manifest, fast.denoiser, fast.invdyn)
+        assert again.compiled == fast.compiled and again.compiled.used
+        assert Planner(eager.manifest, eager.denoiser, eager.invdyn).compiled.reason == "not loaded from a directory"
     # GSC conditions on no overlap, so its encoders never run; the other modes use them
     assert (counters["start_encoder"].calls > 0) == (mode != "gsc")
 

@@ -222,6 +222,10 @@ def test_a_training_gpu_that_is_not_there_is_refused_before_any_work(dataset, tm
     assert not (tmp_path / "run").exists()
     with pytest.raises(ValueError, match="device: 'cuda:0' asked for"):
         train.Trainer(load_config(config), tmp_path / "lib", progress=False, device="cuda:0")
+    with pytest.raises(ValueError, match="expected either device or parallel, got both") as refused:
+        train.Trainer(load_config(config), tmp_path / "both", progress=False, device="cuda", parallel=DataParallel())
+    assert "device='cuda'" in str(refused.value) and "on cpu" in str(refused.value)  # what was given, both
+    assert not (tmp_path / "both").exists()
 
 
 def test_a_cpu_trainer_says_what_it_trained_on(dataset, tmp_path):
