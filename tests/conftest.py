@@ -34,6 +34,7 @@ def _torch_threads_as_they_were():
     if torch.get_num_threads() != TEST_THREADS:
         torch.set_num_threads(TEST_THREADS)
 
+
 TINY_DENOISER = DenoiserConfig(
     base_dim=8,
     dim_mults=(1, 2),
