@@ -182,8 +182,9 @@ def floor_summary(row: dict, floor_s: list[float], reply_bytes: int) -> dict:
 
 
 def floor_line(row: dict) -> str:
-    parts = [f"all {row['served_beyond_floor_p50_s'] * 1e3:.1f} ms"]
-    parts += [
+    """The floor and what is beyond it, per subset (a row's p50 over both subsets mixes two distributions,
+    a first plan's search and a replan's walk, so it is in the JSON only)."""
+    parts = [
         f"{kind.replace('_', ' ')} {row[kind + '_beyond_floor_p50_s'] * 1e3:.1f} ms"
         for kind in SUBSETS
         if kind + "_beyond_floor_p50_s" in row
