@@ -17,6 +17,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from concurrent import futures
 from pathlib import Path
 
@@ -62,6 +63,7 @@ class EchoServer:
         self._scratch = Path(tempfile.mkdtemp(prefix="compdiffuser-echo-"))
         self.process: subprocess.Popen | None = None
         self.channel: grpc.Channel | None = None
+        self.target = ""  # host:port once started
 
     def start(self, timeout: float = 60.0) -> EchoServer:
         ports = self._scratch / "ports.json"
@@ -72,13 +74,14 @@ class EchoServer:
         while not ports.exists():
             if self.process.poll() is not None:
                 tail = (self._scratch / "stderr.log").read_text(errors="replace")[-2000:]
+                self.stop()
                 raise RuntimeError(f"the echo server exited with code {self.process.returncode}: {tail}")
             if time.monotonic() > deadline:
                 self.stop()
                 raise TimeoutError(f"the echo server did not start within {timeout} s")
             time.sleep(0.02)
-        port = json.loads(ports.read_text())["port"]
-        self.channel = grpc.insecure_channel(f"{self.host}:{port}")
+        self.target = f"{self.host}:{json.loads(ports.read_text())['port']}"
+        self.channel = grpc.insecure_channel(self.target)
         self._call = self.channel.unary_unary(METHOD)
         grpc.channel_ready_future(self.channel).result(timeout=timeout)
         return self
@@ -107,6 +110,14 @@ class EchoServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def caller(target: str) -> tuple[grpc.Channel, Callable[[int], int]]:
+    """A channel of its own to an echo server (a connection per caller, as each ``PlannerClient`` has) and
+    a function making one round trip with a reply of the given size (returning the bytes received)."""
+    channel = grpc.insecure_channel(target)
+    method = channel.unary_unary(METHOD)
+    return channel, lambda size: len(method(str(int(size)).encode("ascii"), timeout=30.0))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,7 +10,10 @@ them (at 1 and 8 callers), the same plans in this process give the references: o
 plans per batched pass, the ceiling (what the network can do on these cores; batching cannot beat it).
 The last line is the headline: the served rate at 8 callers as a share of that ceiling (target ≥ 0.85),
 one caller's rate as a share of one in-process plan's (target ≥ 0.9), and whether p99 at 8 callers stays
-within 8 × the single-caller p50.
+within 8 × the single-caller p50. Unless ``--no-floor``, the same closed loops at 1 and 8 callers against a
+bare grpcio echo server (``bench.echo_server``) with replies of a plan's encoded size give the transport's own
+rate, and with it the best single-caller share a server that added nothing but that transport could reach
+(one plan's p50 over that p50 plus the echo's).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import numpy as np
 import torch
 
 from bench import write_report
+from bench.echo_server import EchoServer, caller
 from client.client import PlannerClient
 from compdiffuser.checkpoint import DataInfo, find_model_dirs
 from compdiffuser.mazes import get_maze
@@ -32,6 +36,7 @@ from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
 from compdiffuser.tasks import task_problem
 from compdiffuser.types import PlanOptions
+from compdiffuser_api.convert import plan_response
 from server.launch import ServerProcess
 
 
@@ -86,6 +91,48 @@ def closed_loop(
     }
 
 
+def echo_loop(target: str, reply_bytes: int, clients: int, seconds: float) -> dict:
+    """``clients`` threads, each with its own channel, calling the echo server back to back for ``seconds``
+    with ``reply_bytes`` replies: the transport's rate and latencies, in ``closed_loop``'s terms."""
+    latencies: list[float] = []
+    lock = threading.Lock()
+    stop_at = time.monotonic() + seconds
+
+    def client_loop() -> None:
+        channel, call = caller(target)
+        try:
+            call(reply_bytes)  # connect first (a PlannerClient's connection is made before its loop, too)
+            while time.monotonic() < stop_at:
+                began = time.perf_counter()
+                call(reply_bytes)
+                with lock:
+                    latencies.append(time.perf_counter() - began)
+        finally:
+            channel.close()
+
+    began = time.monotonic()
+    threads = [threading.Thread(target=client_loop) for _ in range(clients)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    elapsed = time.monotonic() - began
+    return {
+        "clients": clients,
+        "requests": len(latencies),
+        "requests_per_s": len(latencies) / elapsed,
+        "p50_s": statistics.median(latencies),
+        "p99_s": float(np.percentile(latencies, 99)),
+    }
+
+
+def reply_size(planner: Planner, plan: dict) -> int:
+    """The encoded size of a served plan's response for task 1 (no chunks, as the loops ask)."""
+    start, goal = task_problem(planner.manifest.data, 1)
+    result = planner.plan(start, goal, seed=0, return_chunks=False, **plan)
+    return plan_response(result, "", 0.0, 0.0, 1).ByteSize()
+
+
 PLANS = {"composed": {"route": "off"}, "default": {}}
 
 
@@ -128,6 +175,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clients", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     parser.add_argument("--ceiling-callers", type=int, default=8, help="the batched in-process pass's plans")
     parser.add_argument("--device", default="cpu", help="where the denoisers run: cpu, cuda, cuda:N, auto")
+    parser.add_argument(
+        "--floor",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also time a bare grpcio echo server at 1 and --ceiling-callers callers: the transport's own rate",
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     plan = PLANS[args.plan]
@@ -143,26 +196,36 @@ def main(argv: list[str] | None = None) -> int:
             args.models, "--max-batch-requests", "1", "--queue-size", "64", "--device", args.device, metrics_port=None
         ),
     }
-    for server in servers.values():
-        server.start()
     results: dict[str, list[dict]] = {name: [] for name in servers}
     k = args.ceiling_callers
     in_process: dict[int, dict] = {}
+    echo, floor, reply = EchoServer() if args.floor else None, {}, 0
     try:
+        for server in servers.values():
+            server.start()
+        if echo is not None:
+            echo.start()
+            reply = reply_size(planner, plan)
         for clients in args.clients:
             if clients in (1, k):  # the in-process reference, measured in turn with the servers
                 time.sleep(0.5)
                 in_process[clients] = in_process_rate(planner, plan, clients, args.seconds)
+                if echo is not None:
+                    time.sleep(0.5)
+                    floor[clients] = echo_loop(echo.target, reply, clients, args.seconds)
             for name, server in servers.items():
                 time.sleep(0.5)  # let the other server's idle threads settle
                 results[name].append(closed_loop(server.target, args.model, data, clients, args.seconds, plan))
-        if 1 not in in_process:
-            in_process[1] = in_process_rate(planner, plan, 1, args.seconds)
-        if k not in in_process:
-            in_process[k] = in_process_rate(planner, plan, k, args.seconds)
+        for n in (1, k):  # the references where --clients left them out
+            if n not in in_process:
+                in_process[n] = in_process_rate(planner, plan, n, args.seconds)
+            if echo is not None and n not in floor:
+                floor[n] = echo_loop(echo.target, reply, n, args.seconds)
     finally:
         for server in servers.values():
             server.stop()
+        if echo is not None:
+            echo.stop()
 
     print(machine_line(matmul_peak()))
     print(f"{args.model}, {args.plan} plan, closed loop for {args.seconds:.0f} s per point")
@@ -182,6 +245,21 @@ def main(argv: list[str] | None = None) -> int:
         f"{one['pass_p50_s']:.3f} s); {k} plans per pass {ceiling['plans_per_s']:.2f}/s (pass p50 "
         f"{ceiling['pass_p50_s']:.3f} s): the ceiling"
     )
+    best_single = None
+    if floor:
+        lone = floor.get(1)
+        parts = [
+            f"{n} caller{'s' * (n > 1)} {row['requests_per_s']:.0f}/s (p50 {row['p50_s'] * 1e3:.2f} ms)"
+            for n, row in sorted(floor.items())
+        ]
+        print(f"floor, a bare grpcio echo of {reply:,} B replies in turn with them: {'; '.join(parts)}")
+        if lone is not None:
+            best_single = one["pass_p50_s"] / (one["pass_p50_s"] + lone["p50_s"])
+            print(
+                f"    a server adding only that transport would serve 1 caller at most {best_single:.2f} x one "
+                f"in-process plan ({one['pass_p50_s'] * 1e3:.2f} ms / ({one['pass_p50_s'] * 1e3:.2f} + "
+                f"{lone['p50_s'] * 1e3:.2f}) ms)"
+            )
     on = results["batching on"]
     single = next((r for r in on if r["clients"] == 1), on[0])
     at_k = next((r for r in on if r["clients"] == k), on[-1])
@@ -205,6 +283,9 @@ def main(argv: list[str] | None = None) -> int:
             "in_process": {str(n): row for n, row in in_process.items()},
             "ceiling_ratio": ceiling_ratio,
             "single_ratio": single_ratio,
+            "floor": {str(n): row for n, row in floor.items()},
+            "floor_reply_bytes": reply,
+            "best_single_ratio_over_floor": best_single,
             **results,
         },
     )

@@ -118,6 +118,11 @@ def test_service_benchmarks_run(tmp_path, bench):
         assert report["batching on"][0]["requests"] > 0 and report["batching off"][1]["errors"] == 0
         assert report["in_process"]["2"]["problems"] == 2 and report["in_process"]["2"]["plans_per_s"] > 0
         assert report["ceiling_ratio"] > 0 and report["single_ratio"] > 0
+        # the transport's floor at 1 and 2 callers, with replies of a plan's size, and the bound it sets
+        assert set(report["floor"]) == {"1", "2"} and all(r["requests"] > 0 for r in report["floor"].values())
+        assert report["floor_reply_bytes"] > 100
+        one, echo = report["in_process"]["1"]["pass_p50_s"], report["floor"]["1"]["p50_s"]
+        assert report["best_single_ratio_over_floor"] == pytest.approx(one / (one + echo))
 
 
 def test_controller_loop_runs_real_episodes(tmp_path):
