@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import subprocess
 import time
 from pathlib import Path
 
@@ -12,6 +13,18 @@ from compdiffuser.runtime import matmul_peak
 
 PEAK_SAMPLE_S = 0.5
 """Seconds of each matmul-peak sample taken inside a bench's interleaved rounds (``sample_peak``)."""
+
+
+def stop_process(process: subprocess.Popen, timeout: float = 10.0) -> None:
+    """SIGTERM a bench's child process and wait for it; SIGKILL after ``timeout`` seconds."""
+    if process.poll() is not None:
+        return
+    process.terminate()
+    try:
+        process.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
 
 
 def write_report(path: Path | None, report: dict) -> None:

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import grpc
 
+from bench import stop_process
+
 METHOD = "/bench.Echo/Reply"
 MAX_REPLY = 64 << 20
 
@@ -94,13 +96,8 @@ class EchoServer:
         if self.channel is not None:
             self.channel.close()
             self.channel = None
-        if self.process is not None and self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
+        if self.process is not None:
+            stop_process(self.process)
         for path in self._scratch.glob("*"):
             path.unlink()
         self._scratch.rmdir()

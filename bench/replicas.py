@@ -20,6 +20,7 @@ from pathlib import Path
 
 from prometheus_client.parser import text_string_to_metric_families
 
+from bench import stop_process
 from server.launch import ServerProcess
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -124,9 +125,4 @@ class HAProxy:
         raise TimeoutError(f"haproxy never reached {expected} within {timeout} s (last: {self.states()})")
 
     def stop(self) -> None:
-        self.process.terminate()
-        try:
-            self.process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait()
+        stop_process(self.process)

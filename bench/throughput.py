@@ -74,17 +74,25 @@ def closed_loop(
                     latencies.append(time.perf_counter() - began)
                 seed += 1
 
+    elapsed = run_callers(client_loop, clients)
+    return {**loop_summary(latencies, clients, elapsed), "errors": len(errors)}
+
+
+def run_callers(loop, clients: int) -> float:
+    """``loop(i)`` on ``clients`` threads at once; the seconds until the last one returned."""
     began = time.monotonic()
-    threads = [threading.Thread(target=client_loop, args=(i,)) for i in range(clients)]
+    threads = [threading.Thread(target=loop, args=(i,)) for i in range(clients)]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
-    elapsed = time.monotonic() - began
+    return time.monotonic() - began
+
+
+def loop_summary(latencies: list[float], clients: int, elapsed: float) -> dict:
     return {
         "clients": clients,
         "requests": len(latencies),
-        "errors": len(errors),
         "requests_per_s": len(latencies) / elapsed,
         "p50_s": statistics.median(latencies) if latencies else float("nan"),
         "p99_s": float(np.percentile(latencies, 99)) if latencies else float("nan"),
@@ -98,7 +106,7 @@ def echo_loop(target: str, reply_bytes: int, clients: int, seconds: float) -> di
     lock = threading.Lock()
     stop_at = time.monotonic() + seconds
 
-    def client_loop() -> None:
+    def client_loop(index: int) -> None:
         channel, call = caller(target)
         try:
             call(reply_bytes)  # connect first (a PlannerClient's connection is made before its loop, too)
@@ -110,20 +118,7 @@ def echo_loop(target: str, reply_bytes: int, clients: int, seconds: float) -> di
         finally:
             channel.close()
 
-    began = time.monotonic()
-    threads = [threading.Thread(target=client_loop) for _ in range(clients)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    elapsed = time.monotonic() - began
-    return {
-        "clients": clients,
-        "requests": len(latencies),
-        "requests_per_s": len(latencies) / elapsed,
-        "p50_s": statistics.median(latencies),
-        "p99_s": float(np.percentile(latencies, 99)),
-    }
+    return loop_summary(latencies, clients, run_callers(client_loop, clients))
 
 
 def reply_size(planner: Planner, plan: dict) -> int:
