@@ -185,10 +185,15 @@ class Planner:
         # the dataset's waypoint graph, if the model directory has one (a manipulation graph for cube models)
         self.routes: RouteGraph | ManipulationGraph | None = None
         self._numpy_invdyn: NumpyInverseDynamics | None = None  # made on the first Act
-        # The trunks' compiled build: the one a denoiser was given before (another planner's), else none yet.
-        self.compiled = getattr(denoiser, "compiled_build", None) or CompiledBuild(
-            None, None, "not loaded from a directory"
-        )
+        # The trunks' compiled build: the one a denoiser was given before (another planner's), where this planner
+        # calls it (float32 on the CPU: a package never runs under autocast or on another device), else none yet.
+        self.compiled = CompiledBuild(None, None, "not loaded from a directory")
+        if self.device.type != "cpu":
+            self.compiled = CompiledBuild(None, None, f"the denoiser runs on {self.device}")
+        elif compute_dtype != "float32":
+            self.compiled = CompiledBuild(None, None, f"the denoiser runs under {compute_dtype} autocast")
+        elif getattr(denoiser, "compiled_build", None) is not None:
+            self.compiled = denoiser.compiled_build
 
     # ---------------------------------------------------------------- loading
     @classmethod
@@ -228,20 +233,15 @@ class Planner:
         load_weights(directory / PLANNER_WEIGHTS, denoiser)
         load_weights(directory / INVDYN_WEIGHTS, invdyn)
         planner = cls(manifest, denoiser, invdyn, directory, compute_dtype, device)
-        # Packages are float32 CPU code: a GPU or bfloat16-autocast planner would never call them.
-        elsewhere = ""
-        if planner.device.type != "cpu":
-            elsewhere = f"the denoiser runs on {planner.device}"
-        elif compute_dtype != "float32":
-            elsewhere = f"the denoiser runs under {compute_dtype} autocast"
+        # Packages are float32 CPU code: a GPU or bfloat16-autocast planner would never call them (its
+        # ``compiled`` already says why).
+        elsewhere = planner.compiled.reason if planner.device.type != "cpu" or compute_dtype != "float32" else ""
         if not elsewhere or compiled == "off":
             planner.compiled = attach_compiled(denoiser, directory, manifest.files[PLANNER_WEIGHTS], compiled)
         elif compiled == "require":
             raise ModelLoadError(
                 f"{directory}: compiled='require', but compiled trunks are float32 CPU code and {elsewhere}"
             )
-        else:
-            planner.compiled = CompiledBuild(None, None, elsewhere)
         if ROUTES_FILE in manifest.files:
             try:
                 if manifest.data.env == "pointmaze":

@@ -94,6 +94,18 @@ class GraphRoute:
         return float(self.cost[-1])
 
 
+class _Flight:
+    """One search in progress for a goal: its waiters take the tree from here (None if the search failed)."""
+
+    def __init__(self):
+        self.done = threading.Event()
+        self.tree: tuple[np.ndarray, np.ndarray] | None = None
+
+    def wait(self) -> tuple[np.ndarray, np.ndarray] | None:
+        self.done.wait()
+        return self.tree
+
+
 class GoalTrees:
     """Shortest-route trees toward goals over a graph's reversed edges, kept for the last ``capacity`` goals
     (a controller replans toward one goal from many starts; each tree is a float64 and an int32 per node), the
@@ -107,7 +119,7 @@ class GoalTrees:
         self.capacity = capacity
         self._trees: OrderedDict[Hashable, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._lock = threading.Lock()
-        self._searching: dict[Hashable, threading.Event] = {}  # goals being searched now, set when done
+        self._searching: dict[Hashable, _Flight] = {}  # goals being searched now
 
     def __len__(self) -> int:
         return len(self._trees)
@@ -123,31 +135,36 @@ class GoalTrees:
         The goal joins the reversed graph as one extra node: a row appended to the CSR arrays (the other rows
         are untouched, so nothing is re-sorted), searched once and kept. A caller who asks while another
         searches the same key waits for that search and takes its tree."""
-        while True:
-            with self._lock:
-                tree = self._trees.get(key)
-                if tree is not None:
-                    self._trees.move_to_end(key)
-                    return tree
-                running = self._searching.get(key)
-                if running is None:
-                    done = self._searching[key] = threading.Event()
-                    break
-            # Another caller is searching this goal: wait for its tree, then look again (it may have failed, or
-            # been evicted already by other goals; then this caller searches, as the first one).
-            running.wait()
+        flight = None  # this caller's search, once it is the one searching
         try:
-            tree = self._search(ends, end_costs)
+            while True:
+                with self._lock:
+                    tree = self._trees.get(key)
+                    if tree is not None:
+                        self._trees.move_to_end(key)
+                        return tree
+                    running = self._searching.get(key)
+                    if running is None:
+                        flight = self._searching[key] = _Flight()
+                        break
+                # Another caller is searching this goal: take its tree (kept or not by now); if its search
+                # failed, look again and search, as the first caller.
+                tree = running.wait()
+                if tree is not None:
+                    return tree
+            flight.tree = self._search(ends, end_costs)
             with self._lock:
-                self._trees[key] = tree
+                self._trees[key] = flight.tree
                 self._trees.move_to_end(key)
                 while len(self._trees) > self.capacity:
                     self._trees.popitem(last=False)
+            return flight.tree
         finally:
-            with self._lock:
-                del self._searching[key]
-            done.set()
-        return tree
+            if flight is not None:  # whatever happened, the waiters are woken and the goal is no longer in flight
+                with self._lock:
+                    if self._searching.get(key) is flight:
+                        del self._searching[key]
+                flight.done.set()
 
     def _search(self, ends: np.ndarray, end_costs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         base = self.reversed

@@ -27,9 +27,11 @@ torch.set_num_threads(TEST_THREADS)
 
 @pytest.fixture(autouse=True)
 def _torch_threads_as_they_were():
-    """Every test starts on the suite's torch thread count: a Trainer sets the process's count (its
-    config's threads), and a compiled build made afterwards would otherwise be keyed to that count, which a
-    fresh process (a CLI the test runs) does not have."""
+    """Every test starts and ends on the suite's torch thread count: a Trainer sets the process's count (its
+    config's threads; module fixtures train before a test starts), and a compiled build made afterwards would
+    otherwise be keyed to that count, which a fresh process (a CLI the test runs) does not have."""
+    if torch.get_num_threads() != TEST_THREADS:
+        torch.set_num_threads(TEST_THREADS)
     yield
     if torch.get_num_threads() != TEST_THREADS:
         torch.set_num_threads(TEST_THREADS)

@@ -102,6 +102,8 @@ def test_compiled_plans_are_eager_plans(built, mode):
         again = Planner(fast.manifest, fast.denoiser, fast.invdyn)
         assert again.compiled == fast.compiled and again.compiled.used
         assert Planner(eager.manifest, eager.denoiser, eager.invdyn).compiled.reason == "not loaded from a directory"
+        autocast = Planner(fast.manifest, fast.denoiser, fast.invdyn, compute_dtype="bfloat16")
+        assert not autocast.compiled.used and autocast.compiled.reason == "the denoiser runs under bfloat16 autocast"
     # GSC conditions on no overlap, so its encoders never run; the other modes use them
     assert (counters["start_encoder"].calls > 0) == (mode != "gsc")
 

@@ -196,51 +196,79 @@ def test_goal_trees_follow_edges_in_their_direction():
     assert not to_goal.flags.writeable and not successor.flags.writeable  # shared by every caller
 
 
+def held_searches(monkeypatch, fail_first: bool = False):
+    """Every Dijkstra call waits for ``release`` (the first raises MemoryError if ``fail_first``); ``calls``
+    counts searches and ``waiting`` the callers blocked on another's search."""
+    real, calls, waiting, release = routes.dijkstra, [], [], threading.Event()
+    wait = routes._Flight.wait
+
+    def held(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            assert release.wait(10.0)
+            if fail_first:
+                raise MemoryError("the first search ran out of memory")
+        return real(*args, **kwargs)
+
+    def counted(flight):
+        waiting.append(1)
+        return wait(flight)
+
+    monkeypatch.setattr(routes, "dijkstra", held)
+    monkeypatch.setattr(routes._Flight, "wait", counted)
+    return calls, waiting, release
+
+
+def until(condition, seconds: float = 10.0) -> None:
+    deadline = time.monotonic() + seconds
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.005)
+
+
 def test_callers_of_one_new_goal_at_once_share_one_search(monkeypatch):
     # 0 -> 1 -> 2 one way; eight threads ask for one goal while the first search is held open
     trees = routes.GoalTrees(coo_matrix(([1.0, 2.0], ([0, 1], [1, 2])), shape=(3, 3)).tocsr())
-    real, calls, release = routes.dijkstra, [], threading.Event()
-
-    def held(*args, **kwargs):
-        calls.append(threading.get_ident())
-        assert release.wait(10.0)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(routes, "dijkstra", held)
+    calls, waiting, release = held_searches(monkeypatch)
     with ThreadPoolExecutor(8) as pool:
-        asked = [pool.submit(trees.toward, "goal", np.array([2]), np.array([0.5])) for _ in range(8)]
-        deadline = time.monotonic() + 10.0
-        while not calls and time.monotonic() < deadline:
-            time.sleep(0.01)
-        time.sleep(0.2)  # the other seven are in toward by now, waiting rather than searching
-        assert len(calls) == 1
-        release.set()
+        try:
+            asked = [pool.submit(trees.toward, "goal", np.array([2]), np.array([0.5])) for _ in range(8)]
+            until(lambda: len(waiting) == 7)  # seven blocked on the first caller's search, none searching
+            assert len(calls) == 1
+        finally:
+            release.set()
         found = [future.result(timeout=10.0) for future in asked]
     assert len(calls) == 1 and all(tree is found[0] for tree in found)  # one search, one shared tree
     np.testing.assert_allclose(found[0][0][:3], [3.5, 2.5, 0.5])
     assert not trees._searching  # nothing left marked as searching
+    trees.capacity = 0  # a tree evicted before its waiters look is still handed to them
+    calls.clear()
+    release.clear()
+    with ThreadPoolExecutor(4) as pool:
+        try:
+            asked = [pool.submit(trees.toward, "other", np.array([1]), np.array([0.0])) for _ in range(4)]
+            until(lambda: len(waiting) == 7 + 3)
+        finally:
+            release.set()
+        found = [future.result(timeout=10.0) for future in asked]
+    assert len(calls) == 1 and len(trees) == 0 and all(tree is found[0] for tree in found)
 
 
 def test_a_failed_search_lets_the_waiting_callers_search_again(monkeypatch):
     trees = routes.GoalTrees(coo_matrix(([1.0], ([0], [1])), shape=(2, 2)).tocsr())
-    real, calls, release = routes.dijkstra, [], threading.Event()
-
-    def first_fails(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 1:
-            assert release.wait(10.0)
-            raise MemoryError("the first search ran out of memory")
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(routes, "dijkstra", first_fails)
+    calls, waiting, release = held_searches(monkeypatch, fail_first=True)
     with ThreadPoolExecutor(4) as pool:
-        asked = [pool.submit(trees.toward, "goal", np.array([1]), np.array([0.0])) for _ in range(4)]
-        time.sleep(0.2)
-        release.set()
+        try:
+            asked = [pool.submit(trees.toward, "goal", np.array([1]), np.array([0.0])) for _ in range(4)]
+            until(lambda: len(waiting) == 3)
+        finally:
+            release.set()
         outcomes = [future.exception(timeout=10.0) for future in asked]
+        found = [future.result() for future, error in zip(asked, outcomes, strict=True) if error is None]
     failed = [error for error in outcomes if error is not None]
     assert len(failed) == 1 and isinstance(failed[0], MemoryError)  # only the caller whose search failed
     assert len(calls) == 2  # one waiter searched again; the other two took its tree
+    assert len(found) == 3 and all(tree is found[0] for tree in found)
     assert len(trees) == 1 and not trees._searching
 
 
