@@ -34,14 +34,13 @@ import numpy as np
 import torch
 
 from bench import write_report
-from bench.echo_server import EchoServer
+from bench.echo_server import EchoServer, response_bytes
 from client.client import PlannerClient
-from client.episodes import P_GAIN, densify
+from client.episodes import P_GAIN, densify, reset_task
 from compdiffuser.checkpoint import find_model_dirs, read_manifest
 from compdiffuser.mazes import get_maze, make_env
 from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
-from compdiffuser_api.convert import plan_response
 from server.launch import ServerProcess
 
 BLOCK = 1  # cycles per side before switching (the machine drifts over seconds: BENCHMARKS.md)
@@ -52,16 +51,16 @@ class Controller:
     """One simulated robot: a point-maze env reset to task 1 under a seed, following its last plan."""
 
     def __init__(self, maze: str, seed: int):
-        self.spec = get_maze(maze)
+        self.maze, self.spec = maze, get_maze(maze)
         self.env = make_env(maze, terminate_at_goal=False, max_episode_steps=None)
         self.seed = seed
         self.reset()
 
     def reset(self) -> None:
-        observation, info = self.env.reset(seed=self.seed, options={"task_id": 1})
+        # Seeded as the episode runner seeds it (the maze's reset noise comes from NumPy's global RNG), so that
+        # every side's controller starts its n-th episode at the same point.
+        self.xy, self.goal = reset_task(self.env, self.maze, 1, self.seed)
         self.seed += 1
-        self.xy = np.asarray(observation, dtype=np.float64)
-        self.goal = np.asarray(info["goal"], dtype=np.float64)
         self.targets = self.xy[None]
         self.new_goal = True  # the next plan is this episode's first (a route graph has no tree for its goal yet)
 
@@ -110,26 +109,29 @@ def measure(
 ) -> dict:
     """The loop in process and against ``client``'s server (and ``compared``'s, a second server started
     differently, when given), the sides taking turns ``block`` cycles at a time. With ``floor``, a fourth side
-    makes the same MuJoCo steps (following the last served plan) and then one call to the echo server for a
-    reply of the served plan's size (the warm-up's response, encoded as the server does)."""
-    last_served: list = []
+    makes the same MuJoCo steps (its controller, seeded like the others, follows the served plans in order, so
+    its episodes are the served side's) and then one call to the echo server for a reply of the served plan's
+    size (the warm-up's response, encoded about as the server does)."""
+    served_plans: list = []  # every served result in order: the floor side follows the same plans
 
     def served(start, goal, **kwargs):
         result = client.plan(start, goal, **kwargs)
-        last_served[:] = [result]
+        served_plans.append(result)
         return result
 
     sides = {"in_process": planner.plan, "served": served}
     if compared is not None:
         sides["compared"] = compared.plan
-    reply = {}
+    reply, followed = {}, []
     if floor is not None:
 
         def echo(start, goal, **kwargs):
+            plan = served_plans[len(followed)]  # the served plan of the same cycle (the sides keep step)
+            followed.append(plan)
             if "bytes" not in reply:  # the warm-up cycle (not counted) sizes the reply once
-                reply["bytes"] = plan_response(last_served[0], "", 0.0, 0.0, 1).ByteSize()
+                reply["bytes"] = response_bytes(plan)
             floor.call(reply["bytes"])
-            return last_served[0]
+            return plan
 
         sides["floor"] = echo  # after "served" in the turns, so that a served plan exists when it first runs
     rows = {side: {"plan_s": [], "cycle_s": [], "queue_s": [], "compute_s": [], "first": []} for side in sides}
@@ -166,17 +168,20 @@ def measure(
         row["compared"] = served_summary(rows, "compared")
     if floor is not None:
         row.update(floor_summary(row, rows["floor"]["plan_s"], reply["bytes"]))
+        # the floor's controller followed the served plans from the same seeded starts: same episodes
+        row["floor_in_step"] = rows["floor"]["first"] == rows["served"]["first"]
     row["samples"] = rows
     return row
 
 
 def floor_summary(row: dict, floor_s: list[float], reply_bytes: int) -> dict:
     """The echo call's p50 and what the served plans cost beyond the in-process ones and that floor (all
-    plans, and each subset that has plans on both sides)."""
+    plans, and each subset with the same plans on both sides: where the two sides' counts differ, their
+    medians are over different plans and the difference means nothing, so it is left out)."""
     floor = statistics.median(floor_s)
     beyond = {"served_beyond_floor_p50_s": row["served_plan_p50_s"] - row["in_process_plan_p50_s"] - floor}
     for kind in SUBSETS:
-        if row[kind + "_n"]:
+        if row[kind + "_n"] and row[kind + "_n_in_process"] == row[kind + "_n_served"]:
             beyond[kind + "_beyond_floor_p50_s"] = row[kind + "_served_extra_p50_s"] - floor
     return {"floor_p50_s": floor, "floor_reply_bytes": reply_bytes, **beyond}
 
@@ -189,9 +194,15 @@ def floor_line(row: dict) -> str:
         for kind in SUBSETS
         if kind + "_beyond_floor_p50_s" in row
     ]
+    skipped = [
+        kind.replace("_", " ") for kind in SUBSETS if row[kind + "_n"] and kind + "_beyond_floor_p50_s" not in row
+    ]
+    if skipped:
+        parts.append(f"not for {' and '.join(skipped)} (the sides' counts differ)")
+    step = "" if row.get("floor_in_step", True) else "; the floor side's episodes were out of step"
     return (
         f"gRPC floor (bare echo, {row['floor_reply_bytes']:,} B reply): p50 {row['floor_p50_s'] * 1e3:.2f} ms; "
-        f"served - in process - floor: {', '.join(parts)}"
+        f"served - in process - floor: {', '.join(parts)}{step}"
     )
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -27,6 +28,13 @@ from bench import stop_process
 
 METHOD = "/bench.Echo/Reply"
 MAX_REPLY = 64 << 20
+# As a PlannerClient's channel: a connection of its own (gRPC otherwise shares one among a process's channels
+# to one target), and messages up to MAX_REPLY.
+CHANNEL_OPTIONS = [
+    ("grpc.use_local_subchannel_pool", 1),
+    ("grpc.max_receive_message_length", MAX_REPLY + 1024),
+    ("grpc.max_send_message_length", MAX_REPLY + 1024),
+]
 
 
 def _identity(payload: bytes) -> bytes:
@@ -47,7 +55,10 @@ def serve(host: str, port: int, ports_file: Path, workers: int = 16) -> None:
     handler = grpc.method_handlers_generic_handler(
         METHOD.split("/")[1], {METHOD.split("/")[2]: grpc.unary_unary_rpc_method_handler(_reply, _identity, _identity)}
     )
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=workers))
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=workers),
+        options=[("grpc.max_send_message_length", MAX_REPLY + 1024), ("grpc.max_receive_message_length", 1 << 16)],
+    )
     server.add_generic_rpc_handlers((handler,))
     bound = server.add_insecure_port(f"{host}:{port}")
     server.start()
@@ -62,12 +73,13 @@ class EchoServer:
 
     def __init__(self, host: str = "127.0.0.1"):
         self.host = host
-        self._scratch = Path(tempfile.mkdtemp(prefix="compdiffuser-echo-"))
+        self._scratch: Path | None = None  # the ports file and the server's stderr, while it runs
         self.process: subprocess.Popen | None = None
         self.channel: grpc.Channel | None = None
         self.target = ""  # host:port once started
 
     def start(self, timeout: float = 60.0) -> EchoServer:
+        self._scratch = Path(tempfile.mkdtemp(prefix="compdiffuser-echo-"))
         ports = self._scratch / "ports.json"
         command = [sys.executable, "-m", "bench.echo_server", "--host", self.host, "--ports-file", str(ports)]
         with open(self._scratch / "stderr.log", "ab") as log:
@@ -82,15 +94,18 @@ class EchoServer:
                 self.stop()
                 raise TimeoutError(f"the echo server did not start within {timeout} s")
             time.sleep(0.02)
-        self.target = f"{self.host}:{json.loads(ports.read_text())['port']}"
-        self.channel = grpc.insecure_channel(self.target)
-        self._call = self.channel.unary_unary(METHOD)
-        grpc.channel_ready_future(self.channel).result(timeout=timeout)
+        try:
+            self.target = f"{self.host}:{json.loads(ports.read_text())['port']}"
+            self.channel, self.call = caller(self.target)
+            grpc.channel_ready_future(self.channel).result(timeout=timeout)
+        except BaseException:
+            self.stop()
+            raise
         return self
 
     def call(self, size: int) -> int:
-        """One round trip with a ``size``-byte reply; returns the bytes received."""
-        return len(self._call(str(int(size)).encode("ascii"), timeout=30.0))
+        """One round trip with a ``size``-byte reply; returns the bytes received (replaced once started)."""
+        raise RuntimeError("EchoServer.call: the server is not started (call start() first)")
 
     def stop(self) -> None:
         if self.channel is not None:
@@ -98,9 +113,9 @@ class EchoServer:
             self.channel = None
         if self.process is not None:
             stop_process(self.process)
-        for path in self._scratch.glob("*"):
-            path.unlink()
-        self._scratch.rmdir()
+        if self._scratch is not None:  # stop() may run twice: after a failed start, and again
+            shutil.rmtree(self._scratch, ignore_errors=True)
+            self._scratch = None
 
     def __enter__(self) -> EchoServer:
         return self.start()
@@ -112,9 +127,17 @@ class EchoServer:
 def caller(target: str) -> tuple[grpc.Channel, Callable[[int], int]]:
     """A channel of its own to an echo server (a connection per caller, as each ``PlannerClient`` has) and
     a function making one round trip with a reply of the given size (returning the bytes received)."""
-    channel = grpc.insecure_channel(target)
+    channel = grpc.insecure_channel(target, options=CHANNEL_OPTIONS)
     method = channel.unary_unary(METHOD)
     return channel, lambda size: len(method(str(int(size)).encode("ascii"), timeout=30.0))
+
+
+def response_bytes(result) -> int:
+    """The encoded size of a plan result's ``PlanResponse`` as the server sends it (a 16-hex-digit request id
+    and non-zero timings, which protobuf would otherwise leave out): the reply size to echo."""
+    from compdiffuser_api.convert import plan_response  # the echo server's own process never needs it
+
+    return plan_response(result, "0" * 16, 1e-4, 1e-2, 1).ByteSize()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from bench import write_report
-from bench.echo_server import EchoServer, caller
+from bench.echo_server import EchoServer, caller, response_bytes
 from client.client import PlannerClient
 from compdiffuser.checkpoint import DataInfo, find_model_dirs
 from compdiffuser.mazes import get_maze
@@ -36,7 +36,6 @@ from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
 from compdiffuser.tasks import task_problem
 from compdiffuser.types import PlanOptions
-from compdiffuser_api.convert import plan_response
 from server.launch import ServerProcess
 
 
@@ -103,29 +102,33 @@ def echo_loop(target: str, reply_bytes: int, clients: int, seconds: float) -> di
     """``clients`` threads, each with its own channel, calling the echo server back to back for ``seconds``
     with ``reply_bytes`` replies: the transport's rate and latencies, in ``closed_loop``'s terms."""
     latencies: list[float] = []
+    errors: list[str] = []
     lock = threading.Lock()
     stop_at = time.monotonic() + seconds
 
     def client_loop(index: int) -> None:
         channel, call = caller(target)
         try:
-            call(reply_bytes)  # connect first (a PlannerClient's connection is made before its loop, too)
             while time.monotonic() < stop_at:
                 began = time.perf_counter()
-                call(reply_bytes)
+                try:
+                    call(reply_bytes)
+                except Exception as error:  # counted, reported
+                    with lock:
+                        errors.append(type(error).__name__)
+                    continue
                 with lock:
                     latencies.append(time.perf_counter() - began)
         finally:
             channel.close()
 
-    return loop_summary(latencies, clients, run_callers(client_loop, clients))
+    return {**loop_summary(latencies, clients, run_callers(client_loop, clients)), "errors": len(errors)}
 
 
 def reply_size(planner: Planner, plan: dict) -> int:
     """The encoded size of a served plan's response for task 1 (no chunks, as the loops ask)."""
     start, goal = task_problem(planner.manifest.data, 1)
-    result = planner.plan(start, goal, seed=0, return_chunks=False, **plan)
-    return plan_response(result, "", 0.0, 0.0, 1).ByteSize()
+    return response_bytes(planner.plan(start, goal, seed=0, return_chunks=False, **plan))
 
 
 PLANS = {"composed": {"route": "off"}, "default": {}}

@@ -126,7 +126,7 @@ def run_episode(
     own_env = env is None
     env = make_env(maze) if own_env else env
     try:
-        start, goal = _reset(env, maze, task_id, seed)
+        start, goal = reset_task(env, maze, task_id, seed)
         record = _PlanRecord(planner, goal, options, seed, replan)
         return _drive(env.unwrapped, maze, task_id, seed, start, goal, record, control, replan, max_steps, options)
     finally:
@@ -134,7 +134,9 @@ def run_episode(
             env.close()
 
 
-def _reset(env, maze: str, task_id: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def reset_task(env, maze: str, task_id: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Reset ``env`` to OGBench task ``task_id`` under ``seed``, everything the reset draws seeded (the
+    action space, and NumPy's global RNG that the maze's reset noise comes from); (start, goal)."""
     spec = get_maze(maze)
     if not 1 <= task_id <= len(spec.tasks):
         raise ValueError(f"task_id: expected 1..{len(spec.tasks)}, got {task_id}")

@@ -158,6 +158,7 @@ def test_controller_loop_runs_real_episodes(tmp_path):
     assert row["compared"]["replans_n"] == 2
     # the floor: a bare echo of the served plan's encoded size, in the same turns, and what is beyond it
     assert report["floor"] and len(row["samples"]["floor"]["plan_s"]) == 2 and row["floor_p50_s"] > 0
+    assert row["floor_in_step"]  # the floor's controller played the served side's episodes
     assert row["floor_reply_bytes"] > 100  # a trajectory, actions and chunks of floats, not an empty message
     extra = row["served_plan_p50_s"] - row["in_process_plan_p50_s"] - row["floor_p50_s"]
     assert row["served_beyond_floor_p50_s"] == pytest.approx(extra)
@@ -181,6 +182,9 @@ def test_the_echo_server_replies_with_the_size_asked_and_refuses_anything_else()
         assert echo.call(5) == 5  # still serving after the refusals
         process = echo.process
     assert process.poll() is not None  # stopped on leaving the block
+    echo.stop()  # a second stop (as after a failed start) is harmless
+    with pytest.raises(RuntimeError, match="not started"):
+        EchoServer().call(3)
 
 
 def test_soak_runs_mixed_traffic_and_reloads_halfway(tmp_path, capsys):
