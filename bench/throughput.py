@@ -53,28 +53,43 @@ def closed_loop(
     every request; ``retries``: the client's gRPC retries, 0 so that every failure is counted). Seeds are
     fixed: caller i plans with seeds i·100000, i·100000 + 1, ..."""
     start, goal = get_maze(data).task_xy(1) if isinstance(data, str) else task_problem(data, 1)
-    latencies: list[float] = []
-    errors: list[str] = []
-    lock = threading.Lock()
+    tally = Tally()
     stop_at = time.monotonic() + seconds
 
     def client_loop(index: int) -> None:
         with PlannerClient(target, model=model, timeout=300, retries=retries) as client:
-            seed = index * 100_000
+            seed, options = index * 100_000, plan or {}
             while time.monotonic() < stop_at:
-                began = time.perf_counter()
-                try:
-                    client.plan(start, goal, seed=seed, return_chunks=False, **(plan or {}))
-                except Exception as error:  # counted, reported
-                    with lock:
-                        errors.append(type(error).__name__)
-                    continue
-                with lock:
-                    latencies.append(time.perf_counter() - began)
-                seed += 1
+                if tally.time(lambda seed=seed: client.plan(start, goal, seed=seed, return_chunks=False, **options)):
+                    seed += 1
 
-    elapsed = run_callers(client_loop, clients)
-    return {**loop_summary(latencies, clients, elapsed), "errors": len(errors)}
+    return tally.summary(clients, run_callers(client_loop, clients))
+
+
+class Tally:
+    """The latencies of calls made from several threads, and the names of the errors they raised (counted,
+    reported, never raised)."""
+
+    def __init__(self):
+        self.latencies: list[float] = []
+        self.errors: list[str] = []
+        self._lock = threading.Lock()
+
+    def time(self, call) -> bool:
+        """``call()`` timed; False (and the error counted) if it raised."""
+        began = time.perf_counter()
+        try:
+            call()
+        except Exception as error:
+            with self._lock:
+                self.errors.append(type(error).__name__)
+            return False
+        with self._lock:
+            self.latencies.append(time.perf_counter() - began)
+        return True
+
+    def summary(self, clients: int, elapsed: float) -> dict:
+        return {**loop_summary(self.latencies, clients, elapsed), "errors": len(self.errors)}
 
 
 def run_callers(loop, clients: int) -> float:
@@ -101,28 +116,18 @@ def loop_summary(latencies: list[float], clients: int, elapsed: float) -> dict:
 def echo_loop(target: str, reply_bytes: int, clients: int, seconds: float) -> dict:
     """``clients`` threads, each with its own channel, calling the echo server back to back for ``seconds``
     with ``reply_bytes`` replies: the transport's rate and latencies, in ``closed_loop``'s terms."""
-    latencies: list[float] = []
-    errors: list[str] = []
-    lock = threading.Lock()
+    tally = Tally()
     stop_at = time.monotonic() + seconds
 
     def client_loop(index: int) -> None:
         channel, call = caller(target)
         try:
             while time.monotonic() < stop_at:
-                began = time.perf_counter()
-                try:
-                    call(reply_bytes)
-                except Exception as error:  # counted, reported
-                    with lock:
-                        errors.append(type(error).__name__)
-                    continue
-                with lock:
-                    latencies.append(time.perf_counter() - began)
+                tally.time(lambda: call(reply_bytes))
         finally:
             channel.close()
 
-    return {**loop_summary(latencies, clients, run_callers(client_loop, clients)), "errors": len(errors)}
+    return tally.summary(clients, run_callers(client_loop, clients))
 
 
 def reply_size(planner: Planner, plan: dict) -> int:
