@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -112,27 +113,25 @@ def measure(
     makes the same MuJoCo steps (its controller, seeded like the others, follows the served plans in order, so
     its episodes are the served side's) and then one call to the echo server for a reply of the served plan's
     size (the warm-up's response, encoded about as the server does)."""
-    served_plans: list = []  # every served result in order: the floor side follows the same plans
-
-    def served(start, goal, **kwargs):
-        result = client.plan(start, goal, **kwargs)
-        served_plans.append(result)
-        return result
-
-    sides = {"in_process": planner.plan, "served": served}
+    sides = {"in_process": planner.plan, "served": client.plan}
     if compared is not None:
         sides["compared"] = compared.plan
-    reply, followed = {}, []
+    reply = {}
     if floor is not None:
+        unfollowed = deque()  # served results the floor side has not followed yet, oldest first
+
+        def served(start, goal, **kwargs):
+            unfollowed.append(result := client.plan(start, goal, **kwargs))
+            return result
 
         def echo(start, goal, **kwargs):
-            plan = served_plans[len(followed)]  # the served plan of the same cycle (the sides keep step)
-            followed.append(plan)
+            plan = unfollowed.popleft()  # the served plan of the same cycle (the sides keep step)
             if "bytes" not in reply:  # the warm-up cycle (not counted) sizes the reply once
                 reply["bytes"] = response_bytes(plan)
             floor.call(reply["bytes"])
             return plan
 
+        sides["served"] = served
         sides["floor"] = echo  # after "served" in the turns, so that a served plan exists when it first runs
     rows = {side: {"plan_s": [], "cycle_s": [], "queue_s": [], "compute_s": [], "first": []} for side in sides}
     controllers = {side: Controller(planner.manifest.data.maze, seed=1000) for side in sides}
@@ -199,7 +198,7 @@ def floor_line(row: dict) -> str:
     ]
     if skipped:
         parts.append(f"not for {' and '.join(skipped)} (the sides' counts differ)")
-    step = "" if row.get("floor_in_step", True) else "; the floor side's episodes were out of step"
+    step = "" if row["floor_in_step"] else "; the floor side's episodes were out of step"
     return (
         f"gRPC floor (bare echo, {row['floor_reply_bytes']:,} B reply): p50 {row['floor_p50_s'] * 1e3:.2f} ms; "
         f"served - in process - floor: {', '.join(parts)}{step}"

@@ -37,6 +37,7 @@ Eager is still used, per call, for whatever the package was not built for: gradi
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import logging
@@ -258,7 +259,7 @@ def compile_trunk(
     model's builds use neither)."""
     compiler = _compiler()
     configs = INDUCTOR_CONFIGS | (inductor_configs or {})
-    with torch.no_grad(), networks.traced_mish(mish or networks.TRACED_MISH):
+    with torch.no_grad(), networks.traced_mish(mish) if mish is not None else contextlib.nullcontext():
         example = example_inputs(denoiser, name, 8)
         dynamic, inputs = _export_spec(denoiser, name, example, max_rows)
         exported = torch.export.export(_Eager(getattr(denoiser, name)), example, dynamic_shapes=dynamic)

@@ -186,14 +186,19 @@ class Planner:
         self.routes: RouteGraph | ManipulationGraph | None = None
         self._numpy_invdyn: NumpyInverseDynamics | None = None  # made on the first Act
         # The trunks' compiled build: the one a denoiser was given before (another planner's), where this planner
-        # calls it (float32 on the CPU: a package never runs under autocast or on another device), else none yet.
-        self.compiled = CompiledBuild(None, None, "not loaded from a directory")
+        # calls packages at all, else none yet.
+        eager = self._why_eager()
+        inherited = None if eager else getattr(denoiser, "compiled_build", None)
+        self.compiled = inherited or CompiledBuild(None, None, eager or "not loaded from a directory")
+
+    def _why_eager(self) -> str:
+        """Why this planner never calls compiled packages ("" where it would): they are float32 CPU code, never
+        run under autocast or on another device."""
         if self.device.type != "cpu":
-            self.compiled = CompiledBuild(None, None, f"the denoiser runs on {self.device}")
-        elif compute_dtype != "float32":
-            self.compiled = CompiledBuild(None, None, f"the denoiser runs under {compute_dtype} autocast")
-        elif getattr(denoiser, "compiled_build", None) is not None:
-            self.compiled = denoiser.compiled_build
+            return f"the denoiser runs on {self.device}"
+        if self.compute_dtype != "float32":
+            return f"the denoiser runs under {self.compute_dtype} autocast"
+        return ""
 
     # ---------------------------------------------------------------- loading
     @classmethod
@@ -233,9 +238,7 @@ class Planner:
         load_weights(directory / PLANNER_WEIGHTS, denoiser)
         load_weights(directory / INVDYN_WEIGHTS, invdyn)
         planner = cls(manifest, denoiser, invdyn, directory, compute_dtype, device)
-        # Packages are float32 CPU code: a GPU or bfloat16-autocast planner would never call them (its
-        # ``compiled`` already says why).
-        elsewhere = planner.compiled.reason if planner.device.type != "cpu" or compute_dtype != "float32" else ""
+        elsewhere = planner._why_eager()  # then its ``compiled`` already says so
         if not elsewhere or compiled == "off":
             planner.compiled = attach_compiled(denoiser, directory, manifest.files[PLANNER_WEIGHTS], compiled)
         elif compiled == "require":
