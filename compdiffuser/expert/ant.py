@@ -364,6 +364,57 @@ def evaluate(actor: SquashedGaussianActor, episodes: int, seed: int = 0, env=Non
     }
 
 
+def direction_paths(actor, directions: int = 8, steps: int = 300, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The xy paths of deterministic episodes that hold one commanded direction each (evenly spaced angles):
+    ``(directions, 2)`` unit directions and ``(directions, steps + 1, 2)`` paths from the origin."""
+    env = make_env()
+    angles = 2 * np.pi * np.arange(directions) / directions
+    units = np.stack([np.cos(angles), np.sin(angles)], 1)
+    paths = []
+    for index, unit in enumerate(units):
+        reset(env, episode_seed(seed, index, stream=2))
+        env.resample_interval = 10**9  # hold the direction for the whole episode
+        env.z = unit
+        obs = np.concatenate([env.unwrapped._get_obs(), unit]).astype(np.float32)
+        path = [env.unwrapped.data.qpos[:2].copy()]
+        for _ in range(steps):
+            action = actor.act(torch.from_numpy(obs)[None], deterministic=True)[0].numpy()
+            obs, _, terminated, _, _ = env.step(action)
+            obs = obs.astype(np.float32)
+            path.append(env.unwrapped.data.qpos[:2].copy())
+            if terminated:
+                break
+        path += [path[-1]] * (steps + 1 - len(path))  # a fallen ant stays where it fell
+        paths.append(np.asarray(path))
+    env.close()
+    return units, np.stack(paths) - np.stack(paths)[:, :1]
+
+
+def plot_direction_paths(units: np.ndarray, paths: np.ndarray, out: Path, title: str) -> None:
+    """Each held direction's path from the origin, with the commanded direction as a dashed ray."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    reach = max(float(np.abs(paths).max()), 1.0) * 1.1
+    for index, (unit, path) in enumerate(zip(units, paths, strict=True)):
+        color = plt.cm.hsv(index / len(units))
+        ax.plot([0, unit[0] * reach], [0, unit[1] * reach], "--", color=color, linewidth=0.8, alpha=0.6)
+        ax.plot(path[:, 0], path[:, 1], color=color, linewidth=1.6)
+        ax.plot(*path[-1], "o", color=color, markersize=4)
+    ax.set_xlim(-reach, reach)
+    ax.set_ylim(-reach, reach)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_title(title, fontsize=9)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
 ACTOR_FILE = "actor.safetensors"
 MANIFEST_FILE = "manifest.json"
 CARD_FILE = "card.md"
@@ -382,8 +433,8 @@ def checkpoint_actor(run_dir: Path) -> tuple[dict, SquashedGaussianActor]:
 
 
 def export_expert(run_dir: Path, out: Path, evaluation: dict | None = None, card: str = "") -> dict:
-    """Write the run's actor (the only part the datasets need) with a manifest of its settings, the run's
-    counters, ``evaluation`` and every file's sha256, and ``card``; returns the manifest."""
+    """Write the run's actor (the only part the datasets need) and ``card`` into ``out``, and a manifest of
+    its settings, the run's counters, ``evaluation`` and the sha256 of every file in ``out``."""
     meta, actor = checkpoint_actor(run_dir)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -402,7 +453,7 @@ def export_expert(run_dir: Path, out: Path, evaluation: dict | None = None, card
         "episodes": meta["episode"],
         "train_seconds": meta["seconds"],
         "evaluation": evaluation or {},
-        "files": {name: sha256_file(out / name) for name in (ACTOR_FILE, CARD_FILE)},
+        "files": {p.name: sha256_file(p) for p in sorted(out.iterdir()) if p.is_file() and p.name != MANIFEST_FILE},
     }
     (out / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
@@ -422,6 +473,39 @@ def load_expert(directory: Path) -> SquashedGaussianActor:
     return actor.eval().requires_grad_(False)
 
 
+def _card(meta: dict, summary: dict) -> str:
+    hours, seed_steps = meta["seconds"] / 3600, meta["run"]["seed_steps"]
+    return f"""# online-ant-xy expert (SAC)
+
+OGBench's ant locomotion expert, rebuilt: SAC on `GymXYWrapper(online-ant-v0)` with OGBench's settings
+(`compdiffuser/expert/sac.py`, docs/ANTMAZE.md), trained by `python -m compdiffuser.expert.ant train`.
+The antmaze stitch datasets are generated with it (`python -m compdiffuser.antmaze generate`).
+
+| | |
+|---|---|
+| env steps | {meta["step"]:,} ({meta["episode"]:,} episodes) |
+| updates | {meta["updates"]:,} (batch {meta["sac"]["batch_size"]}, one per env step after the first {seed_steps:,}) |
+| bfloat16 matmuls | {meta["sac"]["bf16"]} |
+| wall time of the run | {hours:.1f} h on this project's 2-core machine (its own log: `train_log.csv`) |
+| evaluation | {summary["episodes"]} deterministic episodes of 1,000 steps, seeds from `episode_seed(0, i, stream=1)` |
+| mean return (displacement along z) | {summary["mean_return"]:.1f} ± {summary["std_return"]:.1f} |
+| speed along the commanded direction | {summary["speed_along_z"]:.2f} units/s of simulated time |
+| episodes ended by a fall | {summary["falls"]} |
+
+Reproduce the evaluation: `python -m compdiffuser.expert.ant evaluate --expert THIS_DIR --episodes
+{summary["episodes"]} --figure paths.png` (`paths.png`: the xy paths of 8 held directions, 300 steps each).
+"""
+
+
+def _export(run_dir: Path, out: Path, episodes: int) -> int:
+    meta, actor = checkpoint_actor(run_dir)
+    summary = evaluate(actor, episodes)
+    plot_direction_paths(*direction_paths(actor), out / "paths.png", f"ant expert, {meta['step']:,} steps")
+    manifest = export_expert(run_dir, out, summary, _card(meta, summary))
+    print(json.dumps(manifest["evaluation"], indent=2))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m compdiffuser.expert.ant", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -432,7 +516,25 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--time-budget-minutes", type=float, default=None)
     train.add_argument("--fp32", action="store_true", help="no bfloat16 autocast (the default uses it)")
     train.add_argument("--threads", type=int, default=None, help="torch threads (default: the CPUs this may use)")
+    check = sub.add_parser("evaluate", help="OGBench's check: deterministic episodes, return, speed along z")
+    source = check.add_mutually_exclusive_group(required=True)
+    source.add_argument("--run-dir", type=Path, help="a run's current checkpoint")
+    source.add_argument("--expert", type=Path, help="an exported expert")
+    check.add_argument("--episodes", type=int, default=50)
+    check.add_argument("--figure", type=Path, default=None, help="also draw the paths of 8 held directions")
+    export = sub.add_parser("export", help="evaluate a run's actor and write it with its card and manifest")
+    export.add_argument("--run-dir", type=Path, required=True)
+    export.add_argument("--out", type=Path, required=True)
+    export.add_argument("--episodes", type=int, default=50)
     args = parser.parse_args(argv)
+    if args.command == "evaluate":
+        actor = load_expert(args.expert) if args.expert else checkpoint_actor(args.run_dir)[1]
+        print(json.dumps(evaluate(actor, args.episodes), indent=2))
+        if args.figure:
+            plot_direction_paths(*direction_paths(actor), args.figure, f"{args.expert or args.run_dir}")
+        return 0
+    if args.command == "export":
+        return _export(args.run_dir, args.out, args.episodes)
     if args.command == "train":
         config = RunConfig(steps=args.steps, seed=args.seed)
         run = ExpertRun(args.run_dir, config, SACConfig(bf16=not args.fp32), threads=args.threads)
