@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import multiprocessing
-import os
+import functools
 import sys
 import time
 import warnings
@@ -32,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from compdiffuser.data import DATASET_KEYS, save, split_episodes
+from compdiffuser import sharding
+from compdiffuser.data import DATASET_KEYS, split_episodes
 from compdiffuser.mazes import seeded_global_numpy
 
 ENV_ID = "cube-single-v0"
@@ -166,21 +165,6 @@ def generate_episodes(seed: int, episodes: range, recipe: PlayRecipe = PlayRecip
     return {k: np.concatenate([p[k] for p in parts]) for k in DATASET_KEYS}
 
 
-def _shard_path(parts: Path, first: int, last: int) -> Path:
-    return parts / f"episodes-{first:05d}-{last:05d}.npz"
-
-
-def _write_shard(job: tuple[int, int, int, str, PlayRecipe]) -> tuple[int, float]:
-    seed, first, last, parts, recipe = job
-    start = time.perf_counter()
-    arrays = generate_episodes(seed, range(first, last), recipe)
-    path = _shard_path(Path(parts), first, last)
-    scratch = path.with_name(f".{os.getpid()}-{path.name}")  # one writer per scratch file
-    np.savez(scratch, **arrays)
-    os.replace(scratch, path)  # a shard exists only once it is complete
-    return last - first, time.perf_counter() - start
-
-
 def generate(
     seed: int,
     out: Path,
@@ -190,35 +174,15 @@ def generate(
     log=sys.stderr,
 ) -> dict[str, np.ndarray]:
     """Generate (or finish generating) the play dataset into ``out`` (and ``out``-val.npz), resumably."""
-    total = recipe.episodes + (recipe.episodes // 10 if with_validation else 0)
-    parts = out.with_name(out.name + ".parts")
-    parts.mkdir(parents=True, exist_ok=True)
-    settings = json.dumps({"env": ENV_ID, "seed": seed, **dataclasses.asdict(recipe)}, sort_keys=True)
-    stamp = parts / "settings.json"
-    if stamp.exists() and stamp.read_text() != settings:
-        raise ValueError(f"{parts}: written with other settings ({stamp.read_text()}, now {settings}); remove it")
-    stamp.write_text(settings)
-    bounds = [(first, min(first + SHARD_EPISODES, total)) for first in range(0, total, SHARD_EPISODES)]
-    todo = [(seed, a, b, str(parts), recipe) for a, b in bounds if not _shard_path(parts, a, b).exists()]
-    already = done = total - sum(b - a for _, a, b, _, _ in todo)
-    print(f"{ENV_ID} play, seed {seed}: {total} episodes, {already} already in {parts}", file=log, flush=True)
-    start = time.perf_counter()
-    if todo:
-        context = multiprocessing.get_context("spawn")
-        with context.Pool(max(1, min(workers, len(todo)))) as pool:
-            for count, _ in pool.imap_unordered(_write_shard, todo):
-                done += count
-                elapsed = time.perf_counter() - start
-                rate = (done - already) * recipe.episode_steps / elapsed
-                print(f"  {done}/{total} episodes, {rate:.0f} steps/s", file=log, flush=True)
-    shards = [np.load(_shard_path(parts, a, b)) for a, b in bounds]
-    arrays = {k: np.concatenate([s[k] for s in shards]) for k in DATASET_KEYS}
-    train_rows = recipe.episodes * recipe.episode_steps
-    result = {k: v[:train_rows] for k, v in arrays.items()}
-    if with_validation:
-        result.update({f"val_{k}": v[train_rows:] for k, v in arrays.items()})
-    save(out, result)
-    return result
+    plan = sharding.ShardPlan(
+        name=f"{ENV_ID} play, seed {seed}",
+        settings={"env": ENV_ID, "seed": seed, **dataclasses.asdict(recipe)},
+        train=recipe.episodes,
+        validation=recipe.episodes // 10 if with_validation else None,
+        episode_steps=recipe.episode_steps,
+        shard_episodes=SHARD_EPISODES,
+    )
+    return sharding.generate(plan, functools.partial(generate_episodes, seed, recipe=recipe), out, workers, log)
 
 
 def state_indices(fields) -> list[int]:

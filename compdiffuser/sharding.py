@@ -30,18 +30,19 @@ picklable (a module-level function, or a ``functools.partial`` of one) for worke
 
 @dataclass(frozen=True)
 class ShardPlan:
-    """How one dataset is cut: ``train`` + ``validation`` episodes of ``episode_steps`` rows, in shards."""
+    """How one dataset is cut: ``train`` + ``validation`` episodes of ``episode_steps`` rows, in shards
+    (``validation`` None: no validation split at all, not even an empty one)."""
 
     name: str  # for the progress lines, e.g. "antmaze-giant-stitch"
     settings: dict  # everything that decides the episodes (JSON-serialisable)
     train: int
-    validation: int
+    validation: int | None
     episode_steps: int
     shard_episodes: int = 50
 
     @property
     def total(self) -> int:
-        return self.train + self.validation
+        return self.train + (self.validation or 0)
 
     def bounds(self) -> list[tuple[int, int]]:
         step = self.shard_episodes
@@ -93,7 +94,7 @@ def generate(plan: ShardPlan, play: EpisodePlayer, out: Path, workers: int = 1, 
     arrays = {k: np.concatenate([s[k] for s in shards]) for k in DATASET_KEYS}
     train_rows = plan.train * plan.episode_steps
     result = {k: v[:train_rows] for k, v in arrays.items()}
-    if plan.validation:
+    if plan.validation is not None:
         result.update({f"val_{k}": v[train_rows:] for k, v in arrays.items()})
     save(out, result)
     return result
