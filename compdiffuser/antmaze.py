@@ -198,6 +198,29 @@ def describe(arrays: dict[str, np.ndarray], maze: str, seed: int) -> str:
     return f"{len(reached)} episodes, {len(arrays['observations'])} rows, {reached.mean():.1%} entered their goal cell"
 
 
+def plot_coverage(arrays: dict[str, np.ndarray], maze: str, out: Path, title: str) -> Path:
+    """The dataset's xy states over the maze: a log-scaled 2-D histogram in 0.5-unit bins above the walls."""
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    from compdiffuser.plots import draw_maze
+
+    spec = get_maze(maze)
+    fig, ax = plt.subplots(figsize=(1.0 + 0.45 * spec.grid.shape[1], 0.8 + 0.45 * spec.grid.shape[0]))
+    draw_maze(ax, spec)
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    xy = arrays["observations"][:, :2]
+    bins = (np.arange(x0, x1 + 0.5, 0.5), np.arange(y0, y1 + 0.5, 0.5))
+    counts, xe, ye = np.histogram2d(xy[:, 0], xy[:, 1], bins=bins)
+    mesh = ax.pcolormesh(xe, ye, np.ma.masked_equal(counts.T, 0), norm=LogNorm(), cmap="viridis", zorder=2)
+    fig.colorbar(mesh, ax=ax, fraction=0.03, label="states per 0.5 × 0.5 bin")
+    ax.set_title(title, fontsize=9)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m compdiffuser.antmaze", description=__doc__.split("\n\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -209,7 +232,20 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--expert", type=Path, default=DEFAULT_EXPERT)
     gen.add_argument("--workers", type=int, default=1, help="processes (episodes are independent)")
     gen.add_argument("--out", type=Path, default=None, help="default: data/antmaze-<maze>-stitch-seed<seed>.npz")
+    figure = commands.add_parser("figure", help="draw a dataset's xy coverage over its maze")
+    figure.add_argument("--maze", required=True, choices=MAZES)
+    figure.add_argument("--seed", type=int, default=0)
+    figure.add_argument("--data", type=Path, default=None, help="default: the generate command's --out default")
+    figure.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
+    if args.command == "figure":
+        from compdiffuser.data import load
+
+        arrays = load(args.data or default_dataset_path(args.maze, args.seed))
+        plot_coverage(
+            arrays, args.maze, args.out, f"{dataset_name(args.maze)}: {describe(arrays, args.maze, args.seed)}"
+        )
+        return 0
     out = args.out or default_dataset_path(args.maze, args.seed)
     recipe = StitchRecipe(episodes=args.episodes, validation_episodes=args.validation_episodes)
     start = time.perf_counter()
