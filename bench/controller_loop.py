@@ -37,8 +37,10 @@ import torch
 from bench import write_report
 from bench.echo_server import EchoServer, response_bytes
 from client.client import PlannerClient
-from client.episodes import P_GAIN, densify, reset_task
 from compdiffuser.checkpoint import find_model_dirs, read_manifest
+from compdiffuser.envs import get_env
+from compdiffuser.envs.pointmaze import POINT_MAZE
+from compdiffuser.episodes import P_GAIN, densify, reset_task
 from compdiffuser.mazes import get_maze, make_env
 from compdiffuser.planner import Planner
 from compdiffuser.runtime import available_cpus, machine_line, matmul_peak
@@ -283,15 +285,16 @@ def point_maze_models(found: dict[str, list[Path]], named: list[str] | None) -> 
     """The models to drive: ``named`` (each must be a point-maze model), or every point-maze model found; the
     controller is a point maze's, so other envs' models are left out with a note."""
     envs = {name: read_manifest(versions[-1]).data.env for name, versions in found.items()}
+    pointmaze = {name for name, env in envs.items() if get_env(env) is POINT_MAZE}  # the controller is this family's
     if named:
-        others = [f"{name} ({envs[name]})" for name in named if envs.get(name, "pointmaze") != "pointmaze"]
+        others = [f"{name} ({envs[name]})" for name in named if name in envs and name not in pointmaze]
         if others:
             raise SystemExit(f"--model: this loop drives the point-maze controller; not a point-maze model: {others}")
         return named
     for name in sorted(found):
-        if envs[name] != "pointmaze":
+        if name not in pointmaze:
             print(f"skipping {name}: env {envs[name]}, and this loop drives the point-maze controller")
-    return [name for name in sorted(found) if envs[name] == "pointmaze"]
+    return [name for name in sorted(found) if name in pointmaze]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -220,7 +220,7 @@ def bfloat16_section(planners: list[Planner], report: dict, repeats: int) -> Non
 def map_aware_section(planners: list[Planner], report: dict, repeats: int) -> None:
     print("\ncomposed plan (route off) p50 without vs with map-aware planning (obstacle_guidance 1, interleaved)")
     for planner in planners:
-        if planner.manifest.data.env != "pointmaze":
+        if planner.env.walls(planner.manifest.data) is None:
             print(f"{planner.name:<28} skipped: no walls to plan around (env {planner.manifest.data.env})")
             continue
         pair = [
@@ -278,7 +278,7 @@ def shortcuts_section(planners: list[Planner], report: dict, repeats: int) -> No
     )
     print(f"{'model':<28} {'plan':<26}" + "".join(f"{k:>17}" for k in SHORTCUT_SETS) + f"{'all / none':>12}")
     for planner in planners:
-        default = planner.settings().mode
+        default = planner.limits_under().default_mode  # of a composition (these plans are route="off")
         modes = [default, *[m for m in ("parallel", "autoregressive") if m in planner.modes and m != default]]
         cases = [(f"{m} plan" + (" (default)" if m == default else ""), {"mode": m, "route": "off"}) for m in modes]
         cases.append(("8 problems batched", {"batch": 8, "route": "off"}))
@@ -309,9 +309,8 @@ def sweeps_section(planner: Planner, entry: dict, args: argparse.Namespace) -> N
         entry.setdefault("slope_s_per_chunk", {})[mode] = slope
         print(f"{mode:<24}" + "".join(f"{v:>8.3f}" for v in p50) + f"{slope:>10.4f}")
 
-    default_mode = planner.settings().mode
     grid = [
-        (planner, {"mode": default_mode, "num_candidates": c, "denoise_steps": k})  # with the default route
+        (planner, {"num_candidates": c, "denoise_steps": k})  # the default plan: the default route and mode
         for c in args.candidates
         for k in args.steps
         if c <= planner.candidate_limits[1]
@@ -332,11 +331,11 @@ def sweeps_section(planner: Planner, entry: dict, args: argparse.Namespace) -> N
 
 def reference_section(planners: list[Planner], report: dict, args: argparse.Namespace) -> None:
     """The headline: the giant default plan, and the same plain plan with the reference-size network (the
-    last point-maze model where there is no giant one; none without a point-maze model)."""
-    mazes = [p for p in planners if p.manifest.data.env == "pointmaze"]
+    last maze model where there is no giant one; none without a maze model)."""
+    mazes = [p for p in planners if p.env.walls(p.manifest.data) is not None]
     giant = next((p for p in mazes if p.manifest.data.maze == "giant"), mazes[-1] if mazes else None)
     if giant is None:
-        print("headline skipped: no point-maze model")
+        print("headline skipped: no maze model")
         return
     p50 = report["models"][giant.name].get("default_plan_p50_s")
     if args.no_reference or "reference" not in args.sections:

@@ -74,6 +74,7 @@ def one_call(client: PlannerClient, rng: random.Random, models: dict) -> tuple[s
     try:
         if kind == "plan":
             options = PlanOptions(
+                route="off",  # plain composition: its chunk counts (a route plan's count per segment)
                 mode=rng.choice(sorted(arch.modes)) if arch.composes else None,
                 num_chunks=rng.randint(1, planning.default_num_chunks + 2),
                 num_candidates=rng.choice([1, 5, 10]) if arch.composes else 1,

@@ -1,3 +1,3 @@
 """The client side of the planning service: ``PlannerClient`` (``client.client``, needs only numpy, grpcio
-and protobuf), the MuJoCo episode runner (``client.episodes``), evaluation (``evaluate``, ``grid``,
-``wallcheck``), model cards, figures, the demo and a reflection CLI (``call``)."""
+and protobuf), evaluation (``evaluate``, ``grid``, ``wallcheck``; the MuJoCo episodes are each env family's,
+``compdiffuser.envs``), model cards, the demo and a reflection CLI (``call``)."""

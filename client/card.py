@@ -12,46 +12,25 @@ import argparse
 import json
 from pathlib import Path
 
-from client.cube_episodes import CUBE_MAX_STEPS
 from compdiffuser.checkpoint import CARD, write_text_file
+from compdiffuser.cube_episodes import CUBE_MAX_STEPS
+from compdiffuser.envs import LEGACY_ENV, Env, get_env
 
 HEADING = "## Evaluation"
 
 
+def _family(report: dict) -> Env:
+    """The env family of a report (reports from before the ``env`` key are point-maze ones)."""
+    return get_env(report.get("env", LEGACY_ENV))
+
+
 def evaluation_section(reports: list[dict]) -> str:
-    if any(r.get("env") == "cube-single" for r in reports):
-        intro = [
-            "OGBench cube-single tasks 1–5 (— where a run left a task out), success = the cube's centre within 4 cm "
-            "of its target within 200 steps; success is the mean over seeds of each seed's rate over its tasks × N "
-            "episodes, ± the std over seeds. Control: actions = the plan's inverse-dynamics actions played one per "
-            "step, open loop; track = every step the inverse dynamics from the observed state toward the plan's "
-            "next frame (the service's Act); a new plan from the observed state every N steps (a route's: when it "
-            "runs out) and, with a drift, when the observed cube strays that far from the plan's.",
-            "",
-        ]
-    else:
-        intro = [
-            "OGBench tasks 1–5 of the maze (— where a run left a task out), success = within 1.0 of the goal "
-            "within 1000 steps; success is the mean over seeds of each seed's rate over its tasks × N episodes, "
-            "± the std over seeds.",
-            "",
-            "Obstacle guidance > 0 is map-aware planning (`compdiffuser.obstacles`): the maze's wall map steers "
-            "every denoising step and ranks the candidates; 0 is the method as published.",
-            "",
-        ]
+    family = _family(reports[0])
     lines = [
         HEADING,
         "",
-        *intro,
-        "Route (`compdiffuser.routes`): off = plain composition from start to goal (the method as published); "
-        "segments = waypoints along the shortest route of the model's dataset graph, n chunks per segment; "
-        "direct = the route itself, no diffusion (mode, candidates and steps do not apply). Mean steps: of the "
-        "successful episodes, to success."
-        if not any(r.get("env") == "cube-single" for r in reports)
-        else "Route (`compdiffuser.manip_routes`): off = plain composition from start to goal (the method as "
-        "published); direct = the route over the play data's own states, no diffusion (mode, candidates and "
-        "steps do not apply); segments = waypoints along that route one segment's chunks apart, each segment "
-        "composed by the chunk model with both ends pinned. Mean steps: of the successful episodes, to success.",
+        *family.card_intro,
+        family.card_routes,
         "",
         "| mode | route | control | n | candidates | denoising steps | guidance | obstacle guidance | "
         "seeds × episodes/task | success % | task 1 | task 2 | task 3 | task 4 | task 5 | mean steps | "
@@ -92,13 +71,9 @@ def evaluation_section(reports: list[dict]) -> str:
 
 
 def _reproducing(report: dict) -> str:
-    """The report's command, made to reproduce it today: cube route runs from before drift replanning became
-    the route default (client.cube_episodes.replan_for) ran without it, so they need ``--replan-drift 0``."""
+    """The report's command, made to reproduce it today (as its env family says)."""
     command = report["command"].replace(" --resume", "")  # reports before the command dropped it themselves
-    routed = report.get("env") == "cube-single" and report.get("route", "off") != "off"
-    if routed and not report.get("replan_drift") and "--replan-drift" not in command:
-        command += " --replan-drift 0"
-    return command
+    return _family(report).reproducing(report, command)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -32,67 +32,40 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.types import PlanOptions, PlanResult
 from compdiffuser_api.convert import from_tensor, plan_request, plan_result, to_tensor
+from compdiffuser_api.status import (
+    DeadlineExceeded,
+    InvalidArgument,
+    NotFound,
+    PermissionDenied,
+    PlannerError,
+    ResourceExhausted,
+    Unauthenticated,
+    Unavailable,
+    Unimplemented,
+    error_for,
+)
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 
 MIB = 1024 * 1024
-
-
-class PlannerError(Exception):
-    """A failed call: ``code`` is the gRPC status code, ``details`` the server's message."""
-
-    def __init__(self, code: grpc.StatusCode, details: str):
-        self.code, self.details = code, details
-        super().__init__(f"{code.name}: {details}")
-
-
-class InvalidArgument(PlannerError):
-    pass
-
-
-class NotFound(PlannerError):
-    pass
-
-
-class ResourceExhausted(PlannerError):
-    pass
-
-
-class DeadlineExceeded(PlannerError):
-    pass
-
-
-class Unavailable(PlannerError):
-    pass
-
-
-class Unauthenticated(PlannerError):
-    pass
-
-
-class PermissionDenied(PlannerError):
-    pass
-
-
-class Unimplemented(PlannerError):
-    pass
-
-
-_ERRORS = {
-    grpc.StatusCode.INVALID_ARGUMENT: InvalidArgument,
-    grpc.StatusCode.NOT_FOUND: NotFound,
-    grpc.StatusCode.RESOURCE_EXHAUSTED: ResourceExhausted,
-    grpc.StatusCode.DEADLINE_EXCEEDED: DeadlineExceeded,
-    grpc.StatusCode.UNAVAILABLE: Unavailable,
-    grpc.StatusCode.UNAUTHENTICATED: Unauthenticated,
-    grpc.StatusCode.PERMISSION_DENIED: PermissionDenied,
-    grpc.StatusCode.UNIMPLEMENTED: Unimplemented,
-}
+# The failures a call raises (``compdiffuser_api.status``, the vocabulary the server answers in), importable here.
+__all__ = [
+    "DeadlineExceeded",
+    "InvalidArgument",
+    "NotFound",
+    "PermissionDenied",
+    "PlannerClient",
+    "PlannerError",
+    "ResourceExhausted",
+    "Unauthenticated",
+    "Unavailable",
+    "Unimplemented",
+]
 
 
 def _error(error: grpc.RpcError) -> PlannerError:
     code = error.code() if hasattr(error, "code") else grpc.StatusCode.UNKNOWN
-    return _ERRORS.get(code, PlannerError)(code, error.details() if hasattr(error, "details") else str(error))
+    return error_for(code, error.details() if hasattr(error, "details") else str(error))
 
 
 SERVICE = pb.DESCRIPTOR.services_by_name["Planner"].full_name
@@ -262,7 +235,7 @@ class PlannerClient:
         try:
             options = PlanOptions.of(options, **overrides)
         except PlanArgumentError as error:  # an unknown mode or route name, refused before the call
-            raise InvalidArgument(grpc.StatusCode.INVALID_ARGUMENT, str(error)) from None
+            raise InvalidArgument(str(error)) from None
         request = plan_request(
             start,
             goal,

@@ -24,9 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from client.cube_episodes import plan_seed
-from client.episodes import episode_seed
 from compdiffuser import cube
+from compdiffuser.cube_episodes import plan_seed
+from compdiffuser.envs import get_env
+from compdiffuser.envs.cube_single import CUBE_SINGLE
+from compdiffuser.episodes import episode_seed
 from compdiffuser.mazes import seeded_global_numpy
 from compdiffuser.types import PlanOptions
 
@@ -80,7 +82,8 @@ def diagnose_plans(planner, modes: list[str], episodes: int, validation: dict, n
     indices = np.asarray(planner.manifest.data.state_indices)
     fields = planner.manifest.data.state_fields
     states = validation["observations"][:, indices]
-    horizon = len(planner.plan(states[0], states[1], PlanOptions(num_chunks=num_chunks), seed=0).trajectory)
+    first = planner.plan(states[0], states[1], PlanOptions(num_chunks=num_chunks, route="off"), seed=0)
+    horizon = len(first.trajectory)
     windows = [lift_offset(states[s : s + horizon], fields) for s in range(0, len(states) - horizon, 50)]
     windows = [w for w in windows if w]
     report = {
@@ -101,7 +104,7 @@ def diagnose_plans(planner, modes: list[str], episodes: int, validation: dict, n
                     observation, info = env.reset(seed=seed, options={"task_id": task})
                     start = observation[indices]
                     goal = cube.symmetric_goal(info["goal"][indices], start, fields)
-                    options = PlanOptions(mode=mode, num_chunks=num_chunks)
+                    options = PlanOptions(mode=mode, num_chunks=num_chunks, route="off")  # the composition itself
                     plan = planner.plan(start, goal, options, seed=plan_seed(seed, 0))
                     offsets.append(lift_offset(plan.trajectory, fields))
             lifted = [o for o in offsets if o]
@@ -130,7 +133,7 @@ def diagnose_chunks(planner, validation: dict, problems: int = 20) -> dict:
         if recorded is None or not 8 <= recorded[2] <= horizon - 8:  # a lift well inside the window
             continue
         found += 1
-        plan = planner.plan(window[0], window[-1], PlanOptions(num_chunks=1), seed=found)
+        plan = planner.plan(window[0], window[-1], PlanOptions(num_chunks=1, route="off"), seed=found)
         offsets.append((recorded, lift_offset(plan.trajectory, fields)))
         if found == problems:
             break
@@ -164,9 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads or available_cpus())
     planner = Planner.load(args.model)
     data = planner.manifest.data
-    if data.env != "cube-single":
-        parser.error(f"--model: expected a cube-single model, got env {data.env!r}")
-    default = cube.default_dataset_path(data.seed)
+    if get_env(data.env) is not CUBE_SINGLE:  # a tool of this one family: it reads cube-single's play data
+        parser.error(f"--model: expected a {CUBE_SINGLE.name} model, got env {data.env!r}")
+    default = CUBE_SINGLE.dataset_path(data)
     path = args.validation or default.with_name(default.stem + "-val.npz")
     with np.load(path) as archive:
         validation = {k: archive[k] for k in ("observations", "actions", "terminals")}

@@ -19,11 +19,10 @@ import numpy as np
 from tqdm import tqdm
 
 from client.client import PlannerClient
-from client.episodes import episode_seed
 from client.evaluate import ModelFacts, draw_episode, run_model_episode
+from compdiffuser.envs import LEGACY_ENV, env_names
+from compdiffuser.episodes import episode_seed
 from server.launch import ServerProcess
-
-MAZES = ("medium", "large", "giant")
 
 
 def drive_model(target: str, info, episodes_per_task: int, seed: int, out: Path) -> tuple:
@@ -44,7 +43,10 @@ def drive_model(target: str, info, episodes_per_task: int, seed: int, out: Path)
                     successes.append(result.success)
                     latencies.extend(result.plan_seconds)
                     if episode == 0:
-                        draw_episode(facts, result, out / f"{info.name}-task{task}.png", title(info, task, result))
+                        path = out / f"{info.name}-task{task}.png"
+                        draw_episode(
+                            facts, result, path, title(info, facts.family.run_label(result.settings), task, result)
+                        )
                     bar.update(1)
     finally:
         env.close()
@@ -52,9 +54,8 @@ def drive_model(target: str, info, episodes_per_task: int, seed: int, out: Path)
     return info.name, info.version, len(successes), 100 * np.mean(successes), p50, p95
 
 
-def title(info, task: int, result) -> str:
+def title(info, how: str, task: int, result) -> str:
     outcome = "success" if result.success else "failure"
-    how = "actions" if info.env == "cube-single" else f"route {result.settings.get('route', 'off')}"
     return f"{info.name} {info.version} task {task}: {outcome} (over gRPC, seed {result.seed}, {how})"
 
 
@@ -84,9 +85,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"server up on {server.target} after {time.monotonic() - began:.1f} s", file=sys.stderr)
     try:
         with PlannerClient(server.target, timeout=120) as client:
-            models = [info for info in client.list_models() if info.maze in MAZES or info.env == "cube-single"]
+            models = [info for info in client.list_models() if (info.env or LEGACY_ENV) in env_names()]
         if not models:
-            raise SystemExit(f"the server found no maze or cube models under {args.models}/")
+            raise SystemExit(
+                f"the server found no models of a known env ({', '.join(env_names())}) under {args.models}/"
+            )
         rows = [drive_model(server.target, info, args.episodes_per_task, args.seed, args.out) for info in models]
     finally:
         server.stop()  # SIGTERM: the server finishes what is in flight and exits

@@ -4,7 +4,7 @@
         --mode autoregressive --json OUT.json --figures DIR
 
 ``--model`` is a model name directory (its latest version is used) or a version directory. Each
-(seed, task, episode) gets its own reset seed (``client.episodes.episode_seed``), so runs are
+(seed, task, episode) gets its own reset seed (``compdiffuser.episodes.episode_seed``), so runs are
 reproducible and different seeds see different start/goal noise. The table shows success per task as
 the mean over seeds, and the overall success rate as mean ± std over seeds (each seed's rate is the mean
 over its 5 × N episodes). One PNG per task shows the first episode of the first seed, and another the
@@ -40,16 +40,15 @@ import numpy as np
 from tqdm import tqdm
 
 from client.client import PlannerClient
-from client.cube_episodes import CUBE_CONTROLS, CubeReplan, check_fields, replan_for, run_cube_episode
-from client.episodes import CONTROLS, REPLAN_POLICIES, PlannerLike, ReplanPolicy, episode_seed, run_episode
 from client.lockstep import run_lockstep
-from client.plots import plot_cube_episode, plot_plan
-from compdiffuser import cube
+from compdiffuser.cube_episodes import CubeReplan
+from compdiffuser.envs import LEGACY_ENV, Env, env_names, get_env
+from compdiffuser.episodes import PlannerLike, ReplanPolicy, episode_seed
 from compdiffuser.errors import PlanArgumentError
-from compdiffuser.mazes import get_maze, make_env
+from compdiffuser.model_info import describe
 from compdiffuser.runtime import available_cpus
-from compdiffuser.types import PlanOptions, Route
-from compdiffuser_api.convert import ROUTE_TO_NAME
+from compdiffuser.types import ModelInfo, PlanOptions, Route
+from compdiffuser_api.convert import model_info
 
 
 def resolve_model_dir(path: Path) -> Path:
@@ -71,52 +70,43 @@ class ModelFacts:
     name: str
     version: str
     maze: str | None
-    env: str = "pointmaze"
+    env: str = LEGACY_ENV
     state_indices: tuple[int, ...] = ()  # observation indices of the planned state (empty: all of it)
     state_fields: tuple[str, ...] = ()
     default_route: str = "off"
 
     @classmethod
     def of(cls, planner) -> ModelFacts:
-        data = planner.manifest.data
-        return cls(
-            planner.name,
-            planner.version,
-            data.maze,
-            data.env,
-            tuple(data.state_indices or ()),
-            tuple(data.state_fields or ()),
-            Route(planner.limits.route).value,
-        )
+        """From a loaded Planner."""
+        return cls.of_model(describe(planner))
 
     @classmethod
     def of_info(cls, info) -> ModelFacts:
-        """From the server's ``ModelInfo`` (servers older than the ``env`` field serve point mazes)."""
-        return cls(
-            info.name,
-            info.version,
-            info.maze or None,
-            info.env or "pointmaze",
-            tuple(info.state_indices),
-            tuple(info.state_fields),
-            ROUTE_TO_NAME.get(info.default_route, Route.OFF).value,
-        )
+        """From the server's ``ModelInfo`` message."""
+        return cls.of_model(model_info(info))
+
+    @classmethod
+    def of_model(cls, info: ModelInfo) -> ModelFacts:
+        """From a model's ``ModelInfo``, in process or decoded from the wire."""
+        fields = (info.name, info.version, info.maze, info.env, info.state_indices, info.state_fields)
+        return cls(*fields, info.default_route.value)
 
     @property
-    def is_cube(self) -> bool:
-        return self.env == "cube-single"
+    def family(self) -> Env:
+        """The model's env family (``compdiffuser.envs``): its episodes, tasks and figures."""
+        return get_env(self.env)
 
     @property
     def dataset(self) -> str:
-        return "cube-single-play" if self.is_cube else f"pointmaze-{self.maze}-stitch"
+        return self.family.dataset_name(self.maze, None)
 
     @property
     def task_count(self) -> int:
-        return len(cube.TASK_NAMES) if self.is_cube else len(get_maze(self.maze).tasks)
+        return self.family.task_count(self)
 
     def make_env(self):
-        """The OGBench env the model's episodes run in (cube-single's task mode, or its point maze)."""
-        return cube.make_env(mode="task") if self.is_cube else make_env(self.maze)
+        """The OGBench env the model's episodes run in."""
+        return self.family.make_env(self)
 
 
 class Journal:
@@ -179,8 +169,8 @@ def evaluate(
         raise SystemExit(f"--tasks: expected task ids 1..{facts.task_count}, got {tasks}")
     if batch_episodes < 1:
         raise ValueError(f"batch_episodes: expected at least 1, got {batch_episodes}")
-    if batch_episodes > 1 and (facts.is_cube or not hasattr(planner, "plan_batch")):
-        raise ValueError("batch_episodes: only for an in-process maze model (a Planner, not a PlannerClient)")
+    if batch_episodes > 1 and (not facts.family.lockstep or not hasattr(planner, "plan_batch")):
+        raise ValueError("batch_episodes: only for an in-process Planner (not a PlannerClient) of a lockstep env")
     options = options or PlanOptions()
     entries = journal.entries if journal is not None else []
     done = {(e["record"]["seed"], e["record"]["task"], e["record"]["episode"]): e for e in entries}
@@ -270,35 +260,17 @@ def _entry(seed: int, task: int, episode: int, result) -> dict:
 def run_model_episode(
     planner, facts: ModelFacts, task: int, seed: int, options=None, *, control=None, replan=None, env=None
 ):
-    """One episode on the model's env: the maze runner or the cube runner (``control``: the env's default
-    when None: waypoints on a maze, track on cube-single; ``replan``: the env's default for the route in effect)."""
-    if facts.is_cube:
-        indices, fields = facts.state_indices, facts.state_fields
-        control = control or "track"
-        if replan is None:
-            replan = replan_for(Route(getattr(options, "route", None) or facts.default_route) != Route.OFF)
-        return run_cube_episode(
-            planner, indices, task, seed, options, control=control, replan=replan, env=env, fields=fields
-        )
-    control = control or "waypoints"
-    return run_episode(planner, facts.maze, task, seed, options, control=control, replan=replan, env=env)
+    """One episode on the model's env with its family's runner (``control``: the family's default when None;
+    ``replan``: the family's default for the route in effect)."""
+    routed = Route(getattr(options, "route", None) or facts.default_route) != Route.OFF
+    control, default_replan = facts.family.episode_settings(facts, control, routed)
+    replan = default_replan if replan is None else replan
+    return facts.family.run_episode(planner, facts, task, seed, options, control=control, replan=replan, env=env)
 
 
 def draw_episode(facts: ModelFacts, result, path: Path, title: str, plan: int = 0) -> Path:
-    """A PNG of an episode with its ``plan``-th plan: over the maze's walls, or the cube's and gripper's paths."""
-    step, trajectory = result.plans[plan]
-    if facts.is_cube:
-        return plot_cube_episode(facts.state_fields, trajectory, result.path, result.goal, path, title, step)
-    return plot_plan(
-        get_maze(facts.maze),
-        trajectory,
-        result.start,
-        result.goal,
-        path,
-        executed=result.path,
-        waypoints=result.plan_waypoints[plan],
-        title=title,
-    )
+    """A PNG of an episode with its ``plan``-th plan, as the model's env family draws it."""
+    return facts.family.draw_episode(facts, result, path, title, plan)
 
 
 class _Runs:
@@ -347,8 +319,9 @@ def _report(facts: ModelFacts, runs: _Runs, seeds: list[int], tasks: list[int], 
         "model": facts.name,
         "version": facts.version,
         "maze": facts.maze,
-        **({"env": facts.env, "dataset": facts.dataset} if facts.is_cube else {}),
-        "mode": str(settings["mode"]),
+        "env": facts.env,
+        "dataset": facts.dataset,
+        "mode": None if settings["mode"] is None else str(settings["mode"]),  # None: a direct route sampled nothing
         "control": control,
         "num_chunks": settings["num_chunks"],  # of each episode's first plan; replans may use fewer
         "num_candidates": settings["num_candidates"],
@@ -378,7 +351,7 @@ def _mean_or_none(values: list) -> float | None:
 
 
 def print_report(report: dict) -> None:
-    dataset = report.get("dataset") or f"pointmaze-{report['maze']}-stitch"
+    dataset = report.get("dataset") or get_env(report.get("env", LEGACY_ENV)).dataset_name(report["maze"], None)
     print(
         f"{report['model']} {report['version']} on {dataset}: mode {report['mode']}, "
         f"route {report.get('route', 'off')}, "
@@ -443,7 +416,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--control",
         default=None,
-        choices=sorted(set(CONTROLS) | set(CUBE_CONTROLS)),
+        choices=sorted({control for name in env_names() for control in get_env(name).controls}),
         help="maze: waypoints (default) or actions; cube-single: track (default: closed-loop inverse dynamics toward "
         "the plan's next frame, the service's Act) or actions (the plan's own, open loop)",
     )
@@ -617,30 +590,15 @@ def main(argv: list[str] | None = None) -> int:
         route=args.route,
     )
     planner, facts, resolved = _planner(args, options)
-    args.route = args.route or facts.default_route  # as run: the journal header and the report's command say it
-    replan = None
-    if facts.is_cube and args.batch_episodes > 1:
-        parser.error("--batch-episodes: only for maze models (a cube episode also calls Act between plans)")
-    if facts.is_cube:
-        try:
-            check_fields(facts.state_indices, facts.state_fields)
-        except ValueError as error:
-            raise SystemExit(f"--model {args.model}: {error}") from None
-        args.control = args.control or "track"
-        if args.control not in CUBE_CONTROLS:
-            parser.error(
-                f"--control: expected one of {list(CUBE_CONTROLS)} for a cube-single model, got {args.control!r}"
-            )
-        replan = replan_for(args.route != "off", args.replan_every, args.max_replans, args.replan_drift)
-    else:
-        args.control = args.control or "waypoints"
-        if args.control not in CONTROLS:
-            parser.error(f"--control: expected one of {list(CONTROLS)} for a maze model, got {args.control!r}")
-        if args.replan_every is not None or args.replan_drift is not None:
-            parser.error("--replan-every, --replan-drift: only for cube-single models (a maze replans on drift)")
-        if args.max_replans is not None:
-            base = REPLAN_POLICIES[facts.maze]
-            replan = ReplanPolicy(args.max_replans, base.distance_threshold, base.waypoint_discount, base.overtime)
+    args.route = options.route_for(Route(facts.default_route)).value  # as run: the journal and the command say it
+    if args.batch_episodes > 1 and not facts.family.lockstep:
+        parser.error(f"--batch-episodes: not for {facts.env} models (their episodes do not run in lockstep)")
+    try:
+        args.control, replan = facts.family.episode_settings(
+            facts, args.control, args.route != "off", args.replan_every, args.max_replans, args.replan_drift
+        )
+    except ValueError as error:
+        parser.error(str(error))  # a flag or a model the family's episodes cannot take
     episode = {"control": args.control, "replan": replan}
     if args.replay is not None:
         if args.figures is None:

@@ -47,7 +47,7 @@ class _WorkerPlanner:
     """What one episode sees: ``plan(start, goal, options, seed=..., **overrides)`` as in ``Planner.plan``
     (without its ``return_chunks`` and ``on_step``), answered by the batch."""
 
-    reports_compute_time = True  # client.episodes records the pass's compute time, not the wait
+    reports_compute_time = True  # compdiffuser.episodes records the pass's compute time, not the wait
 
     def __init__(self, lockstep: _Lockstep, worker: int):
         self._lockstep, self._worker = lockstep, worker

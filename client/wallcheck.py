@@ -13,7 +13,9 @@ and the mean share of such points. Rows:
 - ``task<K>`` (with ``--tasks``): OGBench task K's start and goal cells, the same noise, and the model's
   default chunk count (or ``--num-chunks``).
 
-With ``--route segments`` (or ``direct``) every plan goes over the model's route graph (compdiffuser.routes);
+With ``--route segments`` (also what a model whose default route is ``direct`` plans: a row's mode and chunk
+count ask for a composition) every plan composes its segments along the model's route graph
+(compdiffuser.routes); ``--route direct`` is refused, since its plans have no chunks to count.
 ``--route-spacings S ...`` repeats every row with the waypoints S env steps of route cost apart per chunk
 (rows labelled ``<row>@s<S>``), which is how the spacing in a manifest is chosen.
 
@@ -32,9 +34,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from client.episodes import densify
 from client.evaluate import resolve_model_dir
-from compdiffuser.mazes import MazeSpec, cell_to_xy, get_maze
+from compdiffuser.episodes import densify
+from compdiffuser.mazes import MazeSpec, cell_to_xy
 from compdiffuser.planner import PlanArgumentError, Planner
 from compdiffuser.runtime import available_cpus
 
@@ -142,10 +144,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("nothing to check: give --cell-distances D:N ... and/or --tasks")
 
     planner = Planner.load(resolve_model_dir(args.model))
-    if planner.manifest.data.env != "pointmaze":
-        parser.error(f"--model: expected a point-maze model (walls to cross), got env {planner.manifest.data.env!r}")
-    maze = get_maze(planner.manifest.data.maze)
-    modes = args.modes or [planner.settings().mode]
+    maze = planner.env.walls(planner.manifest.data)
+    if maze is None:
+        parser.error(f"--model: expected a model of a maze (walls to cross), got env {planner.manifest.data.env!r}")
+    modes = args.modes or [planner.limits_under().default_mode]
     settings = {
         "num_candidates": args.num_candidates,
         "denoise_steps": args.denoise_steps,

@@ -2,9 +2,11 @@
 
 The public entry point is ``Planner`` (``compdiffuser.planner``); the modules, in data-flow order, are
 ``mazes`` → ``data`` → ``windows`` → ``networks`` → ``diffusion`` → ``compose`` → ``train`` →
-``checkpoint`` → ``planner``. ``compdiffuser.types`` (modes, options, results) needs only numpy, and
-importing this package imports nothing else until a name is used: a client of the service that uses
-``PlanResult`` or ``PlanOptions`` never loads PyTorch.
+``checkpoint`` → ``planner``. What differs between environments (the env, its tasks and dataset, its planned
+state, route graph, walls, episode runner and figures) is asked of the env's family in ``compdiffuser.envs``
+(``get_env(manifest.data.env)``), never decided by comparing its name. ``compdiffuser.types`` (modes, options,
+results) needs only numpy, and importing this package imports nothing else until a name is used: a client of
+the service that uses ``PlanResult`` or ``PlanOptions`` never loads PyTorch.
 """
 
 from __future__ import annotations

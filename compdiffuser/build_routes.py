@@ -15,8 +15,10 @@ import sys
 import time
 from pathlib import Path
 
-from compdiffuser.manip_routes import ManipulationGraph, ManipulationSpec, build_manipulation_graph
-from compdiffuser.routes import GRAPH_KINDS, ROUTES_FILE, GraphSpec, build_graph
+from compdiffuser import data as datasets
+from compdiffuser.checkpoint import CARD, read_manifest, sha256_file, verify_files, write_text_file
+from compdiffuser.envs import ensure_dataset, get_env
+from compdiffuser.routes import GRAPH_KINDS, ROUTES_FILE, GraphSpec, RouteGraphLike
 
 
 def build_for_model(
@@ -31,32 +33,23 @@ def build_for_model(
     listed and hashed in its manifest (``default_route``, when given, becomes its ``planning.route``).
     ``spec`` configures a point-maze graph (None: the defaults); a cube model's graph has its own
     (``ManipulationSpec``) and refuses one. Returns (directory, graph, build seconds)."""
-    from compdiffuser import data as datasets
-    from compdiffuser.checkpoint import read_manifest, sha256_file, verify_files
-
     manifest = read_manifest(model_dir)
     verify_files(model_dir, manifest)
     d = manifest.data
-    if d.env not in ("pointmaze", "cube-single"):
-        raise SystemExit(f"--model: expected a point-maze or cube-single model, got env {d.env!r}")
-    if d.env == "cube-single" and spec is not None:
-        raise SystemExit(
-            "--kind/--every/--centres/--link-radius/--attach-radius: these configure a point-maze graph; "
-            f"{model_dir} is a cube-single model, whose manipulation graph takes none of them"
-        )
+    env = get_env(d.env)
+    try:
+        env.check_graph_spec(spec)
+    except ValueError as error:
+        raise SystemExit(f"--kind/--every/--centres/--link-radius/--attach-radius: {error} ({model_dir})") from None
     target = (models_dir or model_dir.parent) / version
     if target.exists():
         raise SystemExit(f"{target}: exists; choose another --version")
-    path = dataset or datasets.dataset_path_for(d)
-    states = datasets.split_episodes(datasets.ensure_dataset(d, path), "observations")
+    path = dataset or env.dataset_path(d)
+    states = datasets.split_episodes(ensure_dataset(d, path), "observations")
     if d.episodes is not None and len(states) != d.episodes:
         raise SystemExit(f"{path}: {len(states)} episodes, the model was trained on {d.episodes}")
     began = time.perf_counter()
-    if d.env == "cube-single":
-        indices = list(d.state_indices)
-        graph = build_manipulation_graph([e[:, indices] for e in states], d.state_fields, ManipulationSpec())
-    else:
-        graph = build_graph(states, spec or GraphSpec())
+    graph = env.build_graph(states, d, spec)
     seconds = time.perf_counter() - began
     shutil.copytree(model_dir, target)
     graph.save(target / ROUTES_FILE)
@@ -72,49 +65,21 @@ def build_for_model(
 CARD_SECTION = "## Route graph"
 
 
-def write_card_section(directory: Path, graph, seconds: float, source: Path, default_route: str | None = None) -> None:
+def write_card_section(
+    directory: Path, graph: RouteGraphLike, seconds: float, source: Path, default_route: str | None = None
+) -> None:
     """Put a "Route graph" section (what was built, from what, how long it took, the command that rebuilds
     it) before the card's evaluation section, replacing an earlier one; the card's hash in the manifest follows."""
-
-    spec = graph.spec
     rebuild = f"python -m compdiffuser.build_routes --model {source} --version {directory.name}"
-    rebuild += f" --models-dir {directory.parent}"
-    if not isinstance(graph, ManipulationGraph):  # a manipulation graph's spec is fixed: no graph flags
-        nodes_flag = f"--every {spec.every}" if spec.kind == "dense" else f"--centres {spec.centres}"
-        rebuild += f" --kind {spec.kind} {nodes_flag} --link-radius {spec.link_radius:g}"
-        rebuild += f" --attach-radius {spec.attach_radius:g}"
+    rebuild += f" --models-dir {directory.parent}{graph.rebuild_flags()}"
     rebuild += "" if default_route is None else f" --default-route {default_route}"
-    if isinstance(graph, ManipulationGraph):
-        write_manipulation_section(directory, graph, seconds, source, rebuild)
-        return
-    if spec.kind == "dense":
-        nodes = f"every {spec.every}th state of every episode (and its last)"
-        edges = (
-            f"consecutive nodes of one episode both ways (cost: env steps), and up to {spec.max_links} links per node "
-            f"to nodes of other episodes within {spec.link_radius:g} units (cost: distance / {spec.link_speed:g} + 1)"
-        )
-    else:
-        nodes = f"{spec.centres} k-means centres of all dataset states (seed {spec.seed})"
-        edges = (
-            "centres whose cells an episode passes between in consecutive states "
-            f"(cost: distance / {spec.link_speed:g})"
-        )
     size = (directory / ROUTES_FILE).stat().st_size
-    section = (
-        f"{CARD_SECTION}\n\n"
-        f"`{ROUTES_FILE}` ({size / 1e6:.2f} MB, built in {seconds:.1f} s from the training dataset, without the wall "
-        f"map): {graph.num_nodes:,} nodes, {graph.num_edges:,} directed edges. Nodes: {nodes}. Edges: {edges}. "
-        f"Start and goal link to their {spec.attach_neighbours} nearest nodes within {spec.attach_radius:g} units. "
-        f"The planner's weights are those of `{source}`. Rebuild: `{rebuild}`\n\n"
-    )
-    _put_section(directory, section)
+    _put_section(directory, f"{CARD_SECTION}\n\n{graph.card_text(size / 1e6, seconds, source, rebuild)}\n\n")
 
 
 def _put_section(directory: Path, section: str) -> None:
     """The card with ``section`` before its evaluation (replacing an earlier route section), retitled to the
     new version; the card's hash in the manifest follows."""
-    from compdiffuser.checkpoint import CARD, write_text_file
-
     card = (directory / CARD).read_text()
     title, _, body = card.partition("\n")
     if title.startswith("# "):  # "# <name> <version>" of the model it was copied from
@@ -126,27 +91,6 @@ def _put_section(directory: Path, section: str) -> None:
     head, evaluation = card.split("## Evaluation", 1) if "## Evaluation" in card else (card, None)
     card = head.rstrip() + "\n\n" + section + ("" if evaluation is None else "## Evaluation" + evaluation)
     write_text_file(directory, CARD, card)
-
-
-def write_manipulation_section(
-    directory: Path, graph: ManipulationGraph, seconds: float, source: Path, rebuild: str
-) -> None:
-    spec = graph.spec
-    size = (directory / ROUTES_FILE).stat().st_size
-    section = (
-        f"{CARD_SECTION}\n\n"
-        f"`{ROUTES_FILE}` ({size / 1e6:.2f} MB, built in {seconds:.1f} s from the training play data): a manipulation "
-        f"graph (`compdiffuser.manip_routes`), {graph.num_nodes:,} nodes (every {spec.every}th planned state of every "
-        f"episode, float16), {graph.num_edges:,} directed edges: forward in time within an episode (cost: env steps) "
-        f"and up to {spec.max_links} links per node to states of other episodes within {spec.link_radius * 100:g} cm "
-        f"(arm, cube, gripper opening x {spec.gripper_weight:g} m, yaws x {spec.yaw_weight:g} m; cost: distance / "
-        f"{spec.link_speed:g} m per step + 1). A start attaches to resting cubes within {spec.attach_cube * 100:g} cm "
-        f"(2 and 4 times that where none is so close) with the gripper open above them, or to states within "
-        f"{spec.attach_radius * 100:g} cm; the goal is every state with the cube within {spec.goal_radius * 100:g} cm "
-        f"of the goal's. The planner's and inverse dynamics' weights are those of `{source}`. Rebuild: "
-        f"`{rebuild}`\n\n"
-    )
-    _put_section(directory, section)
 
 
 def main(argv: list[str] | None = None) -> int:

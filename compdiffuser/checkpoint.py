@@ -13,14 +13,17 @@ import json
 import re
 import subprocess
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
+import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from compdiffuser.networks import DenoiserConfig, InverseDynamicsConfig, MonolithicConfig
+from compdiffuser.architectures import architecture
+from compdiffuser.envs import LEGACY_ENV, get_env, registered
+from compdiffuser.networks import DenoiserConfig, InverseDynamics, InverseDynamicsConfig, MonolithicConfig
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -93,11 +96,14 @@ class PlanningDefaults(BaseModel):
 
 
 class DataInfo(BaseModel):
-    """The dataset a model was trained on, and how its planned state is read from an observation."""
+    """The dataset a model was trained on, and how its planned state is read from an observation. What a
+    manifest must say beyond the common fields is its env family's to check (``compdiffuser.envs``)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    env: Literal["pointmaze", "cube-single"] = "pointmaze"
+    env: Annotated[str, AfterValidator(registered)] = Field(
+        LEGACY_ENV, description="the env family (compdiffuser.envs), e.g. pointmaze or cube-single"
+    )
     maze: str | None = None
     kind: str
     seed: int
@@ -108,41 +114,12 @@ class DataInfo(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self) -> DataInfo:
-        if self.env == "pointmaze":
-            if self.maze is None:
-                raise ValueError("data.maze: expected the maze of a point-maze model (medium, large, giant), got none")
-            return self
-        given = {"state_indices": self.state_indices, "state_fields": self.state_fields}
-        given["observation_dim"] = self.observation_dim
-        if any(value is None for value in given.values()):
-            raise ValueError(
-                f"data: expected state_indices, state_fields and observation_dim for env {self.env!r} (its state is "
-                f"part of the observation), got {given}"
-            )
-        from compdiffuser.cube import state_indices
-
-        if state_indices(self.state_fields) != self.state_indices:
-            raise ValueError(
-                f"data.state_indices: expected {state_indices(self.state_fields)} (the indices of state_fields "
-                f"{self.state_fields}), got {self.state_indices}"
-            )
-        if not all(0 <= i < self.observation_dim for i in self.state_indices):
-            below = self.observation_dim
-            raise ValueError(f"data.state_indices: expected indices below {below}, got {self.state_indices}")
+        get_env(self.env).check_data(self)
         return self
 
-    def state_of(self, observation):
+    def state_of(self, observation) -> np.ndarray:
         """The planned state from an observation of the env (the observation itself for a point maze)."""
-        import numpy as np
-
-        observation = np.asarray(observation, dtype=np.float64)
-        if self.state_indices is None:
-            return observation
-        if observation.shape[-1] != self.observation_dim:
-            raise ValueError(
-                f"observation: expected {self.observation_dim} values ({self.env}), got shape {observation.shape}"
-            )
-        return observation[..., self.state_indices]
+        return get_env(self.env).state_of(self, observation)
 
 
 class Manifest(BaseModel):
@@ -183,8 +160,6 @@ class Manifest(BaseModel):
         return self
 
     def denoiser_config(self) -> DenoiserConfig | MonolithicConfig:
-        from compdiffuser.architectures import architecture  # networks -> compose -> ... imports this module
-
         return architecture(self.architecture).config_type.model_validate(self.denoiser)
 
 
@@ -297,6 +272,27 @@ def load_weights(path: Path, module: torch.nn.Module) -> None:
                 f"{path}: tensor {key} has shape {tuple(tensors[key].shape)}, expected {tuple(value.shape)}"
             )
     module.load_state_dict(tensors, strict=True)
+
+
+def load_networks(directory: Path) -> tuple[Manifest, torch.nn.Module, InverseDynamics]:
+    """The verified manifest of the model version in ``directory`` and its denoiser and inverse dynamics with the
+    stored weights, in eval mode: what every loader shares (``Planner.load``, ``compdiffuser.compiled.build``).
+    Raises ``ModelLoadError`` naming the bad file."""
+    if not directory.is_dir():
+        raise ModelLoadError(f"{directory}: not a directory")
+    manifest = read_manifest(directory)
+    verify_files(directory, manifest)
+    g = manifest.geometry
+    try:
+        denoiser = architecture(manifest.architecture).build(
+            manifest.state_dim, g.horizon, g.overlap, manifest.denoiser_config()
+        )
+    except ValueError as error:
+        raise ModelLoadError(f"{directory / MANIFEST}: invalid architecture: {error}") from None
+    invdyn = InverseDynamics(manifest.state_dim, manifest.action_dim, manifest.invdyn)
+    load_weights(directory / PLANNER_WEIGHTS, denoiser)
+    load_weights(directory / INVDYN_WEIGHTS, invdyn)
+    return manifest, denoiser.eval(), invdyn.eval()
 
 
 def _version_key(version: str) -> tuple:

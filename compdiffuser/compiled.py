@@ -61,6 +61,7 @@ from compdiffuser.checkpoint import (
     PLANNER_WEIGHTS,
     ModelLoadError,
     find_model_dirs,
+    load_networks,
     read_manifest,
     sha256_file,
 )
@@ -280,12 +281,9 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
     Takes 24-51 s per trunk on this project's two-core machine (each trunk's time is in build.json). Writes
     into a temporary directory and renames it into place, so a build that fails or is interrupted leaves
     nothing a loader would pick up."""
-    from compdiffuser.planner import Planner  # the planner imports this module
-
     directory = Path(directory)
-    planner = Planner.load(directory, compiled="off")
-    denoiser = planner.denoiser
-    weights = planner.manifest.files[PLANNER_WEIGHTS]
+    manifest, denoiser, _ = load_networks(directory)  # eager, whatever builds the directory holds
+    weights = manifest.files[PLANNER_WEIGHTS]
     flags = isa_flags()
     if not flags:
         raise CompiledBuildError("this platform does not report its CPU's instruction-set flags (/proc/cpuinfo)")
@@ -300,8 +298,8 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
     staging.mkdir(parents=True)
     record: dict = {
         "format": RECORD_FORMAT,
-        "model": planner.name,
-        "version": planner.version,
+        "model": manifest.name,
+        "version": manifest.version,
         "weights_sha256": weights,
         "torch": torch.__version__,
         "machine": platform.machine(),

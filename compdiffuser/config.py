@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from compdiffuser.architectures import architecture
 from compdiffuser.checkpoint import PlanningDefaults
+from compdiffuser.envs import LEGACY_ENV, get_env, registered
 from compdiffuser.networks import DenoiserConfig, InverseDynamicsConfig, MonolithicConfig
 
 
@@ -18,11 +19,14 @@ class _Strict(BaseModel):
 
 
 class DataConfig(_Strict):
-    """Which OGBench dataset, and (for manipulation) which observation fields make up the planned state."""
+    """Which OGBench dataset, and (for manipulation) which observation fields make up the planned state. What a
+    config must say beyond the common fields is its env family's to check (``compdiffuser.envs``)."""
 
-    env: Literal["pointmaze", "cube-single"] = "pointmaze"
-    maze: Literal["medium", "large", "giant"] | None = Field(None, description="pointmaze only")
-    kind: Literal["stitch", "navigate", "play"] | None = Field(None, description="default: stitch for a maze, play")
+    env: Annotated[str, AfterValidator(registered)] = Field(
+        LEGACY_ENV, description="the env family (compdiffuser.envs), e.g. pointmaze or cube-single"
+    )
+    maze: Literal["medium", "large", "giant"] | None = Field(None, description="maze envs only")
+    kind: Literal["stitch", "navigate", "play"] | None = Field(None, description="default: the env family's")
     seed: int = 0
     episodes: int | None = Field(None, ge=1, description="default: OGBench's count for the kind")
     path: Path | None = Field(None, description="dataset .npz; generated there when missing")
@@ -34,34 +38,12 @@ class DataConfig(_Strict):
 
     @model_validator(mode="after")
     def _fits_the_env(self) -> DataConfig:
-        if self.env == "pointmaze":
-            self.kind = self.kind or "stitch"
-            if self.maze is None:
-                raise ValueError("data.maze: expected one of medium, large, giant for env 'pointmaze', got nothing")
-            if self.kind == "play":
-                raise ValueError("data.kind: expected 'stitch' or 'navigate' for env 'pointmaze', got 'play'")
-            if self.state is not None:
-                raise ValueError(f"data.state: expected none for env 'pointmaze' (it plans its xy), got {self.state}")
-        else:
-            from compdiffuser.cube import state_indices
-
-            self.kind = self.kind or "play"
-            if self.maze is not None:
-                raise ValueError(f"data.maze: expected none for env {self.env!r}, got {self.maze!r}")
-            if self.kind != "play":
-                raise ValueError(f"data.kind: expected 'play' for env {self.env!r}, got {self.kind!r}")
-            if not self.state:
-                raise ValueError(f"data.state: expected the observation fields env {self.env!r} plans, got nothing")
-            state_indices(self.state)  # names every unknown field
+        get_env(self.env).check_config(self)
         return self
 
     def state_indices(self) -> list[int] | None:
         """Observation indices of the planned state; None where the state is the whole observation."""
-        if self.state is None:
-            return None
-        from compdiffuser.cube import state_indices
-
-        return state_indices(self.state)
+        return None if self.state is None else get_env(self.env).state_indices(self.state)
 
 
 class GeometryConfig(_Strict):

@@ -185,38 +185,6 @@ def default_dataset_path(maze: str, kind: str, seed: int, root: str | Path = "da
     return Path(root) / f"pointmaze-{maze}-{kind}-seed{seed}.npz"
 
 
-def dataset_name(spec) -> str:
-    """OGBench's name for the dataset a training config's or a manifest's ``data`` describes."""
-    return "cube-single-play" if spec.env == "cube-single" else f"pointmaze-{spec.maze}-{spec.kind}"
-
-
-def dataset_path_for(spec) -> Path:
-    """Where the dataset of ``spec`` (a ``DataConfig`` or a manifest's ``DataInfo``) lives by default."""
-    if spec.env == "cube-single":
-        from compdiffuser import cube
-
-        return cube.default_dataset_path(spec.seed)
-    return default_dataset_path(spec.maze, spec.kind, spec.seed)
-
-
-def ensure_dataset(spec, path: str | Path | None = None, progress: bool = True) -> dict[str, np.ndarray]:
-    """Load the dataset ``spec`` describes from ``path`` (default: ``dataset_path_for``), regenerating it there
-    first when it is missing: the same seed gives the same episodes, so a fresh checkout trains and builds
-    routes on exactly the data the shipped models saw."""
-    path = Path(path) if path is not None else dataset_path_for(spec)
-    if not path.exists():
-        took = " (about 20 min on 2 cores)" if spec.env == "cube-single" else ""
-        print(f"dataset {path} missing; generating it ({dataset_name(spec)}, seed {spec.seed}){took}", file=sys.stderr)
-        if spec.env == "cube-single":
-            from compdiffuser import cube
-
-            recipe = cube.PlayRecipe(episodes=spec.episodes or cube.EPISODES)
-            cube.generate(spec.seed, path, recipe, with_validation=False)
-        else:
-            save(path, generate(spec.maze, spec.kind, seed=spec.seed, episodes=spec.episodes, progress=progress))
-    return load(path)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m compdiffuser.data", description=__doc__.split("\n\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)

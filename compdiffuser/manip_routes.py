@@ -35,6 +35,7 @@ from scipy.spatial import cKDTree
 
 from compdiffuser import cube
 from compdiffuser.routes import (
+    ROUTES_FILE,
     GoalTrees,
     GraphRoute,
     RouteError,
@@ -76,9 +77,8 @@ class ManipulationSpec:
 
 
 class ManipulationGraph:
-    """Nodes (N, D) planned states (float16 on disk), forward edges and links (CSR)."""
-
-    timed = True  # routes are time-indexed trajectories (one frame per env step): never re-timed by arc length
+    """Nodes (N, D) planned states (float16 on disk), forward edges and links (CSR). A ``RouteGraphLike`` whose
+    routes are time-indexed trajectories (one frame per env step): never re-timed by arc length."""
 
     def __init__(self, nodes, indptr, indices, costs, spec: ManipulationSpec, fields):
         self.nodes = np.asarray(nodes, dtype=np.float32)
@@ -216,6 +216,16 @@ class ManipulationGraph:
         shifted[rows, eff] += offset
         return shifted
 
+    # ------------------------------------------------------------------ plan frames (already timed)
+    def waypoint_spacing(self, chunk_spacing: float, segment_steps: int) -> float:
+        return float(segment_steps)
+
+    def direct_frames(self, points: np.ndarray, stride: int, frame_distance: float) -> np.ndarray:
+        return points[::stride]
+
+    def segment_frames(self, path: np.ndarray, frame_distance: float) -> np.ndarray:
+        return path
+
     # ------------------------------------------------------------------ storage
     def save(self, path: Path) -> None:
         write_graph_file(
@@ -225,6 +235,24 @@ class ManipulationGraph:
             self.matrix,
             spec=json.dumps(asdict(self.spec)),
             fields=json.dumps(list(self.fields)),
+        )
+
+    def rebuild_flags(self) -> str:
+        return ""  # the spec is fixed: build_routes takes no graph flags for a manipulation graph
+
+    def card_text(self, size_mb: float, seconds: float, source: Path, rebuild: str) -> str:
+        spec = self.spec
+        return (
+            f"`{ROUTES_FILE}` ({size_mb:.2f} MB, built in {seconds:.1f} s from the training play data): a manipulation "
+            f"graph (`compdiffuser.manip_routes`), {self.num_nodes:,} nodes (every {spec.every}th planned state of "
+            f"every episode, float16), {self.num_edges:,} directed edges: forward in time within an episode (cost: env "
+            f"steps) and up to {spec.max_links} links per node to states of other episodes within "
+            f"{spec.link_radius * 100:g} cm (arm, cube, gripper opening x {spec.gripper_weight:g} m, yaws x "
+            f"{spec.yaw_weight:g} m; cost: distance / {spec.link_speed:g} m per step + 1). A start attaches to resting "
+            f"cubes within {spec.attach_cube * 100:g} cm (2 and 4 times that where none is so close) with the gripper "
+            f"open above them, or to states within {spec.attach_radius * 100:g} cm; the goal is every state with the "
+            f"cube within {spec.goal_radius * 100:g} cm of the goal's. The planner's and inverse dynamics' weights are "
+            f"those of `{source}`. Rebuild: `{rebuild}`"
         )
 
     @classmethod

@@ -24,15 +24,7 @@ import numpy as np
 import torch
 
 from compdiffuser.architectures import architecture
-from compdiffuser.checkpoint import (
-    INVDYN_WEIGHTS,
-    PLANNER_WEIGHTS,
-    Manifest,
-    ModelLoadError,
-    load_weights,
-    read_manifest,
-    verify_files,
-)
+from compdiffuser.checkpoint import PLANNER_WEIGHTS, Manifest, ModelLoadError, load_networks
 from compdiffuser.compiled import MODES as COMPILED_MODES
 from compdiffuser.compiled import Build as CompiledBuild
 from compdiffuser.compiled import attach as attach_compiled
@@ -44,14 +36,13 @@ from compdiffuser.compose import (
     rank_candidates,
 )
 from compdiffuser.diffusion import DDIMSampler, NoiseSchedule
+from compdiffuser.envs import get_env
 from compdiffuser.errors import PlanArgumentError
-from compdiffuser.manip_routes import ManipulationGraph
-from compdiffuser.mazes import get_maze
 from compdiffuser.networks import ChunkDenoiser, InverseDynamics, MonolithicDenoiser, NumpyInverseDynamics
 from compdiffuser.obstacles import ClearanceField
-from compdiffuser.routes import ROUTES_FILE, GraphRoute, RouteGraph, interpolate_at, retime, waypoints_along
+from compdiffuser.routes import ROUTES_FILE, GraphRoute, RouteGraphLike, interpolate_at, waypoints_along
 from compdiffuser.runtime import PLANNING_THREADS, resolve_device
-from compdiffuser.types import TIMING_KEYS, Mode, PlanOptions, PlanResult, Route
+from compdiffuser.types import OPTION_FIELDS, TIMING_KEYS, Mode, PlanOptions, PlanResult, Route
 from compdiffuser.windows import Normalizer, WindowGeometry
 
 MAX_SEED = 2**63 - 1
@@ -95,10 +86,11 @@ class BFloat16Autocast:
 
 @dataclass(frozen=True)
 class PlanSettings:
-    """Validated settings shared by every problem of one (possibly batched) sampling pass."""
+    """Validated settings shared by every problem of one (possibly batched) sampling pass: every option
+    (``OPTION_FIELDS``) resolved, as the plan's result reports them."""
 
     num_chunks: int
-    mode: Mode
+    mode: Mode | None  # None: a direct route, which samples nothing
     num_candidates: int
     denoise_steps: int
     obstacle_guidance: float = 0.0
@@ -166,6 +158,7 @@ class Planner:
         self.device = resolve_device(device)  # where the denoiser runs; everything else stays on the CPU
         self.manifest = manifest
         self.architecture = architecture(manifest.architecture)  # what the network is, chosen once
+        self.env = get_env(manifest.data.env)  # what the env is (its walls, its route graph's class), chosen once
         self.directory = directory
         self.denoiser = denoiser.eval().to(self.device)
         # What the sampler calls: the denoiser itself, or the denoiser under bfloat16 autocast.
@@ -182,8 +175,8 @@ class Planner:
         margin = self.limits.input_margin * (high - low)
         self.accepted_low, self.accepted_high = low - margin, high + margin
         self._clearance: ClearanceField | None = None
-        # the dataset's waypoint graph, if the model directory has one (a manipulation graph for cube models)
-        self.routes: RouteGraph | ManipulationGraph | None = None
+        # the dataset's waypoint graph, if the model directory has one (of the class the env family reads)
+        self.routes: RouteGraphLike | None = None
         self._numpy_invdyn: NumpyInverseDynamics | None = None  # made on the first Act
         # The trunks' compiled build: the one a denoiser was given before (another planner's), where this planner
         # calls packages at all, else none yet.
@@ -223,20 +216,7 @@ class Planner:
         if compiled not in COMPILED_MODES:
             raise ValueError(f"compiled: expected one of {list(COMPILED_MODES)}, got {compiled!r}")
         directory = Path(directory)
-        if not directory.is_dir():
-            raise ModelLoadError(f"{directory}: not a directory")
-        manifest = read_manifest(directory)
-        verify_files(directory, manifest)
-        g = manifest.geometry
-        try:
-            denoiser = architecture(manifest.architecture).build(
-                manifest.state_dim, g.horizon, g.overlap, manifest.denoiser_config()
-            )
-        except ValueError as error:
-            raise ModelLoadError(f"{directory / 'manifest.json'}: invalid architecture: {error}") from None
-        invdyn = InverseDynamics(manifest.state_dim, manifest.action_dim, manifest.invdyn)
-        load_weights(directory / PLANNER_WEIGHTS, denoiser)
-        load_weights(directory / INVDYN_WEIGHTS, invdyn)
+        manifest, denoiser, invdyn = load_networks(directory)
         planner = cls(manifest, denoiser, invdyn, directory, compute_dtype, device)
         elsewhere = planner._why_eager()  # then its ``compiled`` already says so
         if not elsewhere or compiled == "off":
@@ -247,12 +227,7 @@ class Planner:
             )
         if ROUTES_FILE in manifest.files:
             try:
-                if manifest.data.env == "pointmaze":
-                    planner.routes = RouteGraph.load(directory / ROUTES_FILE, manifest.state_dim)
-                else:
-                    planner.routes = ManipulationGraph.load(
-                        directory / ROUTES_FILE, manifest.state_dim, manifest.data.state_fields
-                    )
+                planner.routes = planner.env.load_graph(directory / ROUTES_FILE, manifest.data, manifest.state_dim)
             except ValueError as error:
                 raise ModelLoadError(f"{directory / ROUTES_FILE}: invalid route graph: {error}") from None
         if manifest.planning.route != Route.OFF and (planner.routes is None or not planner.architecture.routes):
@@ -260,7 +235,7 @@ class Planner:
                 f"{directory / 'manifest.json'}: planning.route is {manifest.planning.route!r}, which needs a chunk "
                 f"model with {ROUTES_FILE}; this one has none"
             )
-        if manifest.planning.obstacle_guidance > 0 and manifest.data.env != "pointmaze":
+        if manifest.planning.obstacle_guidance > 0 and planner.env.walls(manifest.data) is None:
             raise ModelLoadError(
                 f"{directory / 'manifest.json'}: planning.obstacle_guidance: expected 0 for env "
                 f"{manifest.data.env!r} (no walls), got {manifest.planning.obstacle_guidance}"
@@ -369,21 +344,15 @@ class Planner:
         for anything out of range. With a route, ``num_chunks`` counts the chunks of each segment."""
         options = PlanOptions.of(options, **overrides)
         limits = self.limits_under(caps)
-        route = limits.default_route if options.route is None else options.route
-        if route not in limits.routes:
-            why = "" if self.routes is not None else " (this model has no route graph)"
-            raise PlanArgumentError("route", f"one of {[r.value for r in limits.routes]}{why}", repr(route.value))
-        mode = limits.default_mode if options.mode is None else options.mode
-        if mode not in limits.modes:
-            raise PlanArgumentError("mode", f"one of {[m.value for m in limits.modes]}", repr(mode.value))
+        route, mode = self._route_and_mode(options, limits)
         obstacle_guidance = self._fraction(
             "obstacle_guidance",
             limits.default_obstacle_guidance if options.obstacle_guidance is None else options.obstacle_guidance,
         )
-        if obstacle_guidance > 0 and self.manifest.data.env != "pointmaze":
+        if obstacle_guidance > 0 and self.env.walls(self.manifest.data) is None:
             raise PlanArgumentError(
                 "obstacle_guidance",
-                f"0 (walls are a point-maze notion; this model plans {self.manifest.data.env})",
+                f"0 (walls are a maze's, as in the point-maze models; this model plans {self.env.name}, without)",
                 obstacle_guidance,
             )
         if limits.default_guidance_weight is None:
@@ -415,6 +384,26 @@ class Planner:
             route=route,
             guidance_weight=guidance_weight,
         )
+
+    def _route_and_mode(self, options: PlanOptions, limits: Limits) -> tuple[Route, Mode | None]:
+        """The route a plan takes (``PlanOptions.route_for``) and the mode it samples in (``None``: a direct route
+        samples nothing). A field the caller sets is used or refused, never dropped: with ``route="direct"`` a
+        ``mode`` or ``num_chunks`` is refused."""
+        route = options.route_for(limits.default_route)  # a direct default implies a graph: segments are accepted
+        if route not in limits.routes:
+            why = "" if self.routes is not None else " (this model has no route graph)"
+            raise PlanArgumentError("route", f"one of {[r.value for r in limits.routes]}{why}", repr(route.value))
+        if route == Route.DIRECT:
+            unset = "unset (route 'direct' follows the route graph's own path and samples nothing; route='segments'"
+            if options.mode is not None:
+                raise PlanArgumentError("mode", f"{unset} composes in a mode along it)", repr(options.mode.value))
+            if options.num_chunks is not None:
+                raise PlanArgumentError("num_chunks", f"{unset} composes chunks along it)", options.num_chunks)
+            return route, None
+        mode = limits.default_mode if options.mode is None else options.mode
+        if mode not in limits.modes:
+            raise PlanArgumentError("mode", f"one of {[m.value for m in limits.modes]}", repr(mode.value))
+        return route, mode
 
     @staticmethod
     def _number(name: str, value: object, low: float, high: float) -> float:
@@ -449,10 +438,11 @@ class Planner:
     def route_spacing(self, num_chunks: int) -> float:
         """Route cost between two waypoints for segments of ``num_chunks`` chunks: a point's route (cost: env steps
         at the route's speed) is spaced by ``route_spacing`` per chunk; a timed (manipulation) route by the env
-        steps that the segment's chunks last."""
-        if self.routes is not None and self.routes.timed:
-            return float((self.plan_length(num_chunks) - 1) * self.geometry.stride)
-        return self.limits.route_spacing * num_chunks
+        steps that the segment's chunks last (the graph says which it is)."""
+        per_chunk = self.limits.route_spacing * num_chunks
+        if self.routes is None:
+            return per_chunk
+        return self.routes.waypoint_spacing(per_chunk, (self.plan_length(num_chunks) - 1) * self.geometry.stride)
 
     def cost(self, settings: PlanSettings, segments: int = 1) -> tuple[int, str]:
         """What one plan costs the denoiser: rows summed over its network calls (``chunks × candidates ×
@@ -595,20 +585,14 @@ class Planner:
                 chunks=c.chunks.numpy().astype(np.float32) if return_chunks else None,
                 score=c.score,
                 candidate_scores=c.scores.numpy().astype(np.float32),
-                num_chunks=settings.num_chunks,
-                mode=settings.mode,
-                num_candidates=settings.num_candidates,
-                denoise_steps=settings.denoise_steps,
                 seed=problem.seed,
                 stride=self.geometry.stride,
                 model=self.name,
                 version=self.version,
                 timings=dict(timings),
-                obstacle_guidance=settings.obstacle_guidance,
-                route=settings.route,
                 waypoints=None if c.waypoints is None else c.waypoints.astype(np.float32),
-                guidance_weight=settings.guidance_weight,
                 batch_size=len(problems),
+                **{name: getattr(settings, name) for name in OPTION_FIELDS},  # every option, as resolved
             )
             for i, (problem, c, settings) in enumerate(zip(problems, chosen, per, strict=True))
         ]
@@ -709,19 +693,15 @@ class Planner:
         n, c, dim = settings.num_chunks, settings.num_candidates, self.state_dim
         began = time.perf_counter()
         routes = [p.route if p.route is not None else self.route(p.start, p.goal) for p in problems]
-        timed = self.routes.timed  # a manipulation route: one frame per env step already
         spacing = self.route_spacing(n)
         waypoints = [waypoints_along(r, spacing) for r in routes]
         frame_distance = self.limits.route_speed * self.geometry.stride
-
-        def timing(path: np.ndarray) -> np.ndarray:
-            return path[:: self.geometry.stride] if timed else retime(path, frame_distance)
-
         timings["route_s"] = time.perf_counter() - began
         if settings.route == Route.DIRECT:
             chosen = []
             for route, points in zip(routes, waypoints, strict=True):
-                trajectory = torch.as_tensor(timing(route.points), dtype=torch.float32)
+                frames = self.routes.direct_frames(route.points, self.geometry.stride, frame_distance)
+                trajectory = torch.as_tensor(frames, dtype=torch.float32)
                 no_chunks = torch.zeros(0, self.geometry.horizon, dim)
                 chosen.append(_Chosen(no_chunks, trajectory, torch.zeros(0), 0.0, points))
             return chosen
@@ -769,7 +749,7 @@ class Planner:
                 total += float(junctions[segment, best])
             first += k
             path = torch.cat(pieces).double().numpy()
-            trajectory = torch.as_tensor(path if timed else retime(path, frame_distance), dtype=torch.float32)
+            trajectory = torch.as_tensor(self.routes.segment_frames(path, frame_distance), dtype=torch.float32)
             chosen.append(_Chosen(torch.cat(chunks), trajectory, torch.cat(scores), total, points))
         return chosen
 
@@ -781,7 +761,7 @@ class Planner:
     def clearance(self) -> ClearanceField:
         """The signed-distance field of the model's maze, built on first use (about a second)."""
         if self._clearance is None:
-            self._clearance = ClearanceField(get_maze(self.manifest.data.maze))
+            self._clearance = ClearanceField(self.env.walls(self.manifest.data))
         return self._clearance
 
     def _obstacle_refiner(self, weight: float) -> X0Refiner:

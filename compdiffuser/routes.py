@@ -35,6 +35,7 @@ from collections import OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from safetensors import SafetensorError, safe_open
@@ -193,10 +194,42 @@ def follow(successor: np.ndarray, node: int) -> np.ndarray:
     return np.asarray(path, dtype=np.int64)
 
 
+class RouteGraphLike(Protocol):
+    """What the planner and ``compdiffuser.build_routes`` ask of a route graph: a point maze's ``RouteGraph`` or
+    cube-single's ``compdiffuser.manip_routes.ManipulationGraph`` (an env family says which, ``compdiffuser.envs``).
+    The two differ in how a route becomes plan frames: a point route is a polyline, re-timed by arc length; a
+    manipulation route is already time-indexed, one state per env step."""
+
+    spec: object
+    num_nodes: int
+    num_edges: int
+
+    def route(self, start: np.ndarray, goal: np.ndarray) -> GraphRoute:
+        """The route from ``start`` to ``goal``; ``RouteError`` naming the field where there is none."""
+
+    def waypoint_spacing(self, chunk_spacing: float, segment_steps: int) -> float:
+        """Route cost between two waypoints: ``chunk_spacing`` (the model's ``route_spacing`` × chunks) for a route
+        whose cost is distance, ``segment_steps`` (the env steps a segment's chunks last) for a timed one."""
+
+    def direct_frames(self, points: np.ndarray, stride: int, frame_distance: float) -> np.ndarray:
+        """A route's points as plan frames, one every ``stride`` env steps (``frame_distance`` apart at the
+        model's route speed)."""
+
+    def segment_frames(self, path: np.ndarray, frame_distance: float) -> np.ndarray:
+        """Composed segments joined along the route (plan frames already) as the plan's frames."""
+
+    def save(self, path: Path) -> None:
+        """Write the graph file that the family's ``load_graph`` reads."""
+
+    def rebuild_flags(self) -> str:
+        """The ``compdiffuser.build_routes`` flags that rebuild this graph ("" where the spec is fixed)."""
+
+    def card_text(self, size_mb: float, seconds: float, source: Path, rebuild: str) -> str:
+        """The model card's paragraph on this graph: what was built, from what, and the command that rebuilds it."""
+
+
 class RouteGraph:
     """Nodes (N, D) and a directed edge list in CSR form; see the module docstring."""
-
-    timed = False  # routes are polylines, re-timed by arc length (a ManipulationGraph's are time-indexed)
 
     def __init__(self, nodes: np.ndarray, indptr: np.ndarray, indices: np.ndarray, costs: np.ndarray, spec: GraphSpec):
         self.nodes = np.ascontiguousarray(nodes, dtype=np.float32)
@@ -260,9 +293,47 @@ class RouteGraph:
         cost = np.concatenate([[0.0], total - to_goal[path], [total]])
         return GraphRoute(points, cost, path)
 
+    # ------------------------------------------------------------------ plan frames (polylines: by arc length)
+    def waypoint_spacing(self, chunk_spacing: float, segment_steps: int) -> float:
+        return chunk_spacing
+
+    def direct_frames(self, points: np.ndarray, stride: int, frame_distance: float) -> np.ndarray:
+        return retime(points, frame_distance)
+
+    def segment_frames(self, path: np.ndarray, frame_distance: float) -> np.ndarray:
+        return retime(path, frame_distance)
+
     # ------------------------------------------------------------------ storage
     def save(self, path: Path) -> None:
         write_graph_file(path, ROUTES_FORMAT, self.nodes, self.matrix, spec=json.dumps(self.spec.__dict__))
+
+    def rebuild_flags(self) -> str:
+        spec = self.spec
+        nodes_flag = f"--every {spec.every}" if spec.kind == "dense" else f"--centres {spec.centres}"
+        radii = f"--link-radius {spec.link_radius:g} --attach-radius {spec.attach_radius:g}"
+        return f" --kind {spec.kind} {nodes_flag} {radii}"
+
+    def card_text(self, size_mb: float, seconds: float, source: Path, rebuild: str) -> str:
+        spec = self.spec
+        if spec.kind == "dense":
+            nodes = f"every {spec.every}th state of every episode (and its last)"
+            edges = (
+                f"consecutive nodes of one episode both ways (cost: env steps), and up to {spec.max_links} links per "
+                f"node to nodes of other episodes within {spec.link_radius:g} units (cost: distance / "
+                f"{spec.link_speed:g} + 1)"
+            )
+        else:
+            nodes = f"{spec.centres} k-means centres of all dataset states (seed {spec.seed})"
+            edges = (
+                "centres whose cells an episode passes between in consecutive states "
+                f"(cost: distance / {spec.link_speed:g})"
+            )
+        return (
+            f"`{ROUTES_FILE}` ({size_mb:.2f} MB, built in {seconds:.1f} s from the training dataset, without the wall "
+            f"map): {self.num_nodes:,} nodes, {self.num_edges:,} directed edges. Nodes: {nodes}. Edges: {edges}. "
+            f"Start and goal link to their {spec.attach_neighbours} nearest nodes within {spec.attach_radius:g} units. "
+            f"The planner's weights are those of `{source}`. Rebuild: `{rebuild}`"
+        )
 
     @classmethod
     def load(cls, path: Path, state_dim: int) -> RouteGraph:

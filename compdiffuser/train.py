@@ -36,6 +36,7 @@ from compdiffuser.checkpoint import code_commit, write_model_dir
 from compdiffuser.config import TrainConfig, load_config
 from compdiffuser.diffusion import NoiseSchedule
 from compdiffuser.distributed import DataParallel, threads_per_process
+from compdiffuser.envs import ensure_dataset, get_env
 from compdiffuser.networks import InverseDynamics, count_parameters
 from compdiffuser.windows import InverseDynamicsPairs, Normalizer, TrajectoryWindows, WindowGeometry
 
@@ -81,9 +82,7 @@ def _generate_command(config: TrainConfig) -> str:
     d = config.data
     episodes = f" --episodes {d.episodes}" if d.episodes is not None else ""
     out = f" --out {d.path}" if d.path is not None else ""
-    if d.env == "cube-single":
-        return f"python -m compdiffuser.cube generate --seed {d.seed}{episodes}{out}"
-    return f"python -m compdiffuser.data generate --maze {d.maze} --kind {d.kind} --seed {d.seed}{episodes}{out}"
+    return f"{get_env(d.env).generate_command(d)}{episodes}{out}"
 
 
 class Trainer:
@@ -114,7 +113,7 @@ class Trainer:
         self.config_text = config_text  # the TOML as written, exported beside the model
         # Processes on one machine share its CPUs: each takes its part unless the config says otherwise.
         torch.set_num_threads(config.threads or threads_per_process(self.parallel.local_world_size))
-        self.dataset_path = config.data.path or datasets.dataset_path_for(config.data)
+        self.dataset_path = config.data.path or get_env(config.data.env).dataset_path(config.data)
         arrays = self._dataset()
         observations = datasets.split_episodes(arrays, "observations")
         self.observation_dim = arrays["observations"].shape[1]
@@ -163,7 +162,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ data
     def _dataset(self) -> dict[str, np.ndarray]:
-        return datasets.ensure_dataset(self.config.data, self.dataset_path, progress=self.progress)
+        return ensure_dataset(self.config.data, self.dataset_path, progress=self.progress)
 
     # ------------------------------------------------------------------ checkpoint
     def save_state(self) -> None:
@@ -390,6 +389,7 @@ class Trainer:
     def model_card(self, version: str | None = None) -> str:
         cfg = self.config
         hours = (self.seconds["planner"] + self.seconds["invdyn"]) / 3600
+        dataset = get_env(cfg.data.env).dataset_name(cfg.data.maze, cfg.data.kind)
         unfinished = ""
         if self.planner_step < cfg.planner.steps or self.invdyn_step < cfg.invdyn.steps:
             unfinished = (
@@ -400,7 +400,7 @@ class Trainer:
             f"# {cfg.name} {version or cfg.version}\n\n"
             + unfinished
             + self.architecture.description
-            + f" for OGBench {datasets.dataset_name(cfg.data)}, with an inverse-dynamics head.\n\n"
+            + f" for OGBench {dataset}, with an inverse-dynamics head.\n\n"
             "## Training\n\n"
             f"- data: {self.episodes} episodes regenerated with `{_generate_command(cfg)}`\n"
             + (

@@ -5,7 +5,11 @@ dependency (a controller that calls the service imports this, never PyTorch):
   a member compares equal to its string, so ``result.mode == "gsc"`` holds);
 - ``PlanOptions``: every optional setting of one plan, ``None`` meaning the model's default;
 - ``PlanResult``: a merged plan, the same type in process (``Planner.plan``) and over gRPC
-  (``PlannerClient.plan``), with the same fields and the same timing keys (``TIMING_KEYS``).
+  (``PlannerClient.plan``), with the same fields and the same timing keys (``TIMING_KEYS``);
+- ``ModelInfo``: what a model is and accepts, the same in process (``compdiffuser.model_info.describe``) and from a
+  server (``compdiffuser_api.convert.model_info``).
+
+The wire carries both field for field through one table (``compdiffuser_api.convert``).
 """
 
 from __future__ import annotations
@@ -81,6 +85,17 @@ class PlanOptions:
         given = {name: value for name, value in overrides.items() if value is not None}
         return dataclasses.replace(base, **given) if given else base
 
+    def route_for(self, default: Route) -> Route:
+        """The route these options plan on a model whose default route is ``default``: the one asked for, else the
+        default, except that a ``mode`` or ``num_chunks`` set on a model whose default is ``direct`` (which samples
+        nothing) asks for a composition, so it composes ``segments`` along the route. The one statement of the
+        rule, for the planner and for a client that reports what a server planned."""
+        if self.route is not None:
+            return self.route
+        if default == Route.DIRECT and (self.mode is not None or self.num_chunks is not None):
+            return Route.SEGMENTS
+        return default
+
 
 OPTION_FIELDS = tuple(f.name for f in dataclasses.fields(PlanOptions))
 
@@ -104,7 +119,7 @@ class PlanResult:
     score: float
     candidate_scores: np.ndarray
     num_chunks: int
-    mode: Mode
+    mode: Mode | None  # None: nothing was sampled (a direct route)
     num_candidates: int
     denoise_steps: int
     seed: int
@@ -118,3 +133,47 @@ class PlanResult:
     waypoints: np.ndarray | None = None  # (segments + 1, state_dim) with a route: start, waypoints, goal
     guidance_weight: float = 0.0  # the classifier-free guidance weight the plan used (0: none, monolithic)
     batch_size: int = 1
+
+
+def result_options(result: PlanResult) -> dict[str, object]:
+    """The options a plan was made with, as its result reports them (every ``OPTION_FIELDS`` name, resolved): what
+    an episode records of its first plan. A stand-in result without the optional fields gets their defaults."""
+    defaults = {f.name: f.default for f in dataclasses.fields(PlanResult) if f.default is not dataclasses.MISSING}
+    return {name: getattr(result, name, defaults.get(name)) for name in OPTION_FIELDS}
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What one model is and what its plans accept, with any server caps applied (the wire's ``ModelInfo``, field for
+    field; the proto documents each). ``maze`` is ``None`` for an env without one."""
+
+    name: str
+    version: str
+    architecture: str  # "chunk" or "monolithic"
+    env: str
+    state_dim: int
+    action_dim: int
+    observation_dim: int
+    state_indices: tuple[int, ...]  # observation indices of the planned state (empty: all of it)
+    state_fields: tuple[str, ...]
+    maze: str | None
+    chunk_frames: int
+    overlap_frames: int
+    stride: int
+    default_num_chunks: int
+    max_num_chunks: int
+    default_num_candidates: int
+    max_num_candidates: int
+    default_denoise_steps: int
+    max_denoise_steps: int
+    modes: tuple[Mode, ...]
+    default_mode: Mode
+    routes: tuple[Route, ...]
+    default_route: Route
+    state_low: tuple[float, ...]  # accepted start/goal range, per dimension
+    state_high: tuple[float, ...]
+    sha256: dict[str, str]  # file name -> sha256 of the model directory's files
+    has_route_graph: bool
+    route_graph_nodes: int
+    compiled_build: str  # empty when the trunks run eager; compiled_reason says why
+    compiled_reason: str

@@ -5,16 +5,25 @@ shared by the server and the client (hand-written, unlike v1/). Needs numpy and 
     options, seed = plan_options(request)                                              # server
     response = plan_response(result, request_id, queue_s, compute_s, batch_size)       # server
     result = plan_result(response, total_s)                                            # client
+    message = model_info_message(info)                                                 # server
+    info = model_info(message)                                                         # client
+
+Results and model facts cross the wire through one field table (``PLAN_RESULT_FIELDS``, ``MODEL_INFO_FIELDS``):
+a field added to ``PlanResult`` or ``ModelInfo`` and to the proto is added there, once.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+from google.protobuf.message import Message
 
 from compdiffuser.errors import PlanArgumentError
-from compdiffuser.types import TIMING_KEYS, Mode, PlanOptions, PlanResult, Route
+from compdiffuser.types import TIMING_KEYS, Mode, ModelInfo, PlanOptions, PlanResult, Route
 from compdiffuser_api.v1 import planner_pb2 as pb
 
 MODE_TO_NAME = {
@@ -96,6 +105,116 @@ def plan_options(request: pb.PlanRequest) -> tuple[PlanOptions, int | None]:
     return options, (request.seed if request.HasField("seed") else None)
 
 
+# ------------------------------------------------------------------------------------------ the field table
+@dataclass(frozen=True)
+class Codec:
+    """How one field goes onto the wire and back: ``encode`` turns the library's value into the message's,
+    ``decode`` the message's into the library's; an ``optional`` (message) field is left absent for ``None``."""
+
+    encode: Callable[[Any], Any]
+    decode: Callable[[Any], Any]
+    optional: bool = False
+
+
+def _same(value: Any) -> Any:
+    return value
+
+
+SAME = Codec(_same, _same)
+TENSOR = Codec(to_tensor, from_tensor)
+OPTIONAL_TENSOR = Codec(to_tensor, from_tensor, optional=True)
+FLOAT32S = Codec(lambda v: np.asarray(v, dtype=np.float32).tolist(), lambda v: np.asarray(v, dtype=np.float32))
+SEQUENCE = Codec(list, tuple)
+FLOATS = Codec(lambda v: [float(x) for x in v], lambda v: tuple(float(x) for x in v))
+MAPPING = Codec(dict, dict)
+AT_LEAST_ONE = Codec(_same, lambda v: max(int(v), 1))  # an older server's 0 batch size: a plan of its own
+# A mode the plan sampled with, or none (MODE_UNSPECIFIED; a direct route samples nothing).
+SAMPLED_MODE = Codec(lambda m: pb.MODE_UNSPECIFIED if m is None else NAME_TO_MODE[m], MODE_TO_NAME.get)
+MODE = Codec(NAME_TO_MODE.__getitem__, MODE_TO_NAME.__getitem__)
+MODES = Codec(lambda ms: [NAME_TO_MODE[m] for m in ms], lambda vs: tuple(MODE_TO_NAME[v] for v in vs))
+ROUTE = Codec(NAME_TO_ROUTE.__getitem__, lambda v: ROUTE_TO_NAME.get(v, Route.OFF))  # older servers: off
+ROUTES = Codec(lambda rs: [NAME_TO_ROUTE[r] for r in rs], lambda vs: tuple(ROUTE_TO_NAME[v] for v in vs))
+NAME_OR_NONE = Codec(lambda v: v or "", lambda v: v or None)  # "" on the wire: none (a maze of an env without)
+ENV = Codec(_same, lambda v: v or "pointmaze")  # servers older than the field serve point mazes
+
+# Every field of ``PlanResult`` and of ``ModelInfo`` (compdiffuser.types) on the wire, by name (the message's and
+# the dataclass's names are the same), with its codec: the one list ``plan_response``, ``plan_result``,
+# ``model_info_message`` and ``model_info`` go through. PlanResponse also carries the service's view of the call
+# (queue_seconds, compute_seconds), which ``plan_response`` adds.
+PLAN_RESULT_FIELDS: dict[str, Codec] = {
+    "trajectory": TENSOR,
+    "actions": TENSOR,
+    "chunks": OPTIONAL_TENSOR,
+    "score": SAME,
+    "candidate_scores": FLOAT32S,
+    "num_chunks": SAME,
+    "mode": SAMPLED_MODE,
+    "num_candidates": SAME,
+    "denoise_steps": SAME,
+    "seed": SAME,
+    "stride": SAME,
+    "model": SAME,
+    "version": SAME,
+    "timings": MAPPING,
+    "request_id": SAME,
+    "obstacle_guidance": SAME,
+    "route": ROUTE,
+    "waypoints": OPTIONAL_TENSOR,
+    "guidance_weight": SAME,
+    "batch_size": AT_LEAST_ONE,
+}
+MODEL_INFO_FIELDS: dict[str, Codec] = {
+    "name": SAME,
+    "version": SAME,
+    "architecture": SAME,
+    "env": ENV,
+    "state_dim": SAME,
+    "action_dim": SAME,
+    "observation_dim": SAME,
+    "state_indices": SEQUENCE,
+    "state_fields": SEQUENCE,
+    "maze": NAME_OR_NONE,
+    "chunk_frames": SAME,
+    "overlap_frames": SAME,
+    "stride": SAME,
+    "default_num_chunks": SAME,
+    "max_num_chunks": SAME,
+    "default_num_candidates": SAME,
+    "max_num_candidates": SAME,
+    "default_denoise_steps": SAME,
+    "max_denoise_steps": SAME,
+    "modes": MODES,
+    "default_mode": MODE,
+    "routes": ROUTES,
+    "default_route": ROUTE,
+    "state_low": FLOATS,
+    "state_high": FLOATS,
+    "sha256": MAPPING,
+    "has_route_graph": SAME,
+    "route_graph_nodes": SAME,
+    "compiled_build": SAME,
+    "compiled_reason": SAME,
+}
+
+
+def _encode(fields: dict[str, Codec], value: object) -> dict[str, Any]:
+    """The message's keyword arguments for ``value``'s fields."""
+    encoded = {}
+    for name, codec in fields.items():
+        field_value = getattr(value, name)
+        if not (codec.optional and field_value is None):
+            encoded[name] = codec.encode(field_value)
+    return encoded
+
+
+def _decode(fields: dict[str, Codec], message: Message) -> dict[str, Any]:
+    """The library type's keyword arguments from ``message``'s fields."""
+    return {
+        name: None if codec.optional and not message.HasField(name) else codec.decode(getattr(message, name))
+        for name, codec in fields.items()
+    }
+
+
 # ------------------------------------------------------------------------------------------ responses
 def plan_response(
     result: PlanResult, request_id: str, queue_s: float, compute_s: float, batch_size: int
@@ -103,62 +222,29 @@ def plan_response(
     """A ``PlanResponse`` from the library's result and the service's view of the call."""
     timings = {key: float(result.timings.get(key, 0.0)) for key in TIMING_KEYS}
     timings.update(queue_s=queue_s, compute_s=compute_s, total_s=queue_s + compute_s)
-    response = pb.PlanResponse(
-        trajectory=to_tensor(result.trajectory),
-        actions=to_tensor(result.actions),
-        score=result.score,
-        model=result.model,
-        version=result.version,
-        seed=result.seed,
-        num_chunks=result.num_chunks,
-        mode=NAME_TO_MODE[result.mode],
-        num_candidates=result.num_candidates,
-        denoise_steps=result.denoise_steps,
-        stride=result.stride,
-        queue_seconds=queue_s,
-        compute_seconds=compute_s,
-        batch_size=batch_size,
-        candidate_scores=np.asarray(result.candidate_scores, dtype=np.float32).tolist(),
-        request_id=request_id,
-        obstacle_guidance=result.obstacle_guidance,
-        route=NAME_TO_ROUTE[result.route],
-        timings=timings,
-        guidance_weight=result.guidance_weight,
-    )
-    if result.waypoints is not None:
-        response.waypoints.CopyFrom(to_tensor(result.waypoints))
-    if result.chunks is not None:
-        response.chunks.CopyFrom(to_tensor(result.chunks))
-    return response
+    served = dataclasses.replace(result, timings=timings, request_id=request_id, batch_size=batch_size)
+    return pb.PlanResponse(**_encode(PLAN_RESULT_FIELDS, served), queue_seconds=queue_s, compute_seconds=compute_s)
 
 
 def plan_result(response: pb.PlanResponse, total_s: float | None = None) -> PlanResult:
     """The ``PlanResult`` a ``PlanResponse`` carries; ``total_s`` (the caller's round trip) replaces the
     server's own total when given. A response from a server without ``timings`` gets the same keys,
     filled from its queue and compute seconds."""
+    result = PlanResult(**_decode(PLAN_RESULT_FIELDS, response))
     timings = dict.fromkeys(TIMING_KEYS, 0.0)
-    timings.update({key: value for key, value in response.timings.items() if key in timings})
+    timings.update({key: value for key, value in result.timings.items() if key in timings})
     timings.update(queue_s=response.queue_seconds, compute_s=response.compute_seconds)
     timings["total_s"] = response.queue_seconds + response.compute_seconds if total_s is None else total_s
-    return PlanResult(
-        trajectory=from_tensor(response.trajectory),
-        actions=from_tensor(response.actions),
-        chunks=from_tensor(response.chunks) if response.HasField("chunks") else None,
-        score=response.score,
-        candidate_scores=np.asarray(response.candidate_scores, dtype=np.float32),
-        num_chunks=response.num_chunks,
-        mode=MODE_TO_NAME[response.mode],
-        num_candidates=response.num_candidates,
-        denoise_steps=response.denoise_steps,
-        seed=response.seed,
-        stride=response.stride,
-        model=response.model,
-        version=response.version,
-        timings=timings,
-        request_id=response.request_id,
-        obstacle_guidance=response.obstacle_guidance,
-        route=ROUTE_TO_NAME.get(response.route, Route.OFF),
-        waypoints=from_tensor(response.waypoints) if response.HasField("waypoints") else None,
-        guidance_weight=response.guidance_weight,
-        batch_size=max(int(response.batch_size), 1),
-    )
+    result.timings = timings
+    return result
+
+
+# ------------------------------------------------------------------------------------------ models
+def model_info_message(info: ModelInfo) -> pb.ModelInfo:
+    """The wire's ``ModelInfo`` for the library's (``compdiffuser.model_info.describe``)."""
+    return pb.ModelInfo(**_encode(MODEL_INFO_FIELDS, info))
+
+
+def model_info(message: pb.ModelInfo) -> ModelInfo:
+    """The library's ``ModelInfo`` a server's ``ModelInfo`` message carries."""
+    return ModelInfo(**_decode(MODEL_INFO_FIELDS, message))

@@ -314,7 +314,7 @@ class Batcher:
                 continue  # left during the batch; already answered
             if not pending.return_chunks:
                 result.chunks = None
-            self.metrics.plan_seconds.labels(model=model.name, mode=settings.mode).observe(seconds)
+            self.metrics.plan_seconds.labels(model=model.name, mode=settings.mode or "none").observe(seconds)
             pending.finish(result=result)
             answered += 1
         key = live[0].key

@@ -1,40 +1,40 @@
-"""Service errors and the one place that maps any exception to a gRPC status code and message."""
+"""The server's own errors, refinements of the shared status vocabulary (``compdiffuser_api.status``), and the
+one place that maps any exception to a gRPC status code and message."""
 
 from __future__ import annotations
 
 import grpc
 
-from compdiffuser.planner import PlanArgumentError
+from compdiffuser_api.status import (
+    Cancelled,
+    DeadlineExceeded,
+    InvalidArgument,
+    NotFound,
+    ResourceExhausted,
+    Unavailable,
+    status_of,
+)
+
+__all__ = [
+    "CallerShareExceeded",
+    "Cancelled",
+    "DeadlineExceeded",
+    "InvalidArgument",
+    "ModelNotFound",
+    "QueueFull",
+    "RequestTooCostly",
+    "StartupError",
+    "Unavailable",
+    "status_for",
+]
 
 
-class ServiceError(Exception):
-    """An error with a status code and a message meant for the caller."""
-
-    code = grpc.StatusCode.INTERNAL
+class ModelNotFound(NotFound):
+    """No served model has the requested name, or it serves another version."""
 
 
-class ModelNotFound(ServiceError):
-    code = grpc.StatusCode.NOT_FOUND
-
-
-class QueueFull(ServiceError):
-    code = grpc.StatusCode.RESOURCE_EXHAUSTED
-
-
-class DeadlineExceeded(ServiceError):
-    code = grpc.StatusCode.DEADLINE_EXCEEDED
-
-
-class Cancelled(ServiceError):
-    code = grpc.StatusCode.CANCELLED
-
-
-class Unavailable(ServiceError):
-    code = grpc.StatusCode.UNAVAILABLE
-
-
-class InvalidArgument(ServiceError):
-    code = grpc.StatusCode.INVALID_ARGUMENT
+class QueueFull(ResourceExhausted):
+    """The admission queue holds as many requests as it may."""
 
 
 class StartupError(Exception):
@@ -45,16 +45,13 @@ class RequestTooCostly(InvalidArgument):
     """One request above the server's per-request cost: refused at admission, never queued."""
 
 
-class CallerShareExceeded(ServiceError):
+class CallerShareExceeded(ResourceExhausted):
     """A caller holds its whole share of the admission queue."""
-
-    code = grpc.StatusCode.RESOURCE_EXHAUSTED
 
 
 def status_for(error: BaseException, request_id: str) -> tuple[grpc.StatusCode, str]:
     """(code, message) for an exception; unexpected ones get a generic message with the request id."""
-    if isinstance(error, ServiceError):
-        return error.code, str(error)
-    if isinstance(error, PlanArgumentError):
-        return grpc.StatusCode.INVALID_ARGUMENT, str(error)
+    known = status_of(error)
+    if known is not None:
+        return known
     return grpc.StatusCode.INTERNAL, f"internal error; see the server log for request id {request_id}"

@@ -10,9 +10,10 @@ import uuid
 import grpc
 
 from compdiffuser.errors import PlanArgumentError
+from compdiffuser.model_info import describe
 from compdiffuser.planner import Caps
 from compdiffuser.types import Route
-from compdiffuser_api.convert import NAME_TO_MODE, NAME_TO_ROUTE, from_tensor, plan_options, plan_response, to_tensor
+from compdiffuser_api.convert import from_tensor, model_info_message, plan_options, plan_response, to_tensor
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 from server.batching import Batcher, PendingPlan
@@ -32,40 +33,8 @@ def caps(settings: ServerSettings) -> Caps:
 
 
 def model_info(model: ServedModel, settings: ServerSettings) -> pb.ModelInfo:
-    planner, manifest = model.planner, model.planner.manifest
-    limits = planner.limits_under(caps(settings))  # the same resolution every Plan request goes through
-    return pb.ModelInfo(
-        name=model.name,
-        version=model.version,
-        architecture=manifest.architecture,
-        state_dim=planner.state_dim,
-        action_dim=planner.action_dim,
-        chunk_frames=planner.geometry.horizon,
-        overlap_frames=planner.geometry.overlap,
-        stride=planner.geometry.stride,
-        default_num_chunks=limits.default_num_chunks,
-        max_num_chunks=limits.max_num_chunks,
-        default_num_candidates=limits.default_num_candidates,
-        max_num_candidates=limits.max_num_candidates,
-        default_denoise_steps=limits.default_denoise_steps,
-        max_denoise_steps=limits.max_denoise_steps,
-        modes=[NAME_TO_MODE[m] for m in limits.modes],
-        default_mode=NAME_TO_MODE[limits.default_mode],
-        state_low=list(planner.accepted_low),
-        state_high=list(planner.accepted_high),
-        sha256=dict(manifest.files),
-        maze=manifest.data.maze or "",
-        env=manifest.data.env,
-        observation_dim=manifest.data.observation_dim or planner.state_dim,
-        state_indices=list(manifest.data.state_indices or ()),
-        state_fields=list(manifest.data.state_fields or ()),
-        has_route_graph=planner.routes is not None,
-        route_graph_nodes=0 if planner.routes is None else planner.routes.num_nodes,
-        routes=[NAME_TO_ROUTE[r] for r in limits.routes],
-        default_route=NAME_TO_ROUTE[limits.default_route],
-        compiled_build=planner.compiled.key,
-        compiled_reason=planner.compiled.reason,
-    )
+    """A served model's ``ModelInfo``, its bounds under this server's caps."""
+    return model_info_message(describe(model.planner, caps(settings)))
 
 
 def caller_identity(context: grpc.ServicerContext, metadata_key: str | None = None) -> str:

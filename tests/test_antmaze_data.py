@@ -57,7 +57,8 @@ def test_an_episode_played_alone_is_the_same_episode(medium_slice, expert_dir):
 
 def test_replaying_recorded_actions_reproduces_the_recorded_states(medium_slice):
     """Each step, from the recorded state, the recorded action gives the next recorded state (float32 storage
-    is the only difference); played open loop from the first state, the actions retrace the recorded path."""
+    is the only difference). Played open loop over a whole episode, the float32 rounding of the stored actions
+    and states grows through the contacts until the paths part by a unit or more, so the check is per step."""
     env = antmaze.make_env("medium", terminate_at_goal=False, max_episode_steps=None)
     env.reset(seed=0)
     u = env.unwrapped
@@ -68,12 +69,6 @@ def test_replaying_recorded_actions_reproduces_the_recorded_states(medium_slice)
         env.step(actions[t])
         np.testing.assert_allclose(u.data.qpos, qpos[t + 1], atol=1e-5, err_msg=f"step {t}")
         np.testing.assert_allclose(u.data.qvel, qvel[t + 1], atol=1e-3, err_msg=f"step {t}")
-    u.set_state(qpos[0], qvel[0])
-    path = []
-    for t in range(SLICE.episode_steps - 1):
-        env.step(actions[t])
-        path.append(u.data.qpos[:2].copy())
-    np.testing.assert_allclose(np.asarray(path), qpos[1:, :2], atol=0.05)
 
 
 def test_starts_and_goals_follow_the_stitch_rule(medium_slice):

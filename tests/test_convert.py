@@ -86,3 +86,104 @@ def test_a_response_without_timings_still_gets_every_key():
     response.ClearField("timings")  # what an older server sends
     back = convert.plan_result(response)
     assert set(back.timings) == set(TIMING_KEYS) and back.timings["total_s"] == 0.75
+
+
+def test_one_field_table_covers_every_result_and_model_field():
+    """The table names every PlanResult and ModelInfo field, and every wire field but the service's own
+    (queue and compute seconds): a field added to one side and not the table fails here."""
+    from dataclasses import fields
+
+    from compdiffuser.types import ModelInfo
+
+    assert list(convert.PLAN_RESULT_FIELDS) == [f.name for f in fields(PlanResult)]
+    assert set(pb.PlanResponse.DESCRIPTOR.fields_by_name) - set(convert.PLAN_RESULT_FIELDS) == {
+        "queue_seconds",
+        "compute_seconds",
+    }
+    assert list(convert.MODEL_INFO_FIELDS) == [f.name for f in fields(ModelInfo)]
+    assert set(pb.ModelInfo.DESCRIPTOR.fields_by_name) == set(convert.MODEL_INFO_FIELDS)
+
+
+def model(**changes):
+    from compdiffuser.types import ModelInfo
+
+    fields = {
+        "name": "tiny",
+        "version": "v2",
+        "architecture": "chunk",
+        "env": "cube-single",
+        "state_dim": 2,
+        "action_dim": 2,
+        "observation_dim": 28,
+        "state_indices": (3, 4),
+        "state_fields": ("cube_pos",),
+        "maze": None,
+        "chunk_frames": 16,
+        "overlap_frames": 6,
+        "stride": 4,
+        "default_num_chunks": 3,
+        "max_num_chunks": 8,
+        "default_num_candidates": 4,
+        "max_num_candidates": 64,
+        "default_denoise_steps": 5,
+        "max_denoise_steps": 512,
+        "modes": (Mode.PARALLEL, Mode.GSC),
+        "default_mode": Mode.GSC,
+        "routes": tuple(Route),
+        "default_route": Route.DIRECT,
+        "state_low": (-1.5, -2.0),
+        "state_high": (20.0, 21.5),
+        "sha256": {"planner.safetensors": "ab" * 32},
+        "has_route_graph": True,
+        "route_graph_nodes": 1234,
+        "compiled_build": "",
+        "compiled_reason": "the setting is off",
+    }
+    return ModelInfo(**{**fields, **changes})
+
+
+MAZE_MODEL = {"maze": "giant", "env": "pointmaze", "state_indices": (), "state_fields": ()}
+
+
+@pytest.mark.parametrize("changes", [{}, MAZE_MODEL])
+def test_model_info_round_trips(changes):
+    original = model(**changes)
+    message = pb.ModelInfo.FromString(convert.model_info_message(original).SerializeToString())
+    assert message.maze == (original.maze or "") and message.default_route == pb.ROUTE_DIRECT
+    assert convert.model_info(message) == original
+
+
+def test_a_direct_result_says_it_sampled_no_mode():
+    response = convert.plan_response(result(mode=None, route=Route.DIRECT), "r", 0.0, 0.1, 1)
+    assert response.mode == pb.MODE_UNSPECIFIED
+    assert convert.plan_result(pb.PlanResponse.FromString(response.SerializeToString())).mode is None
+
+
+def test_every_status_code_has_one_exception_both_ways():
+    import grpc
+
+    from compdiffuser_api import status
+    from server.errors import CallerShareExceeded, RequestTooCostly, status_for
+
+    for code, cls in status.ERRORS.items():
+        error = status.error_for(code, "why")
+        assert type(error) is cls and error.code == code and error.details == "why"
+        assert status.status_of(error) == (code, "why") and str(error) == f"{code.name}: why"
+    other = status.error_for(grpc.StatusCode.DATA_LOSS, "lost")
+    assert type(other) is status.PlannerError and other.code == grpc.StatusCode.DATA_LOSS
+    # the server's refinements answer with their family's code; the library's argument error is INVALID_ARGUMENT
+    assert status_for(RequestTooCostly("request cost: too high"), "id")[0] == grpc.StatusCode.INVALID_ARGUMENT
+    assert status_for(CallerShareExceeded("share"), "id")[0] == grpc.StatusCode.RESOURCE_EXHAUSTED
+    library = PlanArgumentError("num_chunks", "an integer in [1, 8]", 9)
+    assert status_for(library, "id") == (grpc.StatusCode.INVALID_ARGUMENT, str(library))
+    assert status_for(RuntimeError("secret"), "id7")[1] == "internal error; see the server log for request id id7"
+
+
+def test_a_refused_argument_is_the_library_s_error_on_the_client_too():
+    from compdiffuser_api.status import InvalidArgument
+
+    refused = InvalidArgument(str(PlanArgumentError("mode", "one of ['gsc']", "'parallel'")))
+    assert isinstance(refused, PlanArgumentError)
+    assert (refused.field, refused.expected, refused.given) == ("mode", "one of ['gsc']", "'parallel'")
+    other = InvalidArgument("request cost: 9 rows is above this server's limit")
+    assert isinstance(other, PlanArgumentError) and other.field == ""

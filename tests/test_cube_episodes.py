@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from ogbench.manipspace.oracles.plan.cube_plan import CubePlanOracle
 
-from client.cube_episodes import CubeReplan, run_cube_episode
-from client.plots import plot_cube_episode
 from compdiffuser import cube
+from compdiffuser.cube_episodes import CubeReplan, run_cube_episode
 from compdiffuser.errors import PlanArgumentError
+from compdiffuser.plots import plot_cube_episode
 
 FIELDS = list(cube.DEFAULT_STATE)
 INDICES = cube.state_indices(FIELDS)
@@ -192,7 +192,8 @@ def test_bad_arguments_are_named(env):
 
 def test_task_problems_are_the_same_every_time():
     from compdiffuser.checkpoint import DataInfo
-    from compdiffuser.tasks import _cube_task_observations, task_count, task_problem
+    from compdiffuser.envs.cube_single import _task_observations
+    from compdiffuser.tasks import task_count, task_problem
 
     data = DataInfo(
         env="cube-single",
@@ -205,7 +206,7 @@ def test_task_problems_are_the_same_every_time():
     )
     assert task_count(data) == 5
     first = task_problem(data, 2)
-    _cube_task_observations.cache_clear()  # a fresh env
+    _task_observations.cache_clear()  # a fresh env
     second = task_problem(data, 2)
     for a, b in zip(first, second, strict=True):
         np.testing.assert_array_equal(a, b)

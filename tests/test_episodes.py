@@ -6,7 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from client.episodes import ReplanPolicy, densify, episode_seed, run_episode
+from compdiffuser.episodes import ReplanPolicy, densify, episode_seed, run_episode
 from compdiffuser.mazes import cell_to_xy, get_maze, xy_to_cell
 from compdiffuser.planner import Planner
 

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from client import card, evaluate, grid
+from compdiffuser import episodes
 from compdiffuser.planner import Planner
 
 
@@ -124,7 +125,7 @@ def test_a_stopped_evaluation_resumes_from_its_journal(model_dir, tmp_path, monk
     uninterrupted = json.loads(out.read_text())
     assert not journal.exists()  # removed once the report is written
 
-    real = evaluate.run_episode
+    real = episodes.run_episode
     calls = []
 
     def stopped_after_three(*a, **k):
@@ -134,7 +135,7 @@ def test_a_stopped_evaluation_resumes_from_its_journal(model_dir, tmp_path, monk
         return real(*a, **k)
 
     out.unlink()
-    monkeypatch.setattr(evaluate, "run_episode", stopped_after_three)
+    monkeypatch.setattr(episodes, "run_episode", stopped_after_three)
     with pytest.raises(KeyboardInterrupt):
         evaluate.main(args)
     assert not out.exists() and len(journal.read_text().splitlines()) == 1 + 3  # header + three episodes
@@ -142,7 +143,7 @@ def test_a_stopped_evaluation_resumes_from_its_journal(model_dir, tmp_path, monk
     with pytest.raises(SystemExit, match="other settings"):  # kept episodes must belong to this evaluation
         evaluate.main([*args, "--denoise-steps", "2", "--resume"])
     calls.clear()
-    monkeypatch.setattr(evaluate, "run_episode", lambda *a, **k: calls.append(a) or real(*a, **k))
+    monkeypatch.setattr(episodes, "run_episode", lambda *a, **k: calls.append(a) or real(*a, **k))
     assert evaluate.main([*args, "--resume"]) == 0
     assert len(calls) == 1  # only the fourth episode ran again
     resumed = json.loads(out.read_text())

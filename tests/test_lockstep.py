@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from client import evaluate
-from client.episodes import run_episode
 from client.lockstep import run_lockstep
+from compdiffuser import episodes
+from compdiffuser.episodes import run_episode
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.mazes import make_env
 from compdiffuser.planner import Planner
@@ -168,7 +169,7 @@ def test_a_stopped_batched_evaluation_resumes(model_dir, tmp_path, monkeypatch):
     args = ["--model", str(model_dir), "--num-candidates", "1", "--denoise-steps", "1", "--seeds", "0", "1"]
     args += ["--tasks", "1", "3", "--episodes-per-task", "2", "--no-progress", "--json", str(out)]
     args += ["--batch-episodes", "2"]
-    real, calls = evaluate.run_episode, []
+    real, calls = episodes.run_episode, []
 
     def stops_at_the_fifth(*a, **k):
         calls.append(a[3])
@@ -176,7 +177,7 @@ def test_a_stopped_batched_evaluation_resumes(model_dir, tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    monkeypatch.setattr(evaluate, "run_episode", stops_at_the_fifth)
+    monkeypatch.setattr(episodes, "run_episode", stops_at_the_fifth)
     with pytest.raises(KeyboardInterrupt):
         evaluate.main(args)
     kept = [json.loads(line) for line in journal.read_text().splitlines()[1:]]
@@ -185,7 +186,7 @@ def test_a_stopped_batched_evaluation_resumes(model_dir, tmp_path, monkeypatch):
         evaluate.main([*args[:-2], "--resume"])
 
     calls.clear()
-    monkeypatch.setattr(evaluate, "run_episode", lambda *a, **k: calls.append(a[3]) or real(*a, **k))
+    monkeypatch.setattr(episodes, "run_episode", lambda *a, **k: calls.append(a[3]) or real(*a, **k))
     assert evaluate.main([*args, "--resume"]) == 0
     assert len(calls) == 8 - len(kept)  # only the episodes not in the journal ran again
     report = json.loads(out.read_text())

@@ -10,8 +10,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from client.client import InvalidArgument, PlannerClient
-from client.cube_episodes import CubeReplan, run_cube_episode
 from compdiffuser import cube, data
+from compdiffuser.cube_episodes import CubeReplan, run_cube_episode
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.manip_routes import REST_HEIGHT, ManipulationGraph, ManipulationSpec, build_manipulation_graph
 from compdiffuser.planner import Planner

@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from client.client import PlannerClient
-from client.episodes import ReplanPolicy, run_episode
+from compdiffuser.episodes import ReplanPolicy, run_episode
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 from server.app import PlanningServer

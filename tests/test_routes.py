@@ -481,7 +481,7 @@ def test_bad_routes_are_invalid_argument_naming_the_field(remote, routed_server)
 
 
 def test_an_episode_replans_along_the_route_over_grpc(remote):
-    from client.episodes import ReplanPolicy, run_episode
+    from compdiffuser.episodes import ReplanPolicy, run_episode
 
     result = run_episode(
         remote,

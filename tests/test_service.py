@@ -31,7 +31,7 @@ from client.client import (
     Unavailable,
     Unimplemented,
 )
-from client.episodes import run_episode
+from compdiffuser.episodes import run_episode
 from compdiffuser.types import TIMING_KEYS, PlanOptions
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc

@@ -24,7 +24,7 @@ from typing import Protocol
 import numpy as np
 
 from compdiffuser.mazes import get_maze, make_env, seeded_global_numpy
-from compdiffuser.types import PlanOptions, Route
+from compdiffuser.types import PlanOptions, Route, result_options
 
 CONTROLS = ("waypoints", "actions")
 P_GAIN = 5.0
@@ -171,15 +171,7 @@ class _PlanRecord:
         timed_by_planner = getattr(self.planner, "reports_compute_time", False)
         self.seconds.append(result.timings["compute_s"] if timed_by_planner else time.perf_counter() - began)
         if not self.plans:
-            self.settings.update(
-                mode=result.mode,
-                num_chunks=result.num_chunks,
-                num_candidates=result.num_candidates,
-                denoise_steps=result.denoise_steps,
-                obstacle_guidance=getattr(result, "obstacle_guidance", 0.0),
-                route=getattr(result, "route", Route.OFF),
-                max_replans=self.replan.max_replans,
-            )
+            self.settings.update(result_options(result), max_replans=self.replan.max_replans)
         self.plans.append((step, result.trajectory))
         self.waypoints.append(getattr(result, "waypoints", None))
         return densify(result.trajectory, result.stride), result.actions, result.stride, result.num_chunks

@@ -1,4 +1,6 @@
-"""Pictures of plans over a maze: walls, the plan's chunks and merged trajectory, start and goal."""
+"""Figures of episodes: a plan over a maze (walls, the plan's chunks and merged trajectory, start and goal), and a
+cube-single episode (the gripper's and the cube's paths). An env family draws its episodes with one of these
+(``compdiffuser.envs``); matplotlib is needed only here."""
 
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Rectangle
 
+from compdiffuser.cube import SUCCESS_RADIUS, state_columns, world_xyz
 from compdiffuser.mazes import MAZE_UNIT, MazeSpec, cell_to_xy
 
 
@@ -77,8 +80,6 @@ def plot_cube_episode(
     solid, executed: dashed) and, against time, their heights and the gripper's opening. ``fields`` names
     the planned state's parts (``manifest.data.state_fields``); ``plan``, ``executed`` and ``goal`` are
     planned states."""
-    from compdiffuser.cube import SUCCESS_RADIUS, state_columns, world_xyz
-
     columns = state_columns(fields)
     if "effector_pos" not in columns or "cube_pos" not in columns:
         raise ValueError(f"fields: expected effector_pos and cube_pos among them, got {list(fields)}")

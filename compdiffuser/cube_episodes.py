@@ -30,16 +30,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from client.client import InvalidArgument
-from client.episodes import EpisodeResult, PlannerLike
 from compdiffuser import cube
+from compdiffuser.episodes import EpisodeResult, PlannerLike
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.mazes import seeded_global_numpy
-from compdiffuser.types import PlanOptions
+from compdiffuser.types import PlanOptions, result_options
 
 CUBE_MAX_STEPS = 200  # OGBench registers cube-single-v0 with 200 steps
 CUBE_CONTROLS = ("actions", "track")
-REFUSED = (PlanArgumentError, InvalidArgument)  # in process / over gRPC: a plan refused for its arguments
 
 
 @dataclass(frozen=True)
@@ -168,7 +166,7 @@ def run_cube_episode(
                 target = cube.symmetric_goal(goal, current, fields)
                 try:
                     result = planner.plan(current, target, options, seed=plan_seed(seed, len(plans)))
-                except REFUSED as error:  # a replan the service refuses (a route from here): keep the last plan
+                except PlanArgumentError as error:  # no route from here (remote: InvalidArgument): keep the last plan
                     if not plans:
                         raise
                     refused.append((step, str(error)))
@@ -180,11 +178,7 @@ def run_cube_episode(
             if result is not None:
                 if not plans:
                     settings.update(
-                        mode=result.mode,
-                        route=getattr(result, "route", None),
-                        num_chunks=result.num_chunks,
-                        num_candidates=result.num_candidates,
-                        denoise_steps=result.denoise_steps,
+                        result_options(result),
                         replan_every=replan.every,
                         replan_drift=replan.drift,
                         control=control,
