@@ -190,6 +190,26 @@ def code_commit(repo: Path | None = None) -> str:
     return commit + ("-dirty" if dirty else "")
 
 
+def optimizer_tensors(optimizer: torch.optim.Optimizer, prefix: str) -> tuple[dict[str, torch.Tensor], list]:
+    """An optimizer's state as flat ``prefix.<param>.<slot>`` tensors (a checkpoint's) and its param groups."""
+    state = optimizer.state_dict()
+    tensors = {}
+    for index, slots in state["state"].items():
+        for key, value in slots.items():
+            tensors[f"{prefix}.{index}.{key}"] = torch.as_tensor(value).to("cpu", copy=True)
+    return tensors, state["param_groups"]
+
+
+def restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict, prefix: str, groups: list) -> None:
+    """Load what ``optimizer_tensors`` saved under ``prefix`` back into ``optimizer``."""
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for name, value in tensors.items():
+        if name.startswith(prefix + "."):
+            index, key = name[len(prefix) + 1 :].split(".", 1)
+            state.setdefault(int(index), {})[key] = value
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+
+
 def save_weights(path: Path, module: torch.nn.Module) -> None:
     save_file({k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}, str(path))
 

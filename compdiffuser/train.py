@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from compdiffuser import data as datasets
 from compdiffuser.architectures import architecture
-from compdiffuser.checkpoint import code_commit, write_model_dir
+from compdiffuser.checkpoint import code_commit, optimizer_tensors, restore_optimizer, write_model_dir
 from compdiffuser.config import TrainConfig, load_config
 from compdiffuser.diffusion import NoiseSchedule
 from compdiffuser.distributed import DataParallel, threads_per_process
@@ -50,24 +50,6 @@ RESUMABLE_CHANGES = {
     "planner": {"steps", "log_every", "checkpoint_every"},
     "invdyn": {"steps", "log_every", "checkpoint_every"},
 }
-
-
-def _optimizer_tensors(optimizer: torch.optim.Optimizer, prefix: str) -> tuple[dict[str, torch.Tensor], list]:
-    state = optimizer.state_dict()
-    tensors = {}
-    for index, slots in state["state"].items():
-        for key, value in slots.items():
-            tensors[f"{prefix}.{index}.{key}"] = torch.as_tensor(value).to("cpu", copy=True)
-    return tensors, state["param_groups"]
-
-
-def _restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict, prefix: str, groups: list) -> None:
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for name, value in tensors.items():
-        if name.startswith(prefix + "."):
-            index, key = name[len(prefix) + 1 :].split(".", 1)
-            state.setdefault(int(index), {})[key] = value
-    optimizer.load_state_dict({"state": state, "param_groups": groups})
 
 
 def _prefixed(module: torch.nn.Module, prefix: str) -> dict[str, torch.Tensor]:
@@ -168,8 +150,8 @@ class Trainer:
     def save_state(self) -> None:
         if not self.parallel.is_main:  # every process holds the same state; one writes it
             return
-        opt_tensors, opt_groups = _optimizer_tensors(self.optimizer, "optim")
-        inv_tensors, inv_groups = _optimizer_tensors(self.invdyn_optimizer, "invdyn_optim")
+        opt_tensors, opt_groups = optimizer_tensors(self.optimizer, "optim")
+        inv_tensors, inv_groups = optimizer_tensors(self.invdyn_optimizer, "invdyn_optim")
         tensors = {
             **_prefixed(self.model, "model"),
             **_prefixed(self.ema, "ema"),
@@ -210,8 +192,8 @@ class Trainer:
         self.model.load_state_dict(_unprefixed(tensors, "model"))
         self.ema.load_state_dict(_unprefixed(tensors, "ema"))
         self.invdyn.load_state_dict(_unprefixed(tensors, "invdyn"))
-        _restore_optimizer(self.optimizer, tensors, "optim", meta["optim_groups"])
-        _restore_optimizer(self.invdyn_optimizer, tensors, "invdyn_optim", meta["invdyn_optim_groups"])
+        restore_optimizer(self.optimizer, tensors, "optim", meta["optim_groups"])
+        restore_optimizer(self.invdyn_optimizer, tensors, "invdyn_optim", meta["invdyn_optim_groups"])
         self.generator.set_state(tensors["rng.generator"])
         self.invdyn_generator.set_state(tensors["rng.invdyn_generator"])
         self.planner_step, self.invdyn_step = meta["planner_step"], meta["invdyn_step"]

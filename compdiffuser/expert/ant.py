@@ -33,7 +33,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from compdiffuser.checkpoint import sha256_file
+from compdiffuser.checkpoint import optimizer_tensors, restore_optimizer, sha256_file
 from compdiffuser.expert.sac import SAC, SACConfig, SquashedGaussianActor
 from compdiffuser.runtime import available_cpus
 
@@ -182,10 +182,8 @@ class ExpertRun:
             write_shard(replay_dir / f"{self.shard_start:07d}.npz", self.pending)
             self.pending, self.shard_start = [], self.step
         tensors = {f"agent.{k}": v.detach().clone() for k, v in self.agent.state_dict().items()}
-        optimizer = self.agent.optimizer.state_dict()
-        for index, slots in optimizer["state"].items():
-            for key, value in slots.items():
-                tensors[f"optim.{index}.{key}"] = torch.as_tensor(value).clone()
+        optim_tensors, optim_groups = optimizer_tensors(self.agent.optimizer, "optim")
+        tensors.update(optim_tensors)
         tensors["rng.update"] = self.update_generator.get_state()
         meta = {
             "step": self.step,
@@ -194,7 +192,7 @@ class ExpertRun:
             "seconds": self.seconds,
             "run": self.run_config.as_dict(),
             "sac": self.sac_config.as_dict(),
-            "optim_groups": optimizer["param_groups"],
+            "optim_groups": optim_groups,
         }
         tmp = self.run_dir / (STATE_FILE + ".tmp")
         save_file(tensors, str(tmp), metadata={"expert_run": json.dumps(meta)})
@@ -214,12 +212,7 @@ class ExpertRun:
             raise SystemExit(f"{path}: written with {meta['run']}; only steps and cadences may change on resume")
         tensors = load_file(str(path))
         self.agent.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("agent.")})
-        state: dict[int, dict] = {}
-        for name, value in tensors.items():
-            if name.startswith("optim."):
-                index, key = name[6:].split(".", 1)
-                state.setdefault(int(index), {})[key] = value
-        self.agent.optimizer.load_state_dict({"state": state, "param_groups": meta["optim_groups"]})
+        restore_optimizer(self.agent.optimizer, tensors, "optim", meta["optim_groups"])
         self.update_generator.set_state(tensors["rng.update"])
         self.step, self.episode, self.updates = meta["step"], meta["episode"], meta["updates"]
         self.seconds = meta["seconds"]
