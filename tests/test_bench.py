@@ -42,9 +42,9 @@ def test_train_throughput_runs(tmp_path):
     assert all(r["planner_samples_per_s"] > 0 and r["planner_flops_per_sample"] > 0 for r in rows)
     assert all(r["planner_peak_share"] > 0 and r["invdyn_peak_share"] > 0 for r in rows)
     fp32, bf16 = report["sac"]
-    # one update at batch 512: three (512, 512) MLPs' forward and backward passes, about 11 MFLOP a sample
+    # one update at OGBench's sizes: three (256, 256) MLPs' forward and backward passes, about 2.4 MFLOP a sample
     assert fp32["flops_per_sample"] == bf16["flops_per_sample"]
-    assert 5e6 < fp32["flops_per_sample"] < 2e7
+    assert 1.5e6 < fp32["flops_per_sample"] < 4e6
     assert report["sac_bf16_ratio"] == bf16["samples_per_s"] / fp32["samples_per_s"]
 
 

@@ -27,11 +27,12 @@ LOG_2 = math.log(2.0)
 
 @dataclass(frozen=True)
 class SACConfig:
-    """OGBench's SAC settings for its ``online-ant-xy`` expert (docs/ANTMAZE.md has the sources)."""
+    """OGBench's SAC settings for its ``online-ant-xy`` expert: ``impls/agents/sac.py``'s ``get_config``, which
+    ``data_gen_scripts/commands.sh`` does not override for the ant (docs/ANTMAZE.md has the sources)."""
 
-    hidden: tuple[int, ...] = (512, 512)
+    hidden: tuple[int, ...] = (256, 256)
     critics: int = 2
-    batch_size: int = 512
+    batch_size: int = 256
     lr: float = 1e-4
     discount: float = 0.99
     tau: float = 0.005
@@ -40,7 +41,7 @@ class SACConfig:
     log_std_min: float = -5.0
     log_std_max: float = 2.0
     final_layer_scale: float = 0.01  # the actor's last layer starts this much smaller than Xavier
-    backup_entropy: bool = False  # OGBench's default: the critic's target carries no entropy term
+    backup_entropy: bool = True  # OGBench's: the critic's target is r + γ·m·(min Q' − α·log π(a'|s'))
     # Not a learning setting: bfloat16 autocast of the matmuls (docs/ANTMAZE.md, "Speed").
     bf16: bool = False
 
