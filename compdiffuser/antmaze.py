@@ -37,6 +37,15 @@ from compdiffuser.mazes import Cell, MazeSpec, get_maze, seeded_global_numpy, xy
 
 MAZES = ("medium", "large", "giant")
 OBSERVATION_DIM = 29  # qpos (15: xyz, quaternion, 8 joints) + qvel (14)
+# The fields of the observation, by name: a model plans some of them in this order (``data.state``).
+OBSERVATION_LAYOUT: dict[str, slice] = {
+    "xy": slice(0, 2),
+    "z": slice(2, 3),
+    "quat": slice(3, 7),
+    "joint_pos": slice(7, 15),
+    "qvel": slice(15, 29),
+}
+PLANNED_FIELDS = ("xy",)  # what the reference plans for the ant (method.md §5.5), and our default
 ACTION_DIM = 8
 DEFAULT_EXPERT = Path("experts/online-ant-xy/v1")
 
@@ -49,6 +58,20 @@ class StitchRecipe:
     validation_episodes: int = 500
     episode_steps: int = 201
     noise: float = 0.2
+
+
+def state_indices(fields) -> list[int]:
+    """The observation indices of ``fields`` (names of ``OBSERVATION_LAYOUT``, ``xy`` first), in the order given."""
+    fields = list(fields)
+    unknown = [f for f in fields if f not in OBSERVATION_LAYOUT]
+    if unknown:
+        raise ValueError(f"data.state: expected names from {list(OBSERVATION_LAYOUT)}, got unknown {unknown}")
+    if len(set(fields)) != len(fields) or not fields or fields[0] != "xy":
+        raise ValueError(
+            f"data.state: expected distinct fields beginning with 'xy' (the maze's walls and routes are "
+            f"over it), got {fields}"
+        )
+    return [i for f in fields for i in range(OBSERVATION_LAYOUT[f].start, OBSERVATION_LAYOUT[f].stop)]
 
 
 def env_id(maze: str) -> str:

@@ -138,6 +138,9 @@ class Manifest(BaseModel):
     denoiser: dict
     invdyn: InverseDynamicsConfig
     normalizer: NormalizerInfo
+    observation_normalizer: NormalizerInfo | None = Field(
+        None, description="the inverse dynamics' input normalizer where it observes the env's whole observation"
+    )
     planning: PlanningDefaults
     data: DataInfo
     parameters: dict[str, int]
@@ -152,6 +155,14 @@ class Manifest(BaseModel):
             raise ValueError(
                 f"normalizer: expected {self.state_dim} bounds per side (state_dim), got {len(self.normalizer.low)} "
                 f"low and {len(self.normalizer.high)} high"
+            )
+        observes = self.invdyn.observes == "observation"
+        if observes != (self.observation_normalizer is not None) or (
+            observes and len(self.observation_normalizer.low) != self.data.observation_dim
+        ):
+            raise ValueError(
+                f"observation_normalizer: expected {self.data.observation_dim if observes else 'none'} bounds per "
+                f"side where invdyn.observes is {self.invdyn.observes!r}, got {self.observation_normalizer}"
             )
         if self.data.state_indices is not None and len(self.data.state_indices) != self.state_dim:
             raise ValueError(
@@ -309,7 +320,9 @@ def load_networks(directory: Path) -> tuple[Manifest, torch.nn.Module, InverseDy
         )
     except ValueError as error:
         raise ModelLoadError(f"{directory / MANIFEST}: invalid architecture: {error}") from None
-    invdyn = InverseDynamics(manifest.state_dim, manifest.action_dim, manifest.invdyn)
+    invdyn = InverseDynamics(
+        manifest.state_dim, manifest.action_dim, manifest.invdyn, observation_dim=manifest.data.observation_dim
+    )
     load_weights(directory / PLANNER_WEIGHTS, denoiser)
     load_weights(directory / INVDYN_WEIGHTS, invdyn)
     return manifest, denoiser.eval(), invdyn.eval()

@@ -127,7 +127,7 @@ def run_episode(
     env = make_env(maze) if own_env else env
     try:
         start, goal = reset_task(env, maze, task_id, seed)
-        record = _PlanRecord(planner, goal, options, seed, replan)
+        record = PlanRecord(planner, goal, options, seed, replan)
         return _drive(env.unwrapped, maze, task_id, seed, start, goal, record, control, replan, max_steps, options)
     finally:
         if own_env:
@@ -146,7 +146,7 @@ def reset_task(env, maze: str, task_id: int, seed: int) -> tuple[np.ndarray, np.
     return np.asarray(observation, dtype=np.float64).copy(), np.asarray(info["goal"], dtype=np.float64).copy()
 
 
-class _PlanRecord:
+class PlanRecord:
     """Makes an episode's plans (each seeded from the episode's seed) and keeps what the result reports."""
 
     def __init__(self, planner: PlannerLike, goal: np.ndarray, options: PlanOptions, seed: int, replan):
@@ -178,7 +178,7 @@ class _PlanRecord:
 
 
 def _drive(
-    unwrapped, maze, task_id, seed, start, goal, record: _PlanRecord, control, replan, max_steps, options
+    unwrapped, maze, task_id, seed, start, goal, record: PlanRecord, control, replan, max_steps, options
 ) -> EpisodeResult:
     """The control loop: follow the plan (waypoints or actions), replan on drift or overtime."""
     waypoints, actions, stride, chunks_used = record.make(0, start, options.num_chunks)

@@ -12,6 +12,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import pairwise
+from typing import Literal
 
 import numpy as np
 import torch
@@ -553,20 +554,35 @@ class MonolithicDenoiser(nn.Module):
 
 
 class InverseDynamicsConfig(BaseModel):
+    """The inverse dynamics' MLP and what it is asked. ``observes``: what it sees of where the agent is, the
+    planned state (a point mass, the cube: what the plan holds is all that moves) or the env's whole observation
+    (the ant: the planned xy says nothing about its legs, so the MLP gets the 29-d observation, as the
+    reference's ant does, method.md §5.5). ``max_ahead``: None, the target is the planned state exactly one
+    planner frame later; N, the target is the planned state k env steps later, k drawn uniformly from 1..N in
+    training (the reference's ant: 11), so a controller may aim it anywhere in that range."""
+
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     hidden_dim: int = Field(512, ge=1)
     hidden_layers: int = Field(3, ge=1)
+    observes: Literal["state", "observation"] = "state"
+    max_ahead: int | None = Field(None, ge=1)
 
 
 class InverseDynamics(nn.Module):
-    """MLP (normalized state, normalized state one planner frame later) -> action in [-1, 1]."""
+    """MLP (normalized state or observation, normalized target state) -> action in [-1, 1]
+    (``InverseDynamicsConfig`` says which input and which target)."""
 
-    def __init__(self, state_dim: int, action_dim: int, config: InverseDynamicsConfig):
+    def __init__(
+        self, state_dim: int, action_dim: int, config: InverseDynamicsConfig, observation_dim: int | None = None
+    ):
         super().__init__()
+        if config.observes == "observation" and observation_dim is None:
+            raise ValueError("invdyn.observes: 'observation' needs the observation_dim of the env, got none")
         self.state_dim, self.action_dim, self.config = state_dim, action_dim, config
+        self.input_dim = observation_dim if config.observes == "observation" else state_dim
         layers: list[nn.Module] = []
-        width = 2 * state_dim
+        width = self.input_dim + state_dim
         for _ in range(config.hidden_layers):
             layers += [nn.Linear(width, config.hidden_dim), nn.GELU()]
             width = config.hidden_dim
@@ -577,7 +593,8 @@ class InverseDynamics(nn.Module):
         self.net = nn.Sequential(*layers, head)
 
     def forward(self, state: torch.Tensor, next_state: torch.Tensor) -> torch.Tensor:
-        """state, next_state: (..., state_dim) normalized -> (..., action_dim) raw; callers clip to [-1, 1]."""
+        """state: (..., input_dim), next_state: (..., state_dim), normalized -> (..., action_dim) raw; callers clip
+        to [-1, 1]."""
         return self.net(torch.cat([state, next_state], dim=-1))
 
     def to_numpy(self) -> NumpyInverseDynamics:

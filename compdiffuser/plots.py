@@ -115,3 +115,45 @@ def plot_cube_episode(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_ant_episode(
+    maze: MazeSpec, result, path: Path, title: str = "", plan: int = 0, fallen_height: float | None = None
+) -> Path:
+    """Write a PNG of an ant episode (``compdiffuser.ant_episodes.AntEpisodeResult``): its ``plan``-th plan, every
+    replan's start and the ant's xy path over the walls, and beside it the torso's height against time with the
+    fallen line and the replans marked, so a fall or a stall shows where it happened."""
+    step, trajectory = result.plans[plan]
+    fig, (ax, side) = plt.subplots(
+        1, 2, figsize=(maze.grid.shape[1] * 0.45 + 5, maze.grid.shape[0] * 0.45 + 0.6), width_ratios=[3, 2]
+    )
+    draw_maze(ax, maze)
+    ax.plot(trajectory[:, 0], trajectory[:, 1], color="tab:blue", linewidth=1.6, label=f"plan at step {step}")
+    ax.plot(result.path[:, 0], result.path[:, 1], color="tab:orange", linewidth=1.2, linestyle="--", label="ant")
+    replans = [s for s, _ in result.plans[1:]]
+    if replans:
+        at = result.path[np.minimum(replans, len(result.path) - 1)]
+        ax.scatter(at[:, 0], at[:, 1], s=16, marker="x", color="black", zorder=6, label="replans")
+    waypoints = result.plan_waypoints[plan] if plan < len(result.plan_waypoints) else None
+    if waypoints is not None and len(waypoints) > 2:
+        ax.scatter(waypoints[1:-1, 0], waypoints[1:-1, 1], s=10, color="0.1", zorder=6, label="waypoints")
+    ax.scatter(*result.start[:2], s=60, color="tab:green", zorder=5, label="start")
+    ax.scatter(*result.goal[:2], s=90, marker="*", color="tab:red", zorder=5, label="goal")
+    ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), fontsize=7, frameon=False, ncol=3)
+    side.plot(np.arange(len(result.heights)), result.heights, color="tab:purple", linewidth=1.0)
+    if fallen_height is not None:
+        side.axhline(fallen_height, color="tab:red", linewidth=0.8, linestyle=":", label="fallen below")
+    for s in replans:
+        side.axvline(s, color="0.6", linewidth=0.6)
+    if result.success_step is not None:
+        side.axvline(result.success_step, color="tab:green", linewidth=1.0, label="success")
+    side.set_xlabel("env step", fontsize=8)
+    side.set_ylabel("torso height", fontsize=8)
+    side.tick_params(labelsize=7)
+    side.legend(fontsize=7, frameon=False)
+    if title:
+        fig.suptitle(title, fontsize=8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path

@@ -38,7 +38,7 @@ from compdiffuser.diffusion import NoiseSchedule
 from compdiffuser.distributed import DataParallel, threads_per_process
 from compdiffuser.envs import ensure_dataset, get_env
 from compdiffuser.networks import InverseDynamics, count_parameters
-from compdiffuser.windows import InverseDynamicsPairs, Normalizer, TrajectoryWindows, WindowGeometry
+from compdiffuser.windows import InverseDynamicsPairs, LookaheadPairs, Normalizer, TrajectoryWindows, WindowGeometry
 
 STATE_FILE = "state.safetensors"
 LOG_FILE = "train_log.csv"
@@ -97,7 +97,7 @@ class Trainer:
         torch.set_num_threads(config.threads or threads_per_process(self.parallel.local_world_size))
         self.dataset_path = config.data.path or get_env(config.data.env).dataset_path(config.data)
         arrays = self._dataset()
-        observations = datasets.split_episodes(arrays, "observations")
+        observations = whole = datasets.split_episodes(arrays, "observations")
         self.observation_dim = arrays["observations"].shape[1]
         self.state_indices = config.data.state_indices()
         if self.state_indices is not None:  # manipulation: the planned state is a few fields of the observation
@@ -113,8 +113,9 @@ class Trainer:
         g = config.geometry
         self.geometry = WindowGeometry(g.horizon, g.overlap, g.stride, g.pad)
         self.windows = TrajectoryWindows(observations, self.geometry, self.normalizer)
-        self.pairs = InverseDynamicsPairs(observations, actions, g.stride, self.normalizer)
         self.state_dim = observations[0].shape[1]
+        self.observation_normalizer: Normalizer | None = None  # fitted where the inverse dynamics sees observations
+        self.pairs = self._invdyn_pairs(whole, observations, actions)
         self.action_dim = arrays["actions"].shape[1]
         self.schedule = NoiseSchedule()
 
@@ -124,7 +125,9 @@ class Trainer:
         self.model.to(self.device)  # initialised on the CPU from the seed, so every device starts from these weights
         self.ema = copy.deepcopy(self.model).requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.planner.learning_rate)
-        self.invdyn = InverseDynamics(self.state_dim, self.action_dim, config.invdyn.network).to(self.device)
+        self.invdyn = InverseDynamics(
+            self.state_dim, self.action_dim, config.invdyn.network, observation_dim=self.observation_dim
+        ).to(self.device)
         self.invdyn_optimizer = torch.optim.Adam(self.invdyn.parameters(), lr=config.invdyn.learning_rate)
         # What the training steps call: DistributedDataParallel wrappers under torchrun, else the modules.
         self._planner_net = self.parallel.wrap(self.model)
@@ -145,6 +148,25 @@ class Trainer:
     # ------------------------------------------------------------------ data
     def _dataset(self) -> dict[str, np.ndarray]:
         return ensure_dataset(self.config.data, self.dataset_path, progress=self.progress)
+
+    def _invdyn_pairs(self, whole: list[np.ndarray], states: list[np.ndarray], actions: list[np.ndarray]):
+        """The inverse dynamics' examples: state to the state one planner frame later, or (``observes =
+        'observation'``) the whole observation to a planned state 1..``max_ahead`` env steps later."""
+        network = self.config.invdyn.network
+        if network.observes == "state":
+            if network.max_ahead is not None:
+                raise ValueError(
+                    f"invdyn.network.max_ahead: expected none where the inverse dynamics observes the planned state "
+                    f"(its target is one planner frame ahead), got {network.max_ahead}"
+                )
+            return InverseDynamicsPairs(states, actions, self.config.geometry.stride, self.normalizer)
+        if self.state_indices is None or network.max_ahead is None:
+            raise ValueError(
+                "invdyn.network.observes: 'observation' needs a planned state that is part of the observation "
+                f"(data.state, got {self.config.data.state}) and a max_ahead (got {network.max_ahead})"
+            )
+        self.observation_normalizer = Normalizer.fit(np.concatenate(whole))
+        return LookaheadPairs(whole, states, actions, network.max_ahead, self.observation_normalizer, self.normalizer)
 
     # ------------------------------------------------------------------ checkpoint
     def save_state(self) -> None:
@@ -232,7 +254,8 @@ class Trainer:
     def _invdyn_loss(self) -> torch.Tensor:
         inputs, actions = self.pairs.sample(self.config.invdyn.batch_size, self.invdyn_generator)
         inputs, actions = inputs[self._invdyn_rows].to(self.device), actions[self._invdyn_rows].to(self.device)
-        prediction = self._invdyn_net(inputs[:, : self.state_dim], inputs[:, self.state_dim :])
+        width = self.invdyn.input_dim
+        prediction = self._invdyn_net(inputs[:, :width], inputs[:, width:])
         return torch.nn.functional.mse_loss(prediction, actions)
 
     def _run_phase(self, phase: str, deadline: float) -> bool:
@@ -332,6 +355,9 @@ class Trainer:
             "denoiser": self.architecture.config_of(cfg).model_dump(mode="json"),
             "invdyn": cfg.invdyn.network.model_dump(mode="json"),
             "normalizer": {"low": list(self.normalizer.low), "high": list(self.normalizer.high)},
+            "observation_normalizer": None
+            if self.observation_normalizer is None
+            else {"low": list(self.observation_normalizer.low), "high": list(self.observation_normalizer.high)},
             "planning": cfg.planning.model_dump(mode="json"),
             "data": {
                 "env": cfg.data.env,

@@ -166,3 +166,55 @@ class InverseDynamicsPairs:
     def sample(self, batch_size: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         index = torch.randint(len(self), (batch_size,), generator=generator)
         return self.inputs[index], self.actions[index]
+
+
+class LookaheadPairs:
+    """(observation_t, state_{t+k}) -> action_t examples with k drawn per example: the inverse dynamics of an
+    agent whose planned state leaves most of it out (the ant: xy of a 29-d observation), after the reference
+    (method.md §5.5). ``sample`` draws a step t uniformly over every step that has a next one in its episode,
+    then k uniformly from 1..``max_ahead``, clipped to the episode's last state, so a controller may aim the
+    inverse dynamics at any planned state up to ``max_ahead`` env steps ahead."""
+
+    def __init__(
+        self,
+        observations: list[np.ndarray],
+        states: list[np.ndarray],
+        actions: list[np.ndarray],
+        max_ahead: int,
+        observation_normalizer: Normalizer,
+        state_normalizer: Normalizer,
+    ):
+        if max_ahead < 1:
+            raise ValueError(f"max_ahead: expected at least 1, got {max_ahead}")
+        kept = [i for i, obs in enumerate(observations) if len(obs) >= 2]
+        if not kept:
+            raise ValueError("inverse dynamics: no episode has two states")
+        self.max_ahead = max_ahead
+        self.observations = torch.from_numpy(
+            observation_normalizer.normalize(np.concatenate([observations[i] for i in kept])).astype(np.float32)
+        )
+        self.states = torch.from_numpy(
+            state_normalizer.normalize(np.concatenate([states[i] for i in kept])).astype(np.float32)
+        )
+        self.actions = torch.from_numpy(
+            np.clip(np.concatenate([actions[i][: len(observations[i])] for i in kept]), -1.0, 1.0).astype(np.float32)
+        )
+        lengths = np.array([len(observations[i]) for i in kept])
+        ends = np.cumsum(lengths)  # one past each episode's last row
+        starts = ends - lengths
+        # Rows that have a next state in their episode, and the last row of the episode each belongs to.
+        self.rows = torch.from_numpy(np.concatenate([np.arange(s, e - 1) for s, e in zip(starts, ends, strict=True)]))
+        self.last = torch.from_numpy(
+            np.concatenate([np.full(n - 1, e - 1) for n, e in zip(lengths, ends, strict=True)])
+        )
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """(inputs (batch, observation_dim + state_dim), actions (batch, action_dim)), normalized inputs."""
+        pick = torch.randint(len(self.rows), (batch_size,), generator=generator)
+        ahead = torch.randint(1, self.max_ahead + 1, (batch_size,), generator=generator)
+        row = self.rows[pick]
+        target = torch.minimum(row + ahead, self.last[pick])
+        return torch.cat([self.observations[row], self.states[target]], dim=1), self.actions[row]

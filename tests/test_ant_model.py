@@ -1,0 +1,138 @@
+"""An ant-maze model end to end at toy size: a few stitch episodes rolled out by the expert, a chunk model over
+the ant's xy and an inverse dynamics on its whole observation, exported, loaded, acting closed loop in
+antmaze-medium-v0, and served.
+
+The ant is the first family whose inverse dynamics sees more than the plan holds (29-d observation, 2-d
+planned xy): what that changes (training pairs, the manifest's second normalizer, ``act``'s input width,
+plans without open-loop actions) is exercised here."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from compdiffuser import ant_episodes, antmaze, train
+from compdiffuser.checkpoint import Manifest
+from compdiffuser.config import load_config
+from compdiffuser.expert import ant
+from compdiffuser.windows import LookaheadPairs, Normalizer
+
+ROOT = Path(__file__).resolve().parent.parent
+RUN_DIR = ROOT / "training-state" / "ant-expert"
+
+CONFIG = """
+name = "tiny-ant"
+version = "v0"
+threads = 2
+[data]
+env = "antmaze"
+maze = "medium"
+path = "{path}"
+[geometry]
+horizon = 16
+overlap = 4
+stride = 2
+pad = 4
+[denoiser]
+base_dim = 8
+dim_mults = [1, 2]
+time_dim = 8
+overlap_feature_dim = 8
+token_dim = 4
+encoder_base_dim = 8
+encoder_dim_mults = [1, 2]
+encoder_time_dim = 8
+encoder_mlp_dims = [16]
+[planner]
+steps = 30
+batch_size = 16
+checkpoint_every = 30
+log_every = 10
+ema_start = 10
+[invdyn]
+steps = 60
+batch_size = 64
+[invdyn.network]
+hidden_dim = 32
+hidden_layers = 2
+observes = "observation"
+max_ahead = 11
+[planning]
+default_num_chunks = 2
+num_candidates = 2
+denoise_steps = 3
+"""
+
+
+@pytest.fixture(scope="module")
+def ant_model(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("ant")
+    if (ROOT / antmaze.DEFAULT_EXPERT / ant.MANIFEST_FILE).exists():
+        expert = ROOT / antmaze.DEFAULT_EXPERT
+    else:  # before the expert ships: the committed run's current actor
+        expert = root / "expert"
+        ant.export_expert(RUN_DIR, expert, card="the committed run's checkpoint, for tests\n")
+    dataset = root / "antmaze-medium-stitch.npz"
+    antmaze.generate("medium", 0, dataset, expert, antmaze.StitchRecipe(episodes=8, validation_episodes=1))
+    config = root / "config.toml"
+    config.write_text(CONFIG.format(path=dataset))
+    argv = ["--config", str(config), "--run-dir", str(root / "run"), "--models-dir", str(root / "models")]
+    assert train.main([*argv, "--no-progress"]) == 0
+    return root / "models" / "tiny-ant" / "v0", dataset
+
+
+def test_lookahead_pairs_aim_1_to_max_ahead_steps_ahead_within_the_episode():
+    """Every sampled target is the planned state 1..max_ahead steps after its observation, never past its episode."""
+    lengths = [5, 30]
+    observations = [np.stack([np.arange(n), np.full(n, e), np.zeros(n)], axis=1) + 0.5 for e, n in enumerate(lengths)]
+    states = [obs[:, :2] for obs in observations]
+    actions = [np.full((n, 1), 0.1 * e) for e, n in enumerate(lengths)]
+    identity3 = Normalizer((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))  # x -> x: the examples stay readable
+    pairs = LookaheadPairs(observations, states, actions, 11, identity3, Normalizer((-1.0, -1.0), (1.0, 1.0)))
+    assert len(pairs) == 4 + 29
+    inputs, labels = pairs.sample(4000, torch.Generator().manual_seed(0))
+    t, episode, target_t, target_episode = inputs[:, 0], inputs[:, 1], inputs[:, 3], inputs[:, 4]
+    ahead = target_t - t
+    assert torch.equal(episode, target_episode) and ahead.min() >= 1 and ahead.max() <= 11
+    assert target_t[episode == 0.5].max() == 4.5  # the short episode's targets stop at its last state
+    assert set(ahead[episode == 1.5].tolist()) == set(range(1, 12))  # every k is drawn where the episode allows
+    assert torch.allclose(labels[:, 0], 0.1 * (episode - 0.5))
+
+
+def test_the_manifest_records_what_the_inverse_dynamics_observes(ant_model):
+    model_dir, _ = ant_model
+    manifest = Manifest.model_validate(json.loads((model_dir / "manifest.json").read_text()))
+    assert manifest.data.env == "antmaze" and manifest.data.state_fields == ["xy"]
+    assert manifest.data.state_indices == [0, 1] and manifest.data.observation_dim == antmaze.OBSERVATION_DIM
+    assert manifest.invdyn.observes == "observation" and manifest.invdyn.max_ahead == 11
+    assert len(manifest.observation_normalizer.low) == antmaze.OBSERVATION_DIM
+    assert manifest.state_dim == 2 and manifest.action_dim == antmaze.ACTION_DIM
+
+
+def test_a_manifest_without_the_observation_normalizer_is_refused(ant_model):
+    model_dir, _ = ant_model
+    fields = json.loads((model_dir / "manifest.json").read_text())
+    fields["observation_normalizer"] = None
+    with pytest.raises(ValueError, match="observation_normalizer"):
+        Manifest.model_validate(fields)
+
+
+def test_a_target_ahead_is_refused_where_the_inverse_dynamics_sees_only_the_state(ant_model, tmp_path):
+    """``max_ahead`` goes with observing the observation: a state-to-state inverse dynamics aims one frame ahead."""
+    _, dataset = ant_model
+    edited = CONFIG.format(path=dataset).replace('observes = "observation"', 'observes = "state"')
+    (tmp_path / "config.toml").write_text(edited)
+    with pytest.raises(ValueError, match=r"invdyn\.network\.max_ahead"):
+        train.Trainer(load_config(tmp_path / "config.toml"), tmp_path / "run", progress=False)
+
+
+def test_progress_along_the_plan_is_in_order_and_never_goes_back():
+    """A plan that passes (1, 0) twice: from frame 2 on, the ant at (1.1, 0) is at frame 3, not frame 1."""
+    plan = np.array([[0.0, 0], [1, 0], [2, 0], [1, 0]])
+    assert ant_episodes.progress_along(plan, np.array([1.1, 0]), 2, 5) == 3
+    assert ant_episodes.progress_along(plan, np.array([1.1, 0]), 0, 5) == 1
+    assert ant_episodes.progress_along(plan, np.array([2.0, 0]), 0, 0) == 0
