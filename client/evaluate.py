@@ -253,6 +253,7 @@ def _entry(seed: int, task: int, episode: int, result) -> dict:
         "success_step": result.success_step,
         "replans": result.replans,
         "steps": result.steps,
+        **result.outcome(),  # what the family's runner adds: an ant's falls and stalls
     }
     return {"record": record, "plan_seconds": list(result.plan_seconds), "settings": result.settings}
 

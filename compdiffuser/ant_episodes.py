@@ -57,6 +57,9 @@ class AntEpisodeResult(EpisodeResult):
     fell: bool = False
     stuck: bool = False
 
+    def outcome(self) -> dict:
+        return {"fell": self.fell, "stuck": self.stuck, "min_height": float(self.heights.min(initial=np.inf))}
+
 
 def progress_along(plan: np.ndarray, xy: np.ndarray, index: int, search: int) -> int:
     """The frame of ``plan`` (frames, 2) nearest to ``xy`` among ``index .. index + search`` (never backwards)."""

@@ -71,6 +71,9 @@ class OptimConfig(PhaseConfig):
     ema_decay: float = Field(0.995, ge=0, lt=1)
     ema_every: int = Field(10, ge=1)
     ema_start: int = Field(2000, ge=0, description="before this step the EMA is reset to the model")
+    init_from: Path | None = Field(
+        None, description="a model directory whose planner weights start this run (same network and geometry)"
+    )
 
 
 class InverseDynamicsTraining(PhaseConfig):

@@ -85,6 +85,10 @@ class EpisodeResult:
     def replans(self) -> int:
         return max(len(self.plans) - 1, 0)
 
+    def outcome(self) -> dict:
+        """What an evaluation's record keeps of this episode beyond success, steps and replans (none here)."""
+        return {}
+
 
 def densify(trajectory: np.ndarray, stride: int) -> np.ndarray:
     """Linear interpolation of a plan whose frames are ``stride`` env steps apart to one frame per step."""

@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from compdiffuser import data as datasets
 from compdiffuser.architectures import architecture
-from compdiffuser.checkpoint import code_commit, optimizer_tensors, restore_optimizer, write_model_dir
+from compdiffuser.checkpoint import code_commit, load_networks, optimizer_tensors, restore_optimizer, write_model_dir
 from compdiffuser.config import TrainConfig, load_config
 from compdiffuser.diffusion import NoiseSchedule
 from compdiffuser.distributed import DataParallel, threads_per_process
@@ -95,6 +95,28 @@ class Trainer:
         self.config_text = config_text  # the TOML as written, exported beside the model
         # Processes on one machine share its CPUs: each takes its part unless the config says otherwise.
         torch.set_num_threads(config.threads or threads_per_process(self.parallel.local_world_size))
+        self._load_data()
+        self._build_networks()
+        # What the training steps call: DistributedDataParallel wrappers under torchrun, else the modules.
+        self._planner_net = self.parallel.wrap(self.model)
+        self._invdyn_net = self.parallel.wrap(self.invdyn)
+        self._planner_rows = self.parallel.share(config.planner.batch_size, "planner.batch_size")
+        self._invdyn_rows = self.parallel.share(config.invdyn.batch_size, "invdyn.batch_size")
+        # One generator per phase, so a resumed phase draws exactly what an uninterrupted one would.
+        self.generator = torch.Generator().manual_seed(config.seed + 1)
+        self.invdyn_generator = torch.Generator().manual_seed(config.seed + 2)
+        self.planner_step = 0
+        self.invdyn_step = 0
+        self.seconds = {"planner": 0.0, "invdyn": 0.0}
+        self.code_commits = [code_commit()]  # the commit each run (start, then every resume) trained with
+        self.hardware = [self._hardware()]  # and what it trained on
+        self._stop_requested = False
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+
+    # ------------------------------------------------------------------ data and networks
+    def _load_data(self) -> None:
+        """The dataset's episodes as training windows and inverse-dynamics pairs, and their normalizers."""
+        config = self.config
         self.dataset_path = config.data.path or get_env(config.data.env).dataset_path(config.data)
         arrays = self._dataset()
         observations = whole = datasets.split_episodes(arrays, "observations")
@@ -119,9 +141,17 @@ class Trainer:
         self.action_dim = arrays["actions"].shape[1]
         self.schedule = NoiseSchedule()
 
+    def _build_networks(self) -> None:
+        """The planner (from the seed, or from ``planner.init_from``), its EMA and the inverse dynamics, with their
+        optimizers; the initial weights depend on the seed only, whatever the device."""
+        config = self.config
         torch.manual_seed(config.seed)  # initial weights
         self.architecture = architecture(config.architecture)
+        g = config.geometry
         self.model = self.architecture.build(self.state_dim, g.horizon, g.overlap, self.architecture.config_of(config))
+        if config.planner.init_from is not None:
+            with torch.random.fork_rng(devices=[]):  # loading builds networks: the inverse dynamics' init stays
+                self._start_from(config.planner.init_from)
         self.model.to(self.device)  # initialised on the CPU from the seed, so every device starts from these weights
         self.ema = copy.deepcopy(self.model).requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.planner.learning_rate)
@@ -129,23 +159,24 @@ class Trainer:
             self.state_dim, self.action_dim, config.invdyn.network, observation_dim=self.observation_dim
         ).to(self.device)
         self.invdyn_optimizer = torch.optim.Adam(self.invdyn.parameters(), lr=config.invdyn.learning_rate)
-        # What the training steps call: DistributedDataParallel wrappers under torchrun, else the modules.
-        self._planner_net = self.parallel.wrap(self.model)
-        self._invdyn_net = self.parallel.wrap(self.invdyn)
-        self._planner_rows = self.parallel.share(config.planner.batch_size, "planner.batch_size")
-        self._invdyn_rows = self.parallel.share(config.invdyn.batch_size, "invdyn.batch_size")
-        # One generator per phase, so a resumed phase draws exactly what an uninterrupted one would.
-        self.generator = torch.Generator().manual_seed(config.seed + 1)
-        self.invdyn_generator = torch.Generator().manual_seed(config.seed + 2)
-        self.planner_step = 0
-        self.invdyn_step = 0
-        self.seconds = {"planner": 0.0, "invdyn": 0.0}
-        self.code_commits = [code_commit()]  # the commit each run (start, then every resume) trained with
-        self.hardware = [self._hardware()]  # and what it trained on
-        self._stop_requested = False
-        self.run_dir.mkdir(parents=True, exist_ok=True)
 
-    # ------------------------------------------------------------------ data
+    def _start_from(self, directory: Path) -> None:
+        """Start the planner from another model's exported (EMA) planner weights: same architecture, network and
+        geometry required, the data may differ (the point maze's planner for the ant's xy in the same maze)."""
+        manifest, denoiser, _ = load_networks(Path(directory))
+        g = self.config.geometry
+        mine = (self.config.architecture, self.architecture.config_of(self.config).model_dump(mode="json"))
+        theirs = (manifest.architecture, manifest.denoiser_config().model_dump(mode="json"))
+        geometry = (g.horizon, g.overlap, g.stride)
+        their_geometry = (manifest.geometry.horizon, manifest.geometry.overlap, manifest.geometry.stride)
+        if mine != theirs or geometry != their_geometry or manifest.state_dim != self.state_dim:
+            raise ValueError(
+                f"planner.init_from: expected a model with this config's architecture, network, geometry and a "
+                f"{self.state_dim}-d state, got {directory} ({manifest.architecture}, geometry {their_geometry}, "
+                f"state_dim {manifest.state_dim})"
+            )
+        self.model.load_state_dict(denoiser.state_dict())
+
     def _dataset(self) -> dict[str, np.ndarray]:
         return ensure_dataset(self.config.data, self.dataset_path, progress=self.progress)
 

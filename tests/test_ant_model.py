@@ -136,3 +136,21 @@ def test_progress_along_the_plan_is_in_order_and_never_goes_back():
     assert ant_episodes.progress_along(plan, np.array([1.1, 0]), 2, 5) == 3
     assert ant_episodes.progress_along(plan, np.array([1.1, 0]), 0, 5) == 1
     assert ant_episodes.progress_along(plan, np.array([2.0, 0]), 0, 0) == 0
+
+
+def test_a_run_may_start_from_another_models_planner(ant_model, tmp_path):
+    """``planner.init_from``: the new run's planner starts as the named model's exported planner (the ant's xy
+    planner from the point maze's, in the same layout); a model of another geometry is refused, naming the field."""
+    from compdiffuser.checkpoint import load_networks
+
+    model_dir, dataset = ant_model
+    text = CONFIG.format(path=dataset).replace("[planner]\n", f'[planner]\ninit_from = "{model_dir}"\n')
+    (tmp_path / "config.toml").write_text(text)
+    trainer = train.Trainer(load_config(tmp_path / "config.toml"), tmp_path / "run", progress=False)
+    _, exported, _ = load_networks(model_dir)
+    mine, theirs = trainer.model.state_dict(), exported.state_dict()
+    assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
+    assert all(torch.equal(a, b) for a, b in zip(trainer.ema.state_dict().values(), mine.values(), strict=True))
+    (tmp_path / "other.toml").write_text(text.replace("stride = 2", "stride = 1"))
+    with pytest.raises(ValueError, match=r"planner\.init_from"):
+        train.Trainer(load_config(tmp_path / "other.toml"), tmp_path / "other-run", progress=False)

@@ -11,7 +11,6 @@ rebuild of OGBench's ant expert (``compdiffuser.antmaze``), and a closed-loop ep
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -116,7 +115,11 @@ class AntMaze(MazeFamily):
     def run_episode(
         self, planner: Any, data: DataFacts, task_id: int, seed: int, options: Any, *, control: str, replan, env
     ) -> ant_episodes.AntEpisodeResult:
-        state_of = functools.partial(observed_state, data)
+        indices = list(data.state_indices)  # server facts carry no observation_dim: the env's observation is 29-d
+
+        def state_of(observation: np.ndarray) -> np.ndarray:
+            return np.asarray(observation, dtype=np.float64)[..., indices]
+
         return ant_episodes.run_episode(planner, data.maze, state_of, task_id, seed, options, replan=replan, env=env)
 
     def draw_episode(self, data: DataFacts, result: Any, path: Path, title: str, plan: int) -> Path:
