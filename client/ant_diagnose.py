@@ -5,18 +5,16 @@
 Two measurements against the stitch dataset's validation split (its ``val_*`` arrays: episodes the model never
 trained on):
 
-- error: the inverse dynamics' action error on validation pairs (observation t, recorded xy t + k) -> action t,
-  per k in 1..``max_ahead``, as RMSE over the 8 torques beside the recorded actions' own spread. The recorded
-  actions carry the expert's N(0, 0.2²) exploration noise, which no model can predict: an RMSE near 0.2 is the
-  floor, not a failure.
-- follow: from each validation episode's recorded first state (qpos, qvel set in ``antmaze-<maze>-v0``), act
-  every step with ``act(observation, recorded xy lookahead steps further along the recording)`` (the runner's
-  progress tracking, ``compdiffuser.ant_episodes``), and report how far the ant's xy strays from the recorded
-  path (the distance to the nearest recorded point, mean and worst over the episode), how far it ends from the
-  recording's last xy, the share of episodes that end within 1 unit of it, and the falls. This is the closed
-  loop the episodes run, on paths the data says the ant can walk: small numbers here mean a failed episode
-  failed in its plan, not in its legs.
-"""
+- error: the inverse dynamics' action error on validation pairs (observation t, recorded xy t + k) -> action t, per
+  k in 1..``max_ahead``, as RMSE over the 8 torques beside the recorded actions' own spread. The recorded actions
+  carry the expert's N(0, 0.2²) exploration noise, which no model can predict: an RMSE near 0.2 is the floor, not a
+  failure. - follow: from each validation episode's recorded first state (qpos, qvel set in ``antmaze-<maze>-v0``),
+  act every step with ``act(observation, the recorded xy a set path length past the ant's progress along the
+  recording)`` (the runner's tracking, ``compdiffuser.ant_episodes.Tracking``), and report how far the ant's xy
+  strays from the recorded path (the distance to the nearest recorded point, mean and worst over the episode), how
+  far it ends from the recording's last xy, the share of episodes that end within 1 unit of it, and the falls. This
+  is the closed loop the episodes run, on paths the data says the ant can walk: small numbers here mean a failed
+  episode failed in its plan, not in its legs."""
 
 from __future__ import annotations
 
@@ -53,13 +51,13 @@ def action_error(planner, validation: dict, max_ahead: int) -> dict:
     return {"rmse_per_k": per_k, "recorded_action_std": spread}
 
 
-def follow(planner, maze: str, validation: dict, episodes: int, lookahead: int) -> dict:
+def follow(planner, maze: str, validation: dict, episodes: int, distance: float) -> dict:
     """Closed-loop replays of recorded validation episodes (module docstring); their summary and per episode."""
     indices = list(planner.manifest.data.state_indices)
     observations = datasets.split_episodes(validation, "observations")
     qpos, qvel = (datasets.split_episodes(validation, key) for key in ("qpos", "qvel"))
     env = antmaze.make_env(maze, terminate_at_goal=False, max_episode_steps=None)
-    tracking = ant_episodes.Tracking(lookahead=lookahead)
+    tracking = ant_episodes.Tracking(distance=distance)
     rows = []
     try:
         for e in range(min(episodes, len(observations))):
@@ -67,11 +65,12 @@ def follow(planner, maze: str, validation: dict, episodes: int, lookahead: int) 
             unwrapped = env.unwrapped
             unwrapped.set_state(qpos[e][0], qvel[e][0])
             recorded = observations[e][:, indices]
+            arc = ant_episodes.arc_length(recorded)
             observation = np.asarray(unwrapped.get_ob(), dtype=np.float64)
             path, heights, progress = [observation[indices]], [observation[2]], 0
             for _ in range(len(recorded) - 1):
                 progress = ant_episodes.progress_along(recorded, path[-1], progress, tracking.search)
-                target = recorded[min(progress + tracking.lookahead, len(recorded) - 1)]
+                target = tracking.target(recorded, arc, progress)
                 action = planner.act(observation, target)[0]
                 observation, *_ = unwrapped.step(action)
                 observation = np.asarray(observation, dtype=np.float64)
@@ -91,7 +90,7 @@ def follow(planner, maze: str, validation: dict, episodes: int, lookahead: int) 
         env.close()
     return {
         "episodes": len(rows),
-        "lookahead": lookahead,
+        "aim": distance,
         "mean_gap": float(np.mean([r["mean_gap"] for r in rows])),
         "worst_gap": float(np.max([r["max_gap"] for r in rows])),
         "mean_end_distance": float(np.mean([r["end_distance"] for r in rows])),
@@ -108,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, required=True, help="an antmaze model directory")
     parser.add_argument("--dataset", type=Path, default=None, help="default: the model's dataset (its val_ split)")
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--lookahead", type=int, default=ant_episodes.Tracking.lookahead)
+    parser.add_argument("--aim", type=float, default=ant_episodes.Tracking.distance, help="units ahead along the path")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     planner = Planner.load(args.model)
@@ -124,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         "model": str(args.model),
         "dataset": str(path),
         "error": action_error(planner, validation, planner.manifest.invdyn.max_ahead or 1),
-        "follow": follow(planner, data.maze, validation, args.episodes, args.lookahead),
+        "follow": follow(planner, data.maze, validation, args.episodes, args.aim),
     }
     summary = {k: v for k, v in report["follow"].items() if k != "per_episode"}
     print(json.dumps({"error": report["error"], "follow": summary}, indent=2))

@@ -2,12 +2,12 @@
 the inverse dynamics closed loop.
 
 The plan is over the ant's xy; its legs are the inverse dynamics' job. Every env step the runner finds how far
-along the plan the ant has come (the plan frame nearest to its xy, searched forward from the last one, so a
-plan that passes the same place twice is followed in order), aims ``lookahead`` env steps further along the
-plan, and asks the planner for the action from the ant's whole 29-d observation toward that xy (``act``: the
-service's ``Act``, or ``Planner.act`` in process). Tracking progress rather than the clock keeps the target
-within the ``max_ahead`` env steps the inverse dynamics was trained for when the ant runs behind its plan,
-which the noisy expert's data makes likely.
+along the plan the ant has come (the plan frame nearest to its xy, searched forward from the last one, so a plan
+that passes the same place twice is followed in order), aims a fixed path length further along the plan
+(``Tracking``), and asks the planner for the action from the ant's whole 29-d observation toward that xy (``act``:
+the service's ``Act``, or ``Planner.act`` in process). Tracking progress rather than the clock keeps the target
+within the ``max_ahead`` env steps the inverse dynamics was trained for when the ant runs behind its plan, which
+the noisy expert's data makes likely.
 
 Episodes follow OGBench's evaluation: the env's own task reset (start and goal with its noise) under an
 explicit seed, its success test (within 0.5 of the goal), 1,000 steps, and 30 more steps after the first
@@ -39,14 +39,29 @@ STUCK_DISTANCE = 0.5
 
 @dataclass(frozen=True)
 class Tracking:
-    """How the closed loop aims the inverse dynamics along a plan (in env steps of the densified plan)."""
+    """How the closed loop aims the inverse dynamics along a plan: ``distance`` (units of path length) past the
+    ant's progress, which is searched at most ``search`` plan frames (env steps) ahead each step. A distance, not
+    a frame count, so that a plan's pace does not matter: a route's (planned at the point's 0.2 units a step)
+    and a model's (the noisy expert's pace) aim the same way. It should stay within what ``max_ahead`` env steps
+    of the dataset's ant cover (about 1.5 units at 11 steps)."""
 
-    lookahead: int = 10  # how far past the ant's progress along the plan the target lies (≤ the model's max_ahead)
-    search: int = 40  # how far along the plan the progress may move in one env step
+    distance: float = 1.0
+    search: int = 40
 
     def __post_init__(self):
-        if self.lookahead < 1 or self.search < 1:
-            raise ValueError(f"tracking: expected lookahead and search ≥ 1, got {self.lookahead}, {self.search}")
+        if not self.distance > 0 or self.search < 1:
+            raise ValueError(f"tracking: expected distance > 0 and search >= 1, got {self.distance}, {self.search}")
+
+    def target(self, plan: np.ndarray, arc: np.ndarray, progress: int) -> np.ndarray:
+        """The plan's point ``distance`` along it past frame ``progress`` (``arc``: its cumulative path length)."""
+        index = int(np.searchsorted(arc, arc[progress] + self.distance))
+        return plan[min(index, len(plan) - 1)]
+
+
+def arc_length(plan: np.ndarray) -> np.ndarray:
+    """Cumulative xy path length of a plan (frames, D), 0 at its first frame."""
+    steps = np.linalg.norm(np.diff(plan[:, :2], axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
 
 
 @dataclass
@@ -131,7 +146,7 @@ def _drive(
 ) -> AntEpisodeResult:
     """The closed loop: track the plan with the inverse dynamics, replan on drift or overtime."""
     fused, _, _, chunks_used = record.make(0, start, options.num_chunks)  # one xy per env step
-    plan_step, plan_length, progress = 0, len(fused), 0
+    plan_step, plan_length, progress, arc = 0, len(fused), 0, arc_length(fused)
     xy, path, heights = start, [start], [float(observation[2])]
     previous_target = fused[0]
     success_step: int | None = None
@@ -144,9 +159,9 @@ def _drive(
                 done = max(0, step - plan_step - replan.waypoint_discount) / plan_length
                 chunks = options.num_chunks if record.routed else max(1, math.ceil((1 - done) * chunks_used))
                 fused, _, _, chunks_used = record.make(step, xy, chunks)
-                plan_step, plan_length, progress = step, len(fused), 0
+                plan_step, plan_length, progress, arc = step, len(fused), 0, arc_length(fused)
         progress = progress_along(fused, xy, progress, tracking.search)
-        target = fused[min(progress + tracking.lookahead, len(fused) - 1)]
+        target = tracking.target(fused, arc, progress)
         action = np.asarray(planner.act(observation, target), dtype=np.float64).reshape(-1)
         observation, _, _, _, info = unwrapped.step(np.clip(action, -1.0, 1.0))
         observation = np.asarray(observation, dtype=np.float64)
@@ -175,7 +190,7 @@ def _drive(
         plans=record.plans,
         plan_seconds=record.seconds,
         plan_waypoints=record.waypoints,
-        settings={**record.settings, "lookahead": tracking.lookahead},
+        settings={**record.settings, "aim": tracking.distance},
         heights=height_array,
         fell=bool(np.any(height_array < FALLEN_HEIGHT)),
         stuck=success_step is None and len(recent) >= STUCK_STEPS and moved < STUCK_DISTANCE,

@@ -154,3 +154,14 @@ def test_a_run_may_start_from_another_models_planner(ant_model, tmp_path):
     (tmp_path / "other.toml").write_text(text.replace("stride = 2", "stride = 1"))
     with pytest.raises(ValueError, match=r"planner\.init_from"):
         train.Trainer(load_config(tmp_path / "other.toml"), tmp_path / "other-run", progress=False)
+
+
+def test_the_target_lies_a_path_length_past_the_progress_whatever_the_plans_pace():
+    """A slow plan (0.1 a frame) and a fast one (0.5 a frame) along the same line aim at the same point."""
+    tracking = ant_episodes.Tracking(distance=1.0)
+    for pace in (0.1, 0.5):
+        plan = np.stack([np.arange(0, 10, pace), np.zeros(len(np.arange(0, 10, pace)))], axis=1)
+        target = tracking.target(plan, ant_episodes.arc_length(plan), round(2.0 / pace))
+        assert np.allclose(target, [3.0, 0.0])
+    plan = np.array([[0.0, 0.0], [0.5, 0.0]])
+    assert np.allclose(tracking.target(plan, ant_episodes.arc_length(plan), 0), [0.5, 0.0])  # past the end: its end

@@ -128,7 +128,7 @@ class AntMaze(MazeFamily):
         return plot_ant_episode(self.walls(data), result, path, title, plan, ant_episodes.FALLEN_HEIGHT)
 
     def run_label(self, settings: dict) -> str:
-        return f"route {settings.get('route', 'off')}, inverse dynamics {settings.get('lookahead', '?')} steps ahead"
+        return f"route {settings.get('route', 'off')}, inverse dynamics aimed {settings.get('aim', '?')} ahead"
 
 
 ANT_MAZE = register(AntMaze())
