@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import torch
 
@@ -105,60 +106,100 @@ def compose(
     """
     if mode not in _MODE_STEPS:
         raise ValueError(f"mode: expected one of {[m.value for m in MODES]}, got {mode!r}")
-    rows = starts.shape[0]
-    counts = chunk_counts(num_chunks, rows)
-    n = int(counts.max()) if rows else 1
-    if noise.shape[:2] != (n, rows):
-        raise ValueError(f"noise: expected shape ({n}, {rows}, H, D), got {tuple(noise.shape)}")
-    ragged = bool((counts != n).any())
-    order = None
-    if ragged:  # most chunks first: chunk k then holds a prefix of the rows
-        order = torch.sort(counts, descending=True, stable=True).indices
-        counts, starts, goals, noise = counts[order], starts[order], goals[order], noise[:, order]
-    sizes = [int((counts > k).sum()) for k in range(n)] + [0]  # rows that have chunk k
-    overlap = model.overlap
-    chunks = [noise[k, : sizes[k]].clone() for k in range(n)]
+    rows = _Rows.of(starts, goals, num_chunks, noise)
+    sampling = _ChunkSampling(model, sampler, rows, guidance_weight, refine_x0)
     schedule_pairs = sampler.timesteps(denoise_steps)
-
-    def inpaint(k: int, x: torch.Tensor) -> torch.Tensor:
-        if k == 0:
-            x[:, 0] = starts
-        if sizes[k + 1] < sizes[k]:  # some rows end at this chunk
-            ending = slice(sizes[k + 1], sizes[k])
-            x[ending, -1] = goals[ending]
-        return x
-
-    def update(indices: list[int], conditions: list[ChunkConditions], t: int, t_prev: int, guided: bool):
-        x_in = torch.cat([inpaint(k, chunks[k]) for k in indices])
-        cond = ChunkConditions.cat(conditions)
-        t_vec = torch.full((x_in.shape[0],), t, dtype=torch.long, device=x_in.device)
-        if guided:
-            x0 = guided_x0(model, x_in, t_vec, cond, guidance_weight)
-        else:
-            x0 = model(x_in, t_vec, cond).clamp(-1.0, 1.0)
-        if refine_x0 is not None:
-            x0 = refine_x0(x0)
-        updated = sampler.step(x_in, x0, t, t_prev).split([sizes[k] for k in indices])
-        for k, x in zip(indices, updated, strict=True):
-            chunks[k] = x
-
     step_all = _MODE_STEPS[Mode(mode)]
     for index, (t, t_prev) in enumerate(schedule_pairs):
         if on_step is not None:
             on_step(index, len(schedule_pairs))
-        step_all(chunks, overlap, update, t, t_prev)
+        step_all(sampling.chunks, model.overlap, sampling.update, t, t_prev)
+    return rows.assemble(sampling.chunks)
 
-    if not ragged:
-        out = torch.stack(chunks)
-        out[0, :, 0] = starts
-        out[-1, :, -1] = goals
-        return out
-    out = noise.new_zeros(noise.shape)
-    for k, chunk in enumerate(chunks):
-        out[k, : sizes[k]] = chunk
-    out[0, :, 0] = starts
-    out[counts - 1, torch.arange(rows), -1] = goals
-    return out[:, torch.argsort(order)]
+
+@dataclass(frozen=True)
+class _Rows:
+    """The rows of one ``compose`` call, in the order it samples them: sorted by chunk count, most first, when
+    the counts differ (``order`` maps back; ``None`` when they are all equal), so that chunk k holds a prefix of
+    the rows, ``sizes[k]`` of them (with a trailing 0 for the chunk after the last)."""
+
+    counts: torch.Tensor
+    starts: torch.Tensor
+    goals: torch.Tensor
+    noise: torch.Tensor
+    order: torch.Tensor | None
+    sizes: list[int]
+
+    @classmethod
+    def of(cls, starts: torch.Tensor, goals: torch.Tensor, num_chunks, noise: torch.Tensor) -> _Rows:
+        """The rows checked against ``noise`` and sorted when their chunk counts differ."""
+        rows = starts.shape[0]
+        counts = chunk_counts(num_chunks, rows)
+        n = int(counts.max()) if rows else 1
+        if noise.shape[:2] != (n, rows):
+            raise ValueError(f"noise: expected shape ({n}, {rows}, H, D), got {tuple(noise.shape)}")
+        order = None
+        if bool((counts != n).any()):  # most chunks first: chunk k then holds a prefix of the rows
+            order = torch.sort(counts, descending=True, stable=True).indices
+            counts, starts, goals, noise = counts[order], starts[order], goals[order], noise[:, order]
+        sizes = [int((counts > k).sum()) for k in range(n)] + [0]  # rows that have chunk k
+        return cls(counts, starts, goals, noise, order, sizes)
+
+    def initial_chunks(self) -> list[torch.Tensor]:
+        """Every chunk's starting sample: its rows' share of the noise, copied (sampling updates chunks)."""
+        return [self.noise[k, : self.sizes[k]].clone() for k in range(len(self.sizes) - 1)]
+
+    def inpaint(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        """Chunk ``k`` (``x``, in place) with the start at the first frame of chunk 0 and the goal at the last
+        frame of every row whose last chunk it is."""
+        if k == 0:
+            x[:, 0] = self.starts
+        if self.sizes[k + 1] < self.sizes[k]:  # some rows end at this chunk
+            ending = slice(self.sizes[k + 1], self.sizes[k])
+            x[ending, -1] = self.goals[ending]
+        return x
+
+    def assemble(self, chunks: list[torch.Tensor]) -> torch.Tensor:
+        """The sampled chunks as (max count, rows, horizon, dim) in the caller's row order, zero beyond a row's
+        count, with its start and goal written exactly."""
+        if self.order is None:
+            out = torch.stack(chunks)
+            out[0, :, 0] = self.starts
+            out[-1, :, -1] = self.goals
+            return out
+        out = self.noise.new_zeros(self.noise.shape)
+        for k, chunk in enumerate(chunks):
+            out[k, : self.sizes[k]] = chunk
+        out[0, :, 0] = self.starts
+        out[self.counts - 1, torch.arange(len(self.counts)), -1] = self.goals
+        return out[:, torch.argsort(self.order)]
+
+
+class _ChunkSampling:
+    """The chunks being sampled, and the one way a mode's step changes them: ``update`` denoises the listed
+    chunks in one network call, each inpainted first, and writes back the DDIM step."""
+
+    def __init__(self, model: ChunkDenoiser, sampler: DDIMSampler, rows: _Rows, guidance_weight, refine_x0):
+        self.model, self.sampler, self.rows = model, sampler, rows
+        self.guidance_weight, self.refine_x0 = guidance_weight, refine_x0
+        self.chunks = rows.initial_chunks()
+
+    def update(self, indices: list[int], conditions: list[ChunkConditions], t: int, t_prev: int, guided: bool):
+        """One DDIM step (t -> t_prev) of the chunks ``indices`` under ``conditions``; ``guided``: with
+        classifier-free guidance (the overlap-conditioned modes), else the plain clamped prediction (GSC)."""
+        chunks, sizes = self.chunks, self.rows.sizes
+        x_in = torch.cat([self.rows.inpaint(k, chunks[k]) for k in indices])
+        cond = ChunkConditions.cat(conditions)
+        t_vec = torch.full((x_in.shape[0],), t, dtype=torch.long, device=x_in.device)
+        if guided:
+            x0 = guided_x0(self.model, x_in, t_vec, cond, self.guidance_weight)
+        else:
+            x0 = self.model(x_in, t_vec, cond).clamp(-1.0, 1.0)
+        if self.refine_x0 is not None:
+            x0 = self.refine_x0(x0)
+        updated = self.sampler.step(x_in, x0, t, t_prev).split([sizes[k] for k in indices])
+        for k, x in zip(indices, updated, strict=True):
+            chunks[k] = x
 
 
 # One denoising step of every chunk, per mode: (chunks, overlap, update, t, t_prev). ``update(indices,

@@ -119,6 +119,28 @@ def run_cube_episode(
     """Reset cube-single task ``task_id`` under ``seed``, plan with ``options`` from the planned part of the
     observation to that of the goal observation, and act with the plan's actions for up to ``max_steps``.
     ``fields``: the planned state's field names (the model's ``state_fields``), for the goal's cube yaw."""
+    _check_episode(control, task_id)
+    indices = np.asarray(list(state_indices), dtype=np.int64)
+    check_fields(indices, fields)
+    options = PlanOptions.of(options, **overrides)
+    own_env = env is None
+    env = cube.make_env(mode="task") if own_env else env
+    try:
+        env.action_space.seed(seed)
+        with seeded_global_numpy(seed % 2**32):
+            observation, info = env.reset(seed=seed, options={"task_id": task_id})
+        goal_observation = np.asarray(info["goal"], dtype=np.float64)
+        episode = _CubeEpisode(planner, indices, fields, goal_observation[indices], seed, options, control, replan)
+        episode.observations.append(np.asarray(observation, dtype=np.float64))
+        success_step, steps = episode.run(env.unwrapped, max_steps)
+        return episode.result(task_id, success_step, steps, goal_observation)
+    finally:
+        if own_env:
+            env.close()
+
+
+def _check_episode(control: str, task_id: int) -> None:
+    """A control and a task the cube runner knows, before any env is made."""
     if control not in CUBE_CONTROLS:
         raise ValueError(
             f"control: expected one of {list(CUBE_CONTROLS)} for cube-single (its action is an effector command: "
@@ -126,103 +148,120 @@ def run_cube_episode(
         )
     if not 1 <= task_id <= len(cube.TASK_NAMES):
         raise ValueError(f"task_id: expected 1..{len(cube.TASK_NAMES)}, got {task_id}")
-    indices = np.asarray(list(state_indices), dtype=np.int64)
-    check_fields(indices, fields)
-    options = PlanOptions.of(options, **overrides)
-    replan = replan or CubeReplan()
-    own_env = env is None
-    env = cube.make_env(mode="task") if own_env else env
-    try:
-        env.action_space.seed(seed)
-        with seeded_global_numpy(seed % 2**32):
-            observation, info = env.reset(seed=seed, options={"task_id": task_id})
-        unwrapped = env.unwrapped
-        goal_observation = np.asarray(info["goal"], dtype=np.float64)
-        goal = goal_observation[indices]
-        observations = [np.asarray(observation, dtype=np.float64)]
-        plans: list[tuple[int, np.ndarray]] = []
-        seconds: list[float] = []
-        settings: dict = {}
-        refused: list[tuple[int, str]] = []  # (step, why) of replans the planner refused
-        block = cube.state_columns(tuple(fields))["cube_pos"]
-        actions, plan_step = np.zeros((0, 5)), 0
-        frames = np.zeros((0, len(indices)))
-        success_step: int | None = None
+
+
+class _CubeEpisode:
+    """One cube-single episode as it runs: the observations so far, the plans made (and the replans refused),
+    and the plan being followed (its actions and frames, and the step it was made at)."""
+
+    def __init__(self, planner: PlannerLike, indices: np.ndarray, fields, goal, seed, options, control, replan):
+        self.planner, self.indices, self.fields, self.goal = planner, indices, fields, goal
+        self.seed, self.options, self.control = seed, options, control
+        self.replan = replan or CubeReplan()
+        self.block = cube.state_columns(tuple(fields))["cube_pos"]  # the cube's columns of a planned state
+        self.observations: list[np.ndarray] = []
+        self.plans: list[tuple[int, np.ndarray]] = []
+        self.seconds: list[float] = []
+        self.settings: dict = {}
+        self.refused: list[tuple[int, str]] = []  # (step, why) of replans the planner refused
+        self.actions, self.plan_step = np.zeros((0, 5)), 0
+        self.frames = np.zeros((0, len(indices)))
+
+    def run(self, unwrapped, max_steps: int) -> tuple[int | None, int]:
+        """Plan, replan when due and act, until success or ``max_steps``: (the step of success or None, steps)."""
         steps = 0
         for step in range(max_steps):
-            replans_left = len(plans) - 1 < replan.max_replans
-            due = step - plan_step >= replan.every or step - plan_step >= len(actions)
-            if plans and replan.drift is not None and step - plan_step >= replan.drift_gap:
-                planned = cube.world_xyz(frames[min(step - plan_step, len(frames) - 1), block])
-                due = (
-                    due
-                    or float(np.linalg.norm(cube.world_xyz(observations[-1][indices][block]) - planned)) > replan.drift
-                )
-            # a refused replan (a cube still falling is no start for a route) is tried again drift_gap steps later
-            due = due and (not refused or step - refused[-1][0] >= min(replan.every, replan.drift_gap))
-            if not plans or (due and replans_left):
-                began = time.perf_counter()
-                current = observations[-1][indices]
-                target = cube.symmetric_goal(goal, current, fields)
-                try:
-                    result = planner.plan(current, target, options, seed=plan_seed(seed, len(plans)))
-                except PlanArgumentError as error:  # no route from here (remote: InvalidArgument): keep the last plan
-                    if not plans:
-                        raise
-                    refused.append((step, str(error)))
-                    result = None
-                else:
-                    seconds.append(time.perf_counter() - began)
-            else:
-                result = None
-            if result is not None:
-                if not plans:
-                    settings.update(
-                        result_options(result),
-                        replan_every=replan.every,
-                        replan_drift=replan.drift,
-                        control=control,
-                        max_replans=replan.max_replans,
-                    )
-                if result.stride != 1:
-                    raise ValueError(
-                        f"plan: expected a stride-1 cube plan (one action per env step), got {result.stride}"
-                    )
-                plans.append((step, result.trajectory))
-                actions, plan_step = np.asarray(result.actions, dtype=np.float64), step
-                frames = np.asarray(result.trajectory, dtype=np.float64)
-            if step - plan_step < len(actions) and control == "track":
-                state = observations[-1][indices]
-                action = np.clip(np.asarray(planner.act(state, frames[step - plan_step + 1]))[0], -1.0, 1.0)
-            elif step - plan_step < len(actions):
-                action = np.clip(actions[step - plan_step], -1.0, 1.0)
-            else:  # the last plan ran out and no replans are left: the zero command
-                action = np.zeros(actions.shape[1])
-            observation, _, _, _, info = unwrapped.step(action)
-            observations.append(np.asarray(observation, dtype=np.float64))
+            replans_left = len(self.plans) - 1 < self.replan.max_replans
+            if not self.plans or (self._due(step) and replans_left):
+                result = self._plan(step)
+                if result is not None:
+                    self._follow(result, step)
+            observation, _, _, _, info = unwrapped.step(self._action(step))
+            self.observations.append(np.asarray(observation, dtype=np.float64))
             steps = step + 1
             if info["success"]:
-                success_step = steps
-                break
-        states = np.stack(observations)[:, indices]
-        settings["refused_replans"] = len(refused)
+                return steps, steps
+        return None, steps
+
+    def _due(self, step: int) -> bool:
+        """Whether a replan is due at ``step``: every ``replan.every`` steps, when the plan has run out, or when
+        the cube has drifted from the plan; a refused replan waits before it is tried again."""
+        replan, since = self.replan, step - self.plan_step
+        due = since >= replan.every or since >= len(self.actions)
+        if self.plans and replan.drift is not None and since >= replan.drift_gap:
+            due = due or self._cube_drift(since) > replan.drift
+        # a refused replan (a cube still falling is no start for a route) is tried again drift_gap steps later
+        return due and (not self.refused or step - self.refused[-1][0] >= min(replan.every, replan.drift_gap))
+
+    def _cube_drift(self, since: int) -> float:
+        """Metres between the observed cube and where the plan has it ``since`` steps after it was made."""
+        planned = cube.world_xyz(self.frames[min(since, len(self.frames) - 1), self.block])
+        return float(np.linalg.norm(cube.world_xyz(self.observations[-1][self.indices][self.block]) - planned))
+
+    def _plan(self, step: int):
+        """A plan from the observed state to the goal (its cube yaw the nearest equivalent), timed; ``None``
+        when the planner refuses a replan (no route from here; remote: InvalidArgument): the last plan stays.
+        A refused first plan raises: there is nothing to follow."""
+        began = time.perf_counter()
+        current = self.observations[-1][self.indices]
+        target = cube.symmetric_goal(self.goal, current, self.fields)
+        try:
+            result = self.planner.plan(current, target, self.options, seed=plan_seed(self.seed, len(self.plans)))
+        except PlanArgumentError as error:
+            if not self.plans:
+                raise
+            self.refused.append((step, str(error)))
+            return None
+        self.seconds.append(time.perf_counter() - began)
+        return result
+
+    def _follow(self, result, step: int) -> None:
+        """Make ``result`` the plan being followed from ``step``; the first plan's options are the episode's
+        settings (with the replanning and the control it ran under)."""
+        if not self.plans:
+            replan = self.replan
+            self.settings.update(
+                result_options(result),
+                replan_every=replan.every,
+                replan_drift=replan.drift,
+                control=self.control,
+                max_replans=replan.max_replans,
+            )
+        if result.stride != 1:
+            raise ValueError(f"plan: expected a stride-1 cube plan (one action per env step), got {result.stride}")
+        self.plans.append((step, result.trajectory))
+        self.actions, self.plan_step = np.asarray(result.actions, dtype=np.float64), step
+        self.frames = np.asarray(result.trajectory, dtype=np.float64)
+
+    def _action(self, step: int) -> np.ndarray:
+        """The command at ``step``: the plan's action (``actions``) or the inverse dynamics toward its next frame
+        (``track``), clipped to [-1, 1]; once the plan has run out with no replans left, the zero command."""
+        since = step - self.plan_step
+        if since < len(self.actions) and self.control == "track":
+            state = self.observations[-1][self.indices]
+            return np.clip(np.asarray(self.planner.act(state, self.frames[since + 1]))[0], -1.0, 1.0)
+        if since < len(self.actions):
+            return np.clip(self.actions[since], -1.0, 1.0)
+        return np.zeros(self.actions.shape[1])
+
+    def result(self, task_id: int, success_step: int | None, steps: int, goal_observation) -> CubeEpisodeResult:
+        """The finished episode, its path the planned part of every observation."""
+        states = np.stack(self.observations)[:, self.indices]
+        self.settings["refused_replans"] = len(self.refused)
         return CubeEpisodeResult(
             maze="cube-single",
             task_id=task_id,
-            seed=seed,
+            seed=self.seed,
             success=success_step is not None,
             success_step=success_step,
             steps=steps,
             start=states[0],
-            goal=goal,
+            goal=self.goal,
             path=states,
-            plans=plans,
-            plan_seconds=seconds,
-            plan_waypoints=[None] * len(plans),
-            settings=settings,
-            observations=np.stack(observations),
+            plans=self.plans,
+            plan_seconds=self.seconds,
+            plan_waypoints=[None] * len(self.plans),
+            settings=self.settings,
+            observations=np.stack(self.observations),
             goal_observation=goal_observation,
         )
-    finally:
-        if own_env:
-            env.close()

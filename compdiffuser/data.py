@@ -73,6 +73,25 @@ def generate(
     ``episodes // 10`` validation episodes are rolled out too and returned under ``val_*`` keys.
     The same arguments always give identical arrays.
     """
+    recipe = _recipe(kind, episodes, episode_steps, noise)
+    maze = get_maze(maze_name)
+    total = recipe.episodes + (recipe.episodes // 10 if include_validation else 0)
+
+    env = make_env(maze_name, terminate_at_goal=False, max_episode_steps=recipe.episode_steps)
+    env.action_space.seed(seed)
+    goal_cells = navigation_goal_cells(maze)
+    rows: dict[str, list[np.ndarray]] = {key: [] for key in DATASET_KEYS}
+    with seeded_global_numpy(seed):
+        env.reset(seed=seed)  # seeds the env's own RNG (initial qvel draw) once
+        for _ in tqdm(range(total), desc=f"{maze_name}-{kind}", unit="ep", disable=not progress):
+            init, goal = _episode_cells(maze, kind, goal_cells)
+            _roll_out(env, init, goal, kind, goal_cells, recipe.noise, rows)
+    env.close()
+    return _flat_arrays(rows, recipe.episodes * recipe.episode_steps, include_validation)
+
+
+def _recipe(kind: str, episodes: int | None, episode_steps: int | None, noise: float | None) -> GenerationRecipe:
+    """OGBench's recipe for ``kind`` with the arguments given in place of its defaults, checked."""
     if kind not in RECIPES:
         raise ValueError(f"kind: expected one of {sorted(RECIPES)}, got {kind!r}")
     recipe = RECIPES[kind]
@@ -81,44 +100,48 @@ def generate(
     noise = recipe.noise if noise is None else noise
     if episodes < 1 or episode_steps < 2:
         raise ValueError(f"episodes and episode_steps: expected >= 1 and >= 2, got {episodes} and {episode_steps}")
-    maze = get_maze(maze_name)
-    total = episodes + (episodes // 10 if include_validation else 0)
+    return GenerationRecipe(episodes, episode_steps, noise)
 
-    env = make_env(maze_name, terminate_at_goal=False, max_episode_steps=episode_steps)
+
+def _episode_cells(maze: MazeSpec, kind: str, goal_cells: list[Cell]) -> tuple[Cell, Cell]:
+    """An episode's start and goal cells, drawn from the global NumPy RNG (OGBench's order of draws): a
+    uniformly drawn free cell, and for ``stitch`` a cell four BFS moves from it, else a navigation goal."""
+    init = maze.free_cells[np.random.randint(len(maze.free_cells))]
+    if kind == "stitch":
+        near = maze.cells_at_distance(init, STITCH_GOAL_DISTANCE)
+        goal = near[np.random.randint(len(near))] if near else init
+    else:
+        goal = goal_cells[np.random.randint(len(goal_cells))]
+    return init, goal
+
+
+def _roll_out(env, init: Cell, goal: Cell, kind: str, goal_cells: list[Cell], noise: float, rows: dict) -> None:
+    """One episode of the noisy oracle from ``init`` toward ``goal``, its steps appended to ``rows``: the unit
+    vector toward OGBench's BFS subgoal plus ``N(0, noise^2)``, clipped; ``navigate`` redraws a reached goal."""
     unwrapped = env.unwrapped
-    env.action_space.seed(seed)
-    goal_cells = navigation_goal_cells(maze)
-    rows: dict[str, list[np.ndarray]] = {key: [] for key in DATASET_KEYS}
-    with seeded_global_numpy(seed):
-        env.reset(seed=seed)  # seeds the env's own RNG (initial qvel draw) once
-        for _ in tqdm(range(total), desc=f"{maze_name}-{kind}", unit="ep", disable=not progress):
-            init = maze.free_cells[np.random.randint(len(maze.free_cells))]
-            if kind == "stitch":
-                near = maze.cells_at_distance(init, STITCH_GOAL_DISTANCE)
-                goal = near[np.random.randint(len(near))] if near else init
-            else:
-                goal = goal_cells[np.random.randint(len(goal_cells))]
-            ob, _ = env.reset(options={"task_info": {"init_ij": init, "goal_ij": goal}})
-            done = False
-            while not done:
-                xy = unwrapped.get_xy()
-                subgoal, _ = unwrapped.get_oracle_subgoal(xy, unwrapped.cur_goal_xy)
-                direction = subgoal - xy
-                direction = direction / (np.linalg.norm(direction) + 1e-6)
-                action = np.clip(direction + np.random.normal(0.0, noise, direction.shape), -1.0, 1.0)
-                next_ob, _, terminated, truncated, info = env.step(action)
-                done = terminated or truncated
-                if kind == "navigate" and info["success"]:
-                    unwrapped.set_goal(goal_cells[np.random.randint(len(goal_cells))])
-                rows["observations"].append(ob)
-                rows["actions"].append(action)
-                rows["terminals"].append(done)
-                rows["qpos"].append(info["prev_qpos"])
-                rows["qvel"].append(info["prev_qvel"])
-                ob = next_ob
-    env.close()
+    ob, _ = env.reset(options={"task_info": {"init_ij": init, "goal_ij": goal}})
+    done = False
+    while not done:
+        xy = unwrapped.get_xy()
+        subgoal, _ = unwrapped.get_oracle_subgoal(xy, unwrapped.cur_goal_xy)
+        direction = subgoal - xy
+        direction = direction / (np.linalg.norm(direction) + 1e-6)
+        action = np.clip(direction + np.random.normal(0.0, noise, direction.shape), -1.0, 1.0)
+        next_ob, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        if kind == "navigate" and info["success"]:
+            unwrapped.set_goal(goal_cells[np.random.randint(len(goal_cells))])
+        rows["observations"].append(ob)
+        rows["actions"].append(action)
+        rows["terminals"].append(done)
+        rows["qpos"].append(info["prev_qpos"])
+        rows["qvel"].append(info["prev_qvel"])
+        ob = next_ob
 
-    train_rows = episodes * episode_steps
+
+def _flat_arrays(rows: dict[str, list[np.ndarray]], train_rows: int, include_validation: bool) -> dict[str, np.ndarray]:
+    """The rolled-out steps as OGBench's arrays (float32, bool terminals): the first ``train_rows`` under
+    OGBench's keys, the rest under ``val_*`` keys when validation episodes were rolled out."""
     out: dict[str, np.ndarray] = {}
     for key, values in rows.items():
         array = np.asarray(values, dtype=bool if key == "terminals" else np.float32)

@@ -80,21 +80,7 @@ class PlanningServer:
         s = self.settings
         self.repository.check()
         torch.set_num_threads(s.compute_threads or available_cpus())
-        options = [
-            ("grpc.max_send_message_length", s.max_message_bytes),
-            ("grpc.max_receive_message_length", s.max_message_bytes),
-        ]
-        interceptors: list[grpc.ServerInterceptor] = [MetricsInterceptor(self.metrics)]  # outermost: counts all
-        if s.auth_token or s.admin_token:
-            interceptors.append(
-                BearerTokenInterceptor(s.auth_token, s.admin_token, protect_reflection=s.auth_reflection)
-            )
-        self._grpc = grpc.server(
-            futures.ThreadPoolExecutor(max_workers=s.handler_threads, thread_name_prefix="rpc"),
-            interceptors=interceptors,
-            options=options,
-            maximum_concurrent_rpcs=s.handler_threads,
-        )
+        self._grpc = self._grpc_server()
         self._batcher = Batcher(
             self.metrics,
             s.queue_size,
@@ -104,22 +90,8 @@ class PlanningServer:
             max_per_caller=s.max_requests_per_caller,
         )
         self.repository.runner = self._batcher.run  # one thread runs PyTorch (server/batching.py)
-        servicer = PlannerServicer(self.repository, self._batcher, s, reload=self.reload)
-        planner_pb2_grpc.add_PlannerServicer_to_server(servicer, self._grpc)
-        health_pb2_grpc.add_HealthServicer_to_server(self.health, self._grpc)
-        if s.reflection:
-            names = (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME)
-            reflection.enable_server_reflection(names, self._grpc)
-        address = f"{s.host}:{s.port}"
-        if s.tls_cert is not None:
-            credentials = grpc.ssl_server_credentials(
-                [(s.tls_key.read_bytes(), s.tls_cert.read_bytes())],
-                root_certificates=None if s.tls_client_ca is None else s.tls_client_ca.read_bytes(),
-                require_client_auth=s.tls_client_ca is not None,
-            )
-            self.port = self._grpc.add_secure_port(address, credentials)
-        else:
-            self.port = self._grpc.add_insecure_port(address)
+        self._add_services()
+        self.port = self._bind()
         self._set_health(False)
         self._grpc.start()  # health answers NOT_SERVING while models load
         try:
@@ -131,6 +103,56 @@ class PlanningServer:
         except BaseException:
             self.stop(grace=0)
             raise
+        self._log_serving(loaded, failed)
+        return self
+
+    def _grpc_server(self) -> grpc.Server:
+        """The gRPC server, not yet bound: metrics outermost (it counts every call, refused ones too), then the
+        bearer tokens when any is set; one handler thread per admitted concurrent RPC."""
+        s = self.settings
+        options = [
+            ("grpc.max_send_message_length", s.max_message_bytes),
+            ("grpc.max_receive_message_length", s.max_message_bytes),
+        ]
+        interceptors: list[grpc.ServerInterceptor] = [MetricsInterceptor(self.metrics)]  # outermost: counts all
+        if s.auth_token or s.admin_token:
+            interceptors.append(
+                BearerTokenInterceptor(s.auth_token, s.admin_token, protect_reflection=s.auth_reflection)
+            )
+        return grpc.server(
+            futures.ThreadPoolExecutor(max_workers=s.handler_threads, thread_name_prefix="rpc"),
+            interceptors=interceptors,
+            options=options,
+            maximum_concurrent_rpcs=s.handler_threads,
+        )
+
+    def _add_services(self) -> None:
+        """The Planner service (over the repository and the batcher), health and, when enabled, reflection."""
+        s = self.settings
+        servicer = PlannerServicer(self.repository, self._batcher, s, reload=self.reload)
+        planner_pb2_grpc.add_PlannerServicer_to_server(servicer, self._grpc)
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self._grpc)
+        if s.reflection:
+            names = (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME)
+            reflection.enable_server_reflection(names, self._grpc)
+
+    def _bind(self) -> int:
+        """The bound port (the one asked for, or the one chosen for port 0): TLS when a certificate is set,
+        mutual TLS when a client CA is set too, else plaintext."""
+        s = self.settings
+        address = f"{s.host}:{s.port}"
+        if s.tls_cert is None:
+            return self._grpc.add_insecure_port(address)
+        credentials = grpc.ssl_server_credentials(
+            [(s.tls_key.read_bytes(), s.tls_cert.read_bytes())],
+            root_certificates=None if s.tls_client_ca is None else s.tls_client_ca.read_bytes(),
+            require_client_auth=s.tls_client_ca is not None,
+        )
+        return self._grpc.add_secure_port(address, credentials)
+
+    def _log_serving(self, loaded: list[str], failed: list[str]) -> None:
+        """The one log line that says the server is up, and how it is configured."""
+        s = self.settings
         log.info(
             "serving",
             extra={
@@ -144,7 +166,6 @@ class PlanningServer:
                 "reload_rpc": s.reload_rpc,
             },
         )
-        return self
 
     def reload(self) -> tuple[list[str], list[str]]:
         loaded, failed = self.repository.reload()

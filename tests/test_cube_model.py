@@ -196,8 +196,9 @@ def test_make_demo_drives_the_cube_model_over_grpc(cube_model, tmp_path, capsys)
     (models / "tiny-cube").symlink_to(directory.parent)
     assert demo.main(["--models", str(models), "--out", str(tmp_path / "demo")]) == 0
     assert sorted(p.name for p in (tmp_path / "demo").glob("*.png")) == [f"tiny-cube-task{t}.png" for t in range(1, 6)]
-    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("tiny-cube"))
-    assert row.split()[1:3] == ["v0", "5"]  # version, episodes
+    rows = [line.split() for line in capsys.readouterr().out.splitlines() if line.startswith("tiny-cube")]
+    # its default is plain composition (no route graph), so it runs once: version, plan, route, mode, episodes
+    assert [row[1:6] for row in rows] == [["v0", "default", "off", "autoregressive", "5"]]
 
 
 def test_cube_diagnose_measures_actions_and_plans(cube_model, tmp_path, capsys):
