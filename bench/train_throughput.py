@@ -12,7 +12,7 @@ medium network's trunks in the 1-D layout what the channels-last layout (compdif
 Every row also gets its FLOPs per sample (PyTorch's ``FlopCounterMode`` over one whole training step:
 forward, backward; matmuls and convolutions) and the share of this machine's fp32 matmul peak its
 samples/s reach, against the median of one peak sample per round. Below the configs, the ant expert's SAC
-update (``compdiffuser.expert.sac``, batch 512, OGBench's sizes) in float32 and under bfloat16 autocast.
+update (``compdiffuser.expert.sac``, batch 256, OGBench's sizes) in float32 and under bfloat16 autocast.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from bench import peak_text, sample_peak, write_report
 from compdiffuser.architectures import CHUNK, architecture
 from compdiffuser.config import TrainConfig, load_config
 from compdiffuser.diffusion import NoiseSchedule
+from compdiffuser.envs import get_env
 from compdiffuser.networks import (
     DenoiserConfig,
     InverseDynamics,
@@ -49,17 +50,19 @@ class Workload:
         self.name, self.config, self.channels_last = name, config, channels_last
         g = config.geometry
         self.architecture = architecture(config.architecture)
-        # the planned state and action sizes of the config's env: a point (2, 2), or cube-single's fields and 5
-        indices = config.data.state_indices()
-        state_dim, action_dim = (2, 2) if indices is None else (len(indices), 5)
+        # the planned state, observation and action sizes of the config's env (its family's)
+        family, indices = get_env(config.data.env), config.data.state_indices()
+        state_dim = family.observation_dim if indices is None else len(indices)
+        action_dim, observation_dim = family.action_dim, family.observation_dim
         self.state_dim = state_dim
         self.model = self.architecture.build(state_dim, g.horizon, g.overlap, self.architecture.config_of(config))
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.planner.learning_rate)
-        self.invdyn = InverseDynamics(state_dim, action_dim, config.invdyn.network)
+        self.invdyn = InverseDynamics(state_dim, action_dim, config.invdyn.network, observation_dim=observation_dim)
         self.invdyn_optimizer = torch.optim.Adam(self.invdyn.parameters(), lr=config.invdyn.learning_rate)
         self.generator = torch.Generator().manual_seed(0)
         self.batch = torch.rand(config.planner.batch_size, g.horizon, state_dim, generator=self.generator) * 2 - 1
-        self.pairs = torch.rand(config.invdyn.batch_size, 2 * state_dim, generator=self.generator) * 2 - 1
+        width = self.invdyn.input_dim + state_dim
+        self.pairs = torch.rand(config.invdyn.batch_size, width, generator=self.generator) * 2 - 1
         self.actions = torch.rand(config.invdyn.batch_size, action_dim, generator=self.generator) * 2 - 1
         self.schedule = NoiseSchedule()
         self.planner_rates: list[float] = []
@@ -73,7 +76,7 @@ class Workload:
         self.optimizer.step()
 
     def invdyn_step(self) -> None:
-        d = self.state_dim
+        d = self.invdyn.input_dim
         loss = torch.nn.functional.mse_loss(self.invdyn(self.pairs[:, :d], self.pairs[:, d:]), self.actions)
         self.invdyn_optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -50,6 +50,8 @@ class Env(Protocol):
     ``ValueError`` naming the field."""
 
     name: str  # the registry key: ``data.env`` of the family's configs and manifests
+    observation_dim: int  # the env's observation size
+    action_dim: int  # and its action size
     controls: tuple[str, ...]  # how its episodes may act on a plan
     default_control: str
     lockstep: bool  # whether episodes may run side by side with their plans batched (``client.lockstep``)

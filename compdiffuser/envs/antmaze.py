@@ -26,6 +26,8 @@ class AntMaze(MazeFamily):
     """OGBench's ant in the point mazes' layouts (see the module docstring)."""
 
     name = "antmaze"
+    observation_dim = antmaze.OBSERVATION_DIM
+    action_dim = antmaze.ACTION_DIM
     controls = ant_episodes.CONTROLS
     default_control = "track"
     lockstep = False  # an ant episode calls Act every step, between its plans

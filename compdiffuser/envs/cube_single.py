@@ -25,6 +25,8 @@ class CubeSingle:
     """See the module docstring."""
 
     name = "cube-single"
+    observation_dim = cube.OBSERVATION_DIM
+    action_dim = 5  # the effector's xyz and yaw, and the gripper
     controls = cube_episodes.CUBE_CONTROLS
     default_control = "track"
     lockstep = False  # a cube episode also calls Act between plans

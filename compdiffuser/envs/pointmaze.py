@@ -85,6 +85,8 @@ class PointMaze(MazeFamily):
     """OGBench's point agent: a 2-D observation that is the planned xy, a 2-D velocity action."""
 
     name = "pointmaze"
+    observation_dim = 2  # the point's xy
+    action_dim = 2  # its velocity
     controls = episodes.CONTROLS
     default_control = "waypoints"
     generation_note = ""
