@@ -2,8 +2,8 @@
 
     python -m client.ant_diagnose --model models/antmaze-medium-stitch/v1 [--episodes 20] [--json out.json]
 
-Two measurements against the stitch dataset's validation split (its ``val_*`` arrays: episodes the model never
-trained on):
+Two measurements against the stitch dataset's validation split (``<dataset>-val.npz``, OGBench's layout: episodes
+the model never trained on):
 
 - error: the inverse dynamics' action error on validation pairs (observation t, recorded xy t + k) -> action t, per
   k in 1..``max_ahead``, as RMSE over the 8 torques beside the recorded actions' own spread. The recorded actions
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", type=Path, required=True, help="an antmaze model directory")
-    parser.add_argument("--dataset", type=Path, default=None, help="default: the model's dataset (its val_ split)")
+    parser.add_argument("--dataset", type=Path, default=None, help="default: the model's; its -val.npz is read")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--aim", type=float, default=ant_episodes.Tracking.distance, help="units ahead along the path")
     parser.add_argument("--json", type=Path, default=None)
@@ -114,11 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     data = planner.manifest.data
     if data.env != "antmaze":
         parser.error(f"--model: expected an antmaze model, got env {data.env!r}")
-    path = args.dataset or antmaze.default_dataset_path(data.maze, data.seed)
-    arrays = datasets.load(path)
-    validation = {k.removeprefix("val_"): v for k, v in arrays.items() if k.startswith("val_")}
-    if not validation:
-        parser.error(f"--dataset: expected a validation split (val_* arrays) in {path}, found none")
+    dataset = args.dataset or antmaze.default_dataset_path(data.maze, data.seed)
+    path = dataset.with_name(dataset.stem + "-val.npz")  # OGBench's layout: the validation episodes beside
+    validation = datasets.load(path)
     report = {
         "model": str(args.model),
         "dataset": str(path),
