@@ -5,14 +5,15 @@ An autoregressive plan denoises one chunk at a time, 10 candidate rows per call,
 the CPU (docs/BENCHMARKS.md: 7-19 % of the matmul peak, against about 40 % for 80 rows). ``run_lockstep``
 runs ``workers`` episodes at once, each on its own thread with its own env, and computes their plans on the
 calling thread (the one thread that runs PyTorch, as in the server: ``compdiffuser.runtime``): once every
-running episode is waiting for a plan, their problems go into ``Planner.plan_batch`` together, one pass per
-distinct set of settings (replans of a plain plan use fewer chunks).
+running episode is waiting for a plan, their requests are admitted (``Planner.admit``, as the server admits them)
+and planned together (``Planner.plan_jobs``), one pass per distinct batch key (replans of a plain plan use fewer
+chunks and still share one).
 
 Deterministic: episodes are dealt to workers round-robin in the order given, and each pass holds the next
 plan of every worker that still has episodes, in worker order, so that the same jobs give the same
 batches (a resumed evaluation runs fewer jobs, so its batches, and its rounding, differ from an uninterrupted
 run's). Each plan's noise comes from its own seed, as in a plan alone; what batching changes is float32
-rounding (``Planner.plan_batch``), so an episode's outcome equals the one-at-a-time run's in distribution,
+rounding (``Planner.plan_jobs``), so an episode's outcome equals the one-at-a-time run's in distribution,
 not bit for bit. The time an episode waits for a plan includes its batch mates' simulation, so the plan's
 latency is its pass's compute time (``PlanResult.timings``), which ``client.evaluate`` reports.
 """
@@ -110,35 +111,25 @@ class _Lockstep:
 
     # ---------------------------------------------------------------- compute side
     def compute(self, requests: dict[int, _Request]) -> dict[int, Any]:
-        """One pass per distinct ``Planner.batch_key`` over the waiting workers' problems, in worker order
-        (plain composition: plans with different chunk counts share a pass). A request that fails validation
-        gets its own error; so does each problem of a pass that the route graph refuses (the pass is retried
-        one problem at a time)."""
+        """The waiting workers' requests admitted as the server admits them (``Planner.admit``), then one pass per
+        distinct batch key, in worker order (plain composition: plans with different chunk counts share a pass).
+        A request that admission refuses (an invalid option, a start the route graph cannot route) gets its own
+        error; its batch mates get their plans."""
         answers: dict[int, Any] = {}
-        groups: dict[Any, list[tuple[int, Any, Any]]] = {}
+        groups: dict[Any, list[tuple[int, Any]]] = {}
         for worker in sorted(requests):
             request = requests[worker]
             try:
-                settings = self.planner.settings(request.options)
-                problem = self.planner.problem(request.start, request.goal, request.seed)
+                job = self.planner.admit(request.start, request.goal, request.options, request.seed)
             except PlanArgumentError as error:
                 answers[worker] = error
                 continue
-            groups.setdefault(self.planner.batch_key(settings), []).append((worker, problem, settings))
+            groups.setdefault(job.key, []).append((worker, job))
         for members in groups.values():
             self.passes += 1
-            try:
-                plans = self.planner.plan_batch([problem for _, problem, _ in members], [s for *_, s in members])
-            except PlanArgumentError:
-                plans = []
-                for _, problem, settings in members:
-                    self.passes += 1
-                    try:
-                        plans.append(self.planner.plan_batch([problem], settings)[0])
-                    except PlanArgumentError as error:
-                        plans.append(error)
+            plans = self.planner.plan_jobs([job for _, job in members])
             self.batched_problems += len(members)
-            answers.update((worker, plan) for (worker, _, _), plan in zip(members, plans, strict=True))
+            answers.update((worker, plan) for (worker, _), plan in zip(members, plans, strict=True))
         return answers
 
 
@@ -158,7 +149,7 @@ def run_lockstep(
     yields as ``held`` to each of its jobs (an env per worker). On this thread: ``on_finished(index, result)``
     as each job finishes, in any order (a journal), and ``on_result(index, result)`` in the jobs' order.
     A job that raises stops the others before their next plan or job; the results finished by then are
-    handed to ``on_finished`` and the error is raised here. Returns the ``plan_batch`` calls made and the
+    handed to ``on_finished`` and the error is raised here. Returns the passes made (``plan_jobs`` calls) and the
     problems they held."""
     if workers < 1:
         raise ValueError(f"workers: expected at least 1, got {workers}")

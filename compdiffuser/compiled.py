@@ -61,10 +61,10 @@ from compdiffuser.checkpoint import (
     PLANNER_WEIGHTS,
     ModelLoadError,
     find_model_dirs,
-    load_networks,
     read_manifest,
     sha256_file,
 )
+from compdiffuser.loader import load_model
 from compdiffuser.runtime import SHORTCUTS, available_cpus
 
 log = logging.getLogger("compdiffuser.compiled")
@@ -282,7 +282,8 @@ def build(directory: str | Path, max_rows: int = DEFAULT_MAX_ROWS, force: bool =
     into a temporary directory and renames it into place, so a build that fails or is interrupted leaves
     nothing a loader would pick up."""
     directory = Path(directory)
-    manifest, denoiser, _ = load_networks(directory)  # eager, whatever builds the directory holds
+    model = load_model(directory)  # as a planner loads it, eager, whatever builds the directory holds
+    manifest, denoiser = model.manifest, model.denoiser
     weights = manifest.files[PLANNER_WEIGHTS]
     flags = isa_flags()
     if not flags:
@@ -490,6 +491,33 @@ def attach(denoiser: nn.Module, directory: Path, weights_sha256: str, mode: str)
     build = Build(found, record, "")
     denoiser.compiled_build = build  # what a Planner made around this denoiser reports (Planner.compiled)
     return build
+
+
+def eager_reason(device: torch.device, compute_dtype: str) -> str:
+    """Why a denoiser run on ``device`` under ``compute_dtype`` never calls compiled packages ("" where it would):
+    they are float32 CPU code, never run under autocast or on another device."""
+    if device.type != "cpu":
+        return f"the denoiser runs on {device}"
+    if compute_dtype != "float32":
+        return f"the denoiser runs under {compute_dtype} autocast"
+    return ""
+
+
+def inherited_build(denoiser: nn.Module, eager: str) -> Build:
+    """The build of a planner made around ``denoiser`` before anything is loaded: the one the denoiser was given
+    before (another planner's) where packages can run at all, else none yet (``eager`` says why they cannot)."""
+    build = None if eager else getattr(denoiser, "compiled_build", None)
+    return build or Build(None, None, eager or "not loaded from a directory")
+
+
+def place_build(denoiser: nn.Module, directory: Path, weights_sha256: str, mode: str, eager: str) -> Build:
+    """The build of a planner loaded from ``directory``: ``attach``'s where packages can run (or ``mode`` is off),
+    ``ModelLoadError`` for ``require`` where they cannot, else none (``eager`` says why)."""
+    if not eager or mode == "off":
+        return attach(denoiser, directory, weights_sha256, mode)
+    if mode == "require":
+        raise ModelLoadError(f"{directory}: compiled='require', but compiled trunks are float32 CPU code and {eager}")
+    return Build(None, None, eager)
 
 
 def _load_packages(denoiser: nn.Module, found: Path, record: dict) -> dict[str, Callable]:

@@ -54,7 +54,8 @@ class Route(_Choice):
 @dataclass(frozen=True)
 class PlanOptions:
     """The optional settings of one plan; ``None`` takes the model's default (its manifest), and the
-    server's caps bound what a caller may ask for. Resolved in one place: ``Planner.settings``.
+    server's caps bound what a caller may ask for. Resolved in one place: ``compdiffuser.admission.resolve``
+    (``Planner.admit``, ``Planner.settings``); a field the planned route does not use is refused, never dropped.
 
     With a route, ``num_chunks`` counts the chunks of each segment between two waypoints.
     ``guidance_weight`` overrides the model's classifier-free guidance weight (chunk models only).

@@ -2,7 +2,7 @@
 
 Admitted requests wait in one bounded queue (overflow is refused at once). One compute thread takes the
 oldest request, waits up to the batch window for more requests with the same model version and settings
-(``Planner.batch_key``: plain composition also batches requests that differ only in chunk and candidate
+(the admitted job's batch key: plain composition also batches requests that differ only in chunk and candidate
 counts; at most ``max_batch`` requests and ``max_batch_candidates`` candidates in all; the wait ends as soon
 as as many are in as were answered with those settings since their last batch, so a lone caller never
 waits), and plans them in one batched denoising pass; each request keeps its own seed, result and error.
@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
-from compdiffuser.planner import PlanResult, PlanSettings, Problem
+from compdiffuser.planner import Job, PlanResult, PlanSettings, Problem
 from server.errors import CallerShareExceeded, Cancelled, DeadlineExceeded, QueueFull, Unavailable
 from server.metrics import ServiceMetrics
 from server.repository import ServedModel
@@ -46,8 +46,7 @@ class PendingPlan:
     """One admitted request, from admission until ``future`` holds its result or error."""
 
     model: ServedModel
-    problem: Problem
-    settings: PlanSettings
+    job: Job  # Planner.admit's: the problem, its settings, its batch key, its cost, its route
     return_chunks: bool
     request_id: str
     deadline: float | None = None  # time.monotonic() seconds
@@ -55,8 +54,6 @@ class PendingPlan:
     started: float | None = None
     finished: float | None = None
     batch_size: int = 0
-    route_search_s: float = 0.0  # the route graph search made at admission (routed plans)
-    cost: int = 0  # denoiser rows (Planner.cost)
     caller: str = ""  # who asked: the client certificate's subject with mutual TLS, else the peer
     compute_limit_s: float | None = None  # the server's bound on this request's compute time
     left: Exception | None = None  # why the caller left, once it has
@@ -66,12 +63,20 @@ class PendingPlan:
     def done(self) -> bool:
         return self.future.done()
 
+    @property
+    def problem(self) -> Problem:
+        return self.job.problem
+
+    @property
+    def settings(self) -> PlanSettings:
+        return self.job.settings
+
     @cached_property
     def key(self) -> tuple:
-        """Requests with equal keys can share one pass: the same model version and ``Planner.batch_key`` (plain
+        """Requests with equal keys can share one pass: the same model version and the job's batch key (plain
         composition batches different chunk and candidate counts together). Computed once: batch forming
         compares it for every queued request on every wake-up."""
-        return (id(self.model), self.model.planner.batch_key(self.settings))
+        return (id(self.model), self.job.key)
 
     def leave(self, deadline_passed: bool) -> None:
         """The RPC ended on the caller's side (cancelled, or its deadline passed)."""
@@ -298,11 +303,8 @@ class Batcher:
         model, settings = live[0].model, live[0].settings
         began = time.monotonic()
         try:
-            results = model.planner.plan_batch(
-                [p.problem for p in live],
-                [p.settings for p in live],
-                return_chunks=any(p.return_chunks for p in live),
-                on_step=between_steps,
+            results = model.planner.plan_jobs(
+                [p.job for p in live], return_chunks=any(p.return_chunks for p in live), on_step=between_steps
             )
         except _BatchAbandoned:
             log.info("batch abandoned by every caller", extra={"request_ids": [p.request_id for p in live]})

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 import uuid
@@ -12,7 +11,6 @@ import grpc
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.model_info import describe
 from compdiffuser.planner import Caps
-from compdiffuser.types import Route
 from compdiffuser_api.convert import from_tensor, model_info_message, plan_options, plan_response, to_tensor
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
@@ -87,26 +85,18 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
         return uuid.uuid4().hex[:16]
 
     def _pending(self, request: pb.PlanRequest, request_id: str, deadline: float | None) -> PendingPlan:
+        """The request admitted (``Planner.admit``: validated, its route found, priced) and refused here, before
+        it is queued, when it costs more than this server allows."""
         model = self.repository.get(request.model, request.version)
-        planner = model.planner
         options, seed = plan_options(request)
-        settings = planner.settings(options, self.caps)
-        problem = planner.problem(list(request.start), list(request.goal), seed)
-        searched = 0.0
-        if settings.route != Route.OFF:  # refuse an unroutable start or goal here, not inside a batch; found once
-            began = time.perf_counter()
-            problem = dataclasses.replace(problem, route=planner.route(problem.start, problem.goal))
-            searched = time.perf_counter() - began
-        cost, spelled = planner.cost(settings, planner.segments(settings, problem.route))
-        if cost > self.settings.max_request_cost:
+        job = model.planner.admit(list(request.start), list(request.goal), options, seed, self.caps)
+        if job.cost > self.settings.max_request_cost:
             raise RequestTooCostly(
-                f"request cost: {cost:,} denoiser rows ({spelled}) is above this server's limit of "
+                f"request cost: {job.cost:,} denoiser rows ({job.cost_spelled}) is above this server's limit of "
                 f"{self.settings.max_request_cost:,} per request; lower num_candidates, denoise_steps or num_chunks "
                 f"(or plan with route='direct')"
             )
-        pending = PendingPlan(model, problem, settings, request.return_chunks, request_id, deadline=deadline)
-        pending.route_search_s, pending.cost = searched, cost
-        return pending
+        return PendingPlan(model, job, request.return_chunks, request_id, deadline=deadline)
 
     # ---------------------------------------------------------------- RPCs
     def Plan(self, request: pb.PlanRequest, context: grpc.ServicerContext) -> pb.PlanResponse:
@@ -147,13 +137,13 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
                 "compute_s": round(pending.finished - pending.started, 4),
             },
         )
-        # The route search ran at admission; it is part of this plan's route and compute time, as in process.
-        result.timings["route_s"] = result.timings.get("route_s", 0.0) + pending.route_search_s
+        # The route search ran at admission; it is part of this plan's compute time (its result's route_s and
+        # compute_s count it already, as in process).
         return plan_response(
             result,
             request_id,
             queue_s=pending.started - pending.enqueued,
-            compute_s=pending.finished - pending.started + pending.route_search_s,
+            compute_s=pending.finished - pending.started + pending.job.route_s,
             batch_size=pending.batch_size,
         )
 

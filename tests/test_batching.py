@@ -48,18 +48,18 @@ def test_run_after_stop_is_refused(batcher):
 def test_torch_runs_only_on_the_compute_thread(tmp_path, monkeypatch):
     build_model_dir(tmp_path, name="tiny", version="v1")
     threads: dict[str, set[str]] = {"load": set(), "plan": set()}
-    load, plan_batch = Planner.load.__func__, Planner.plan_batch
+    load, plan_jobs = Planner.load.__func__, Planner.plan_jobs  # plan_jobs: every pass, served or in process
 
     def recording_load(cls, *args, **kwargs):
         threads["load"].add(threading.current_thread().name)
         return load(cls, *args, **kwargs)
 
-    def recording_plan_batch(self, *args, **kwargs):
+    def recording_plan_jobs(self, *args, **kwargs):
         threads["plan"].add(threading.current_thread().name)
-        return plan_batch(self, *args, **kwargs)
+        return plan_jobs(self, *args, **kwargs)
 
     monkeypatch.setattr(Planner, "load", classmethod(recording_load))
-    monkeypatch.setattr(Planner, "plan_batch", recording_plan_batch)
+    monkeypatch.setattr(Planner, "plan_jobs", recording_plan_jobs)
     server = PlanningServer(
         ServerSettings(models=tmp_path, port=0, metrics=False, grace_seconds=5, reload_rpc=True)
     ).start()
@@ -80,10 +80,8 @@ def test_torch_runs_only_on_the_compute_thread(tmp_path, monkeypatch):
 def _pending(model, seed: int):
     from server.batching import PendingPlan
 
-    planner = model.planner
-    settings = planner.settings(num_chunks=2, num_candidates=2, denoise_steps=2)
-    problem = planner.problem([0.0, 0.0], [20.0, 20.0], seed)
-    return PendingPlan(model, problem, settings, return_chunks=False, request_id=f"r{seed}")
+    job = model.planner.admit([0.0, 0.0], [20.0, 20.0], seed=seed, num_chunks=2, num_candidates=2, denoise_steps=2)
+    return PendingPlan(model, job, return_chunks=False, request_id=f"r{seed}")
 
 
 def test_the_window_closes_early_for_a_lone_caller_and_for_callers_who_are_all_back(tmp_path):
@@ -125,7 +123,7 @@ def test_the_window_closes_early_for_a_lone_caller_and_for_callers_who_are_all_b
 
 def test_requests_that_differ_in_chunks_share_a_batch_and_other_settings_do_not(tmp_path):
     """A controller replanning with fewer chunks near its goal still batches with the others (plain
-    composition: ``Planner.batch_key``); another mode waits for its own batch. Each answer is its own plan."""
+    composition: the job's batch key); another mode waits for its own batch. Each answer is its own plan."""
     from server.batching import PendingPlan
     from server.repository import ServedModel
 
@@ -136,8 +134,9 @@ def test_requests_that_differ_in_chunks_share_a_batch_and_other_settings_do_not(
     pending = [
         PendingPlan(
             model,
-            planner.problem([0.0, 0.0], [20.0, 20.0], seed),
-            planner.settings(num_chunks=n, mode=mode, num_candidates=c, denoise_steps=2),
+            planner.admit(
+                [0.0, 0.0], [20.0, 20.0], seed=seed, num_chunks=n, mode=mode, num_candidates=c, denoise_steps=2
+            ),
             return_chunks=False,
             request_id=f"r{seed}",
         )

@@ -21,14 +21,14 @@ START, GOAL = [1.0, 1.0], [6.0, 6.0]
 
 
 def counting(planner: Planner) -> list[tuple[int, object, str]]:
-    """Record each ``plan_batch`` pass: its problems, its settings and the thread that ran it."""
-    passes, real = [], planner.plan_batch
+    """Record each pass (``plan_jobs``): its problems, their settings and the thread that ran it."""
+    passes, real = [], planner.plan_jobs
 
-    def plan_batch(problems, settings, *args, **kwargs):
-        passes.append((len(problems), settings, threading.current_thread().name))
-        return real(problems, settings, *args, **kwargs)
+    def plan_jobs(jobs, *args, **kwargs):
+        passes.append((len(jobs), [job.settings for job in jobs], threading.current_thread().name))
+        return real(jobs, *args, **kwargs)
 
-    planner.plan_batch = plan_batch
+    planner.plan_jobs = plan_jobs
     return passes
 
 

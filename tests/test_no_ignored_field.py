@@ -95,11 +95,13 @@ def test_the_rule_is_one_function_of_the_options_and_the_default(default):
         assert planned == planned_route(default, route, mode, chunks)
 
 
-def ask(planner, route, mode, chunks):
-    """One plan, or the refusal's field: the options as a caller sets them (unset ones left out)."""
+def ask(planner, route, mode, chunks, samples: bool = True):
+    """One plan, or the refusal's field: the options as a caller sets them (unset ones left out), with ``CHEAP``
+    where the plan ``samples`` (a direct route refuses every sampling option)."""
     given = {"route": route, "mode": mode, "num_chunks": chunks}
+    cheap = CHEAP if samples else {}
     try:
-        result = planner.plan(START, GOAL, seed=3, **CHEAP, **{k: v for k, v in given.items() if v is not None})
+        result = planner.plan(START, GOAL, seed=3, **cheap, **{k: v for k, v in given.items() if v is not None})
     except PlanArgumentError as error:
         return ("refused", error.field), None
     return (str(result.route), None if result.mode is None else str(result.mode), result.num_chunks), result
@@ -108,9 +110,10 @@ def ask(planner, route, mode, chunks):
 @pytest.mark.parametrize(("route", "mode", "chunks"), COMBINATIONS)
 def test_a_direct_default_composes_what_is_asked_in_process_and_served(planners, remote, route, mode, chunks):
     planner = planners["tiny-direct"]
-    outcome, local = ask(planner, route, mode, chunks)
+    samples = planned_route("direct", route, mode, chunks) != "direct"
+    outcome, local = ask(planner, route, mode, chunks, samples)
     assert outcome == expected("direct", route, mode, chunks)
-    served_outcome, served = ask(RemoteModel(remote, "tiny-direct"), route, mode, chunks)
+    served_outcome, served = ask(RemoteModel(remote, "tiny-direct"), route, mode, chunks, samples)
     assert served_outcome == outcome
     if local is not None:
         np.testing.assert_allclose(served.trajectory, local.trajectory, atol=1e-5)
@@ -147,6 +150,48 @@ def test_a_direct_refusal_names_the_field_and_says_what_to_ask_for(planners, rem
     with pytest.raises(InvalidArgument) as served:  # also a PlanArgumentError, with the same field
         remote.plan(START, GOAL, model="tiny-direct", route="direct", num_chunks=CHUNKS)
     assert served.value.field == "num_chunks" and served.value.given == str(CHUNKS)
+
+
+SAMPLING = {"num_candidates": 2, "denoise_steps": 2, "guidance_weight": 1.0, "obstacle_guidance": 0.5}
+
+
+@pytest.mark.parametrize("route", ["direct", None])  # asked for, or the model's default
+@pytest.mark.parametrize("name", list(SAMPLING))
+def test_a_direct_route_refuses_every_sampling_option_in_process_and_served(planners, remote, name, route):
+    """Route 'direct' samples nothing: a candidate count, step count, guidance weight or map-aware weight set with
+    it would be dropped, so it is refused naming the field, what was expected and what was given."""
+    value, planner = SAMPLING[name], planners["tiny-direct"]
+    given = {name: value} if route is None else {name: value, "route": route}
+    with pytest.raises(PlanArgumentError) as local:
+        planner.plan(START, GOAL, seed=3, **given)
+    assert (local.value.field, local.value.given) == (name, value)
+    assert local.value.expected.startswith("unset (route 'direct'") and "route='segments'" in local.value.expected
+    from client.client import InvalidArgument
+
+    with pytest.raises(InvalidArgument) as served:
+        remote.plan(START, GOAL, model="tiny-direct", seed=3, **given)
+    assert (served.value.field, served.value.given) == (name, str(value))
+    # the same option is used along the route by route='segments'
+    used = planner.plan(START, GOAL, seed=3, route="segments", **{**CHEAP, name: value})
+    assert getattr(used, name) == value and used.route == "segments"
+
+
+def test_a_served_direct_plan_reaches_the_client_as_no_mode(remote, server):
+    """A direct plan samples nothing: the wire says MODE_UNSPECIFIED and the thin client reports ``mode=None``
+    (clients before the field table looked MODE_UNSPECIFIED up among the modes, a KeyError)."""
+    from compdiffuser_api.v1 import planner_pb2 as pb
+    from compdiffuser_api.v1 import planner_pb2_grpc
+
+    result = remote.plan(START, GOAL, model="tiny-direct", seed=3)
+    assert (result.route, result.mode, result.chunks.shape[0]) == ("direct", None, 0)
+    import grpc
+
+    with grpc.insecure_channel(f"127.0.0.1:{server.port}") as channel:
+        response = planner_pb2_grpc.PlannerStub(channel).Plan(
+            pb.PlanRequest(model="tiny-direct", start=list(START), goal=list(GOAL), seed=3), timeout=30
+        )
+    assert response.mode == pb.MODE_UNSPECIFIED and response.route == pb.ROUTE_DIRECT
+    assert convert.plan_result(response).mode is None
 
 
 def test_model_info_is_the_planner_s_description_over_the_wire(planners, remote, server):

@@ -443,8 +443,9 @@ def test_model_info_says_whether_there_is_a_graph(remote, routed):
 
 @pytest.mark.parametrize("route", ["segments", "direct"])
 def test_a_served_route_plan_equals_the_in_process_one(remote, routed, route):
-    served = remote.plan(START, GOAL, route=route, num_candidates=2, denoise_steps=2, seed=9)
-    local = routed.plan(START, GOAL, route=route, num_candidates=2, denoise_steps=2, seed=9)
+    cheap = {"num_candidates": 2, "denoise_steps": 2} if route == "segments" else {}  # direct refuses them
+    served = remote.plan(START, GOAL, route=route, seed=9, **cheap)
+    local = routed.plan(START, GOAL, route=route, seed=9, **cheap)
     assert served.route == route
     np.testing.assert_array_equal(served.waypoints, local.waypoints)
     np.testing.assert_allclose(served.trajectory, local.trajectory, atol=1e-5)
@@ -453,6 +454,23 @@ def test_a_served_route_plan_equals_the_in_process_one(remote, routed, route):
     # the route search ran at admission on the server, and is counted in the served route and compute times
     assert served.timings["route_s"] >= local.timings["route_s"] * 0.2 > 0
     assert served.timings["compute_s"] >= served.timings["route_s"]
+
+
+@pytest.mark.parametrize("route", ["segments", "direct"])
+def test_a_request_s_route_and_waypoints_are_found_once(remote, routed, route, monkeypatch):
+    """Admission finds the route and its waypoints, which both the cost and the plan use: once per request,
+    served and in process."""
+    from compdiffuser import strategies
+
+    calls = []
+    real_route, real_waypoints = Planner.route, strategies.waypoints_along
+    monkeypatch.setattr(Planner, "route", lambda *a: calls.append("route") or real_route(*a))
+    monkeypatch.setattr(strategies, "waypoints_along", lambda *a: calls.append("waypoints") or real_waypoints(*a))
+    cheap = {"num_candidates": 2, "denoise_steps": 2} if route == "segments" else {}
+    for planner in (remote, routed):
+        calls.clear()
+        assert planner.plan(START, GOAL, route=route, seed=9, **cheap).route == route
+        assert calls == ["route", "waypoints"]
 
 
 def test_bad_routes_are_invalid_argument_naming_the_field(remote, routed_server):

@@ -208,7 +208,7 @@ def test_unexpected_errors_are_internal_with_a_request_id(server, client, monkey
     def broken(*args, **kwargs):
         raise RuntimeError("secret detail")
 
-    monkeypatch.setattr(planner, "plan_batch", broken)
+    monkeypatch.setattr(planner, "plan_jobs", broken)  # every served pass
     with pytest.raises(PlannerError) as info:
         client.plan(START, GOAL)
     assert info.value.code == grpc.StatusCode.INTERNAL
