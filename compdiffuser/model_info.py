@@ -48,4 +48,6 @@ def describe(planner: Planner, caps: Caps | None = None) -> ModelInfo:
         route_graph_nodes=0 if planner.routes is None else planner.routes.num_nodes,
         compiled_build=planner.compiled.key or "",
         compiled_reason=planner.compiled.reason or "",
+        act_input=manifest.invdyn.observes,
+        act_max_ahead=manifest.invdyn.max_ahead or 0,
     )

@@ -90,6 +90,9 @@ class Planner(ClosedLoopActions):
         )
         self.invdyn = invdyn.eval()
         self.normalizer = Normalizer(tuple(manifest.normalizer.low), tuple(manifest.normalizer.high))
+        # The inverse dynamics' input where it observes the env's whole observation (the ant), else the planned state.
+        bounds = manifest.observation_normalizer
+        self.act_normalizer = self.normalizer if bounds is None else Normalizer(tuple(bounds.low), tuple(bounds.high))
         g = manifest.geometry
         self.geometry = WindowGeometry(g.horizon, g.overlap, g.stride, g.pad)
         self.sampler = DDIMSampler(NoiseSchedule(manifest.diffusion.steps))
@@ -287,11 +290,7 @@ class Planner(ClosedLoopActions):
         chosen = jobs[0].strategy.plan(self, jobs, on_step, timings)
         ranked = time.perf_counter()
 
-        # Inverse dynamics on every consecutive frame pair of every plan, in one call (plans may differ in length).
-        normalized = [self.normalizer.normalize(c.trajectory) for c in chosen]
-        pairs_from = torch.cat([t[:-1] for t in normalized])
-        pairs_to = torch.cat([t[1:] for t in normalized])
-        actions = self._invdyn_actions(pairs_from, pairs_to).split([len(t) - 1 for t in normalized])
+        actions = self._plan_actions(chosen)
         finished = time.perf_counter()
         timings["rank_blend_s"] = ranked - began - timings["sample_s"]
         timings.update(invdyn_s=finished - ranked, compute_s=finished - began, total_s=finished - began)

@@ -178,3 +178,5 @@ class ModelInfo:
     route_graph_nodes: int
     compiled_build: str  # empty when the trunks run eager; compiled_reason says why
     compiled_reason: str
+    act_input: str = "state"  # what Act's states are: planned states, or env observations ("observation")
+    act_max_ahead: int = 0  # how many env steps ahead Act's targets may be (0: one planner frame)

@@ -194,6 +194,8 @@ MODEL_INFO_FIELDS: dict[str, Codec] = {
     "route_graph_nodes": SAME,
     "compiled_build": SAME,
     "compiled_reason": SAME,
+    "act_input": SAME,
+    "act_max_ahead": SAME,
 }
 
 

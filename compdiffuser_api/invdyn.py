@@ -77,10 +77,8 @@ class LocalInverseDynamics:
                 raise ValueError(f"{name}: expected shape (rows, {width}), got {array.shape}")
         if len(states) != len(targets):
             raise ValueError(f"targets: expected {len(states)} rows (one per state), got {len(targets)}")
-        x = np.concatenate(
-            [_normalize(states, self.input_low, self.input_high), _normalize(targets, self.target_low, self.target_high)],
-            axis=1,
-        )
+        inputs = _normalize(states, self.input_low, self.input_high)
+        x = np.concatenate([inputs, _normalize(targets, self.target_low, self.target_high)], axis=1)
         for weight, bias in zip(self.weights[:-1], self.biases[:-1], strict=True):
             x = gelu(x @ weight.T + bias)
         return np.clip(x @ self.weights[-1].T + self.biases[-1], -1.0, 1.0).astype(np.float32)

@@ -77,7 +77,7 @@ def ant_model(tmp_path_factory) -> tuple[Path, Path]:
         expert = root / "expert"
         ant.export_expert(RUN_DIR, expert, card="the committed run's checkpoint, for tests\n")
     dataset = root / "antmaze-medium-stitch.npz"
-    antmaze.generate("medium", 0, dataset, expert, antmaze.StitchRecipe(episodes=8, validation_episodes=1))
+    antmaze.generate("medium", 0, dataset, expert, antmaze.StitchRecipe(episodes=24, validation_episodes=1))
     config = root / "config.toml"
     config.write_text(CONFIG.format(path=dataset))
     argv = ["--config", str(config), "--run-dir", str(root / "run"), "--models-dir", str(root / "models")]
@@ -165,3 +165,79 @@ def test_the_target_lies_a_path_length_past_the_progress_whatever_the_plans_pace
         assert np.allclose(target, [3.0, 0.0])
     plan = np.array([[0.0, 0.0], [0.5, 0.0]])
     assert np.allclose(tracking.target(plan, ant_episodes.arc_length(plan), 0), [0.5, 0.0])  # past the end: its end
+
+
+@pytest.fixture(scope="module")
+def ant_planner(ant_model):
+    from compdiffuser.planner import Planner
+
+    return Planner.load(ant_model[0])
+
+
+def _first_observation(dataset: Path) -> np.ndarray:
+    return np.load(dataset)["observations"][0].astype(np.float64)
+
+
+def test_plans_carry_no_actions_and_act_takes_the_whole_observation(ant_planner, ant_model):
+    """The ant's inverse dynamics needs its legs: plans are xy only, and ``act`` reads 29-d observations."""
+    from compdiffuser.errors import PlanArgumentError
+
+    observations = np.load(ant_model[1])["observations"]
+    start, goal = observations[0, :2], observations[150, :2]  # within the toy data's range
+    result = ant_planner.plan(start, goal, seed=0)
+    assert result.trajectory.shape[1] == 2 and result.actions.shape == (0, antmaze.ACTION_DIM)
+    observation = _first_observation(ant_model[1])
+    action = ant_planner.act(observation, result.trajectory[3])
+    assert action.shape == (1, antmaze.ACTION_DIM) and np.all(np.abs(action) <= 1.0)
+    two = ant_planner.act(np.stack([observation, observation]), result.trajectory[[3, 6]])
+    np.testing.assert_allclose(two[0], action[0], atol=1e-6)
+    with pytest.raises(PlanArgumentError, match=r"states.*\(rows, 29\)"):
+        ant_planner.act(observation[:2], result.trajectory[3])  # a planned state is not an observation
+    with pytest.raises(PlanArgumentError, match="states"):
+        ant_planner.inverse_dynamics(result.trajectory[:-1], result.trajectory[1:])
+
+
+def test_an_episode_acts_closed_loop_and_keeps_the_torso_height(ant_planner, tmp_path):
+    """A short episode with the toy model: the runner plans, acts every step through ``act``, and records the
+    ant's xy, its torso height and its plans; the family draws it."""
+    from compdiffuser.envs import get_env
+
+    family = get_env("antmaze")
+    data = ant_planner.manifest.data
+    low, high = ant_planner.accepted_low, ant_planner.accepted_high
+    inside = [
+        t for t in range(1, 6) if all(np.all((p > low + 1) & (p < high - 1)) for p in family.task_problem(data, t))
+    ]
+    assert inside, "the toy dataset covers no task's start and goal"  # deterministic: the slice is seeded
+    state_of = lambda o: np.asarray(o)[..., :2]  # noqa: E731
+    result = ant_episodes.run_episode(ant_planner, "medium", state_of, inside[0], seed=0, max_steps=40)
+    assert result.steps == 40 and result.path.shape == (41, 2) and result.heights.shape == (41,)
+    assert 0.2 < result.heights[0] < 1.0 and result.plans and result.plans[0][0] == 0
+    assert set(result.outcome()) == {"fell", "stuck", "min_height"}
+    assert result.outcome()["min_height"] == result.heights.min()
+    figure = family.draw_episode(data, result, tmp_path / "episode.png", "toy ant", 0)
+    assert figure.stat().st_size > 10_000
+
+
+def test_served_the_ant_acts_over_grpc_as_in_process_and_says_what_act_takes(ant_planner, ant_model, tmp_path):
+    from client.client import PlannerClient
+    from server.app import PlanningServer
+    from server.settings import ServerSettings
+
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "tiny-ant").symlink_to(ant_model[0].parent)
+    settings = ServerSettings(models=models, port=0, metrics_port=0, grace_seconds=5, max_request_cost=10**7)
+    server = PlanningServer(settings).start()
+    try:
+        with PlannerClient(f"127.0.0.1:{server.port}", model="tiny-ant", timeout=30, retries=0) as client:
+            info = client.get_model()
+            assert (info.env, info.maze, info.state_dim, info.observation_dim) == ("antmaze", "medium", 2, 29)
+            assert (info.act_input, info.act_max_ahead, list(info.state_indices)) == ("observation", 11, [0, 1])
+            observation = _first_observation(ant_model[1])
+            target = observation[:2] + np.array([0.5, 0.0])
+            np.testing.assert_allclose(client.act(observation, target), ant_planner.act(observation, target), atol=1e-6)
+            served = client.plan(observation[:2], observation[:2] + np.array([4.0, 0.0]), seed=1)
+            assert served.actions.shape == (0, antmaze.ACTION_DIM)
+    finally:
+        server.stop(grace=0)
