@@ -139,7 +139,7 @@ def plot_ant_episode(
         ax.scatter(waypoints[1:-1, 0], waypoints[1:-1, 1], s=10, color="0.1", zorder=6, label="waypoints")
     ax.scatter(*result.start[:2], s=60, color="tab:green", zorder=5, label="start")
     ax.scatter(*result.goal[:2], s=90, marker="*", color="tab:red", zorder=5, label="goal")
-    ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), fontsize=7, frameon=False, ncol=3)
+    ax.legend(loc="upper left", bbox_to_anchor=(0.0, -0.01), fontsize=7, frameon=False, ncol=3)
     side.plot(np.arange(len(result.heights)), result.heights, color="tab:purple", linewidth=1.0)
     if fallen_height is not None:
         side.axhline(fallen_height, color="tab:red", linewidth=0.8, linestyle=":", label="fallen below")
