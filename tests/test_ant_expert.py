@@ -15,8 +15,12 @@ from torch import distributions as D
 from compdiffuser.expert import ant
 from compdiffuser.expert.sac import SAC, CriticEnsemble, SACConfig, SquashedGaussianActor
 
-SMALL = SACConfig(hidden=(64, 64), batch_size=64)
+# Small networks for fast runs. Without the entropy term in the backup, the critic's targets are the rewards'
+# returns alone, so its loss on a short run measures the fit (with it, the targets move with the temperature,
+# which falls from 1 over the first updates); the term itself has its own test (test_the_backup_carries_...).
+SMALL = SACConfig(hidden=(64, 64), batch_size=64, backup_entropy=False)
 RUN_DIR = Path(__file__).resolve().parent.parent / "training-state" / "ant-expert"
+SHIPPED = Path(__file__).resolve().parent.parent / "experts" / "online-ant-xy" / "v1"
 
 
 def test_squashed_log_prob_is_the_tanh_transformed_gaussian():
@@ -42,6 +46,30 @@ def test_critic_ensemble_is_independent_mlps():
         for w, b in zip(critic.rest, critic.rest_bias, strict=True):
             h = torch.nn.functional.gelu(h, approximate="tanh") @ w[m] + b[m, 0]
         torch.testing.assert_close(q[m], h.squeeze(-1))
+
+
+def test_the_backup_carries_the_entropy_term_as_ogbench_s_does():
+    """OGBench's critic target: r + γ·m·(min Q'(s', a') − α·log π(a'|s')), a' drawn from the actor at s'."""
+    torch.manual_seed(0)
+    batch = {
+        "observations": torch.randn(32, 6),
+        "actions": torch.rand(32, 2) * 2 - 1,
+        "rewards": torch.randn(32),
+        "masks": (torch.rand(32) > 0.2).float(),
+        "next_observations": torch.randn(32, 6),
+    }
+    for backup_entropy in (True, False):
+        sac = SAC(6, 2, SACConfig(hidden=(16, 16), batch_size=32, backup_entropy=backup_entropy), seed=0)
+        with torch.no_grad():
+            sac.log_temperature.fill_(math.log(0.3))  # a temperature the term visibly moves
+            loss = sac.losses(batch, torch.Generator().manual_seed(5))["critic_loss"]
+            next_action, next_log_prob = sac.actor.sample(batch["next_observations"], torch.Generator().manual_seed(5))
+            next_q = sac.target_critic(batch["next_observations"], next_action).min(0).values
+            if backup_entropy:
+                next_q = next_q - 0.3 * next_log_prob
+            target = batch["rewards"] + 0.99 * batch["masks"] * next_q
+            expected = (sac.critic(batch["observations"], batch["actions"]) - target).square().mean()
+        assert torch.allclose(loss, expected, rtol=1e-5), (backup_entropy, loss, expected)
 
 
 def test_one_update_steps_the_targets_by_tau_and_lowers_the_temperature_when_entropy_is_high():
@@ -97,12 +125,22 @@ def test_export_records_hashes_and_refuses_a_changed_file(tmp_path):
         ant.load_expert(tmp_path / "expert")
 
 
-def test_the_committed_run_walks_along_the_commanded_direction():
-    """The committed checkpoint's mean action moves the ant along z (random actions move it about 0). The run is
-    unfinished, so a fall is allowed: a fallen episode ends and counts its distance so far."""
-    _, actor = ant.checkpoint_actor(RUN_DIR)
+def test_the_shipped_expert_walks_along_the_commanded_direction():
+    """The shipped expert's mean action moves the ant along z at about its card's speed (1.35 units/s over 50
+    episodes; random actions move it about 0). Two seeded episodes here: on another machine the matmuls may
+    round differently and a contact-rich rollout then parts from this one, so the bound leaves room for a fall
+    late in an episode (a fallen episode ends and counts its distance so far)."""
+    actor = ant.load_expert(SHIPPED)
     summary = ant.evaluate(actor, episodes=2, seed=123)
-    assert summary["speed_along_z"] > 0.5, summary  # units per second of simulated time
+    assert summary["speed_along_z"] > 0.8, summary  # units per second of simulated time
+
+
+def test_the_committed_run_is_the_shipped_expert():
+    """The run's last checkpoint is what was exported: the same actor weights."""
+    _, actor = ant.checkpoint_actor(RUN_DIR)
+    shipped = ant.load_expert(SHIPPED)
+    mine, theirs = actor.state_dict(), shipped.state_dict()
+    assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
 
 
 def test_evaluate_measures_speed_along_z():
