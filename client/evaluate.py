@@ -340,11 +340,18 @@ def _report(facts: ModelFacts, runs: _Runs, seeds: list[int], tasks: list[int], 
         "success_std": float(np.std(list(by_seed.values()))),
         "success_steps_mean": _mean_or_none([r["success_step"] for r in records if r["success"]]),
         "replans_mean": float(np.mean([r["replans"] for r in records])),
+        **_outcome_counts(records),
         "plan_latency_p50_s": float(np.percentile(runs.latencies, 50)),
         "plan_latency_p95_s": float(np.percentile(runs.latencies, 95)),
         "plans": len(runs.latencies),
         "episodes": records,
     }
+
+
+def _outcome_counts(records: list[dict]) -> dict:
+    """How many episodes ended each way a family's runner records (the ant's ``fell`` and ``stuck``), if any."""
+    flags = [k for k in ("fell", "stuck") if records and k in records[0]]
+    return {f"episodes_{k}": int(sum(bool(r[k]) for r in records)) for k in flags}
 
 
 def _mean_or_none(values: list) -> float | None:
@@ -377,6 +384,9 @@ def print_report(report: dict) -> None:
         f"overall success {report['success_mean']:.1f} ± {report['success_std']:.1f} % (std over seeds); "
         f"mean success step {'—' if steps is None else f'{steps:.0f}'}, "
         f"mean replans {report.get('replans_mean', 0.0):.2f}"
+        + "".join(
+            f", {report[k]} {k.removeprefix('episodes_')}" for k in ("episodes_fell", "episodes_stuck") if k in report
+        )
     )
 
 

@@ -241,3 +241,18 @@ def test_served_the_ant_acts_over_grpc_as_in_process_and_says_what_act_takes(ant
             assert served.actions.shape == (0, antmaze.ACTION_DIM)
     finally:
         server.stop(grace=0)
+
+
+def test_the_evaluation_reports_falls_and_stalls(ant_model, tmp_path, capsys):
+    """client.evaluate runs ant episodes through the family and counts how they ended beyond success."""
+    from client import evaluate
+
+    out = tmp_path / "report.json"
+    argv = ["--model", str(ant_model[0]), "--episodes-per-task", "1", "--seeds", "0", "--tasks", "2"]
+    assert evaluate.main([*argv, "--json", str(out), "--no-progress"]) == 0
+    report = json.loads(out.read_text())
+    assert report["env"] == "antmaze" and report["control"] == "track"
+    record = report["episodes"][0]
+    assert {"fell", "stuck", "min_height"} <= set(record)
+    assert report["episodes_fell"] == int(record["fell"]) and report["episodes_stuck"] == int(record["stuck"])
+    assert "fell" in capsys.readouterr().out
