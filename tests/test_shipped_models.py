@@ -1,7 +1,7 @@
 """The models the repository ships (models/) and its Decision-Diffuser baselines (baselines/): each one loads
 with its hashes verified, its card states the parameter count the weights really have and the config that
 reproduces it, and it plans an OGBench task of its env (short settings: this checks the weights are wired
-up, not how good the plan is). What only a point maze has (walls) is checked on the point-maze models only."""
+up, not how good the plan is). What only a maze has (walls) is checked on the maze models only."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ import pytest
 from conftest import forward_route
 
 from compdiffuser.checkpoint import find_model_dirs, read_manifest
+from compdiffuser.envs import get_env
 from compdiffuser.mazes import get_maze
 from compdiffuser.networks import count_parameters
 from compdiffuser.planner import Planner
@@ -25,7 +26,14 @@ SHIPPED = [
     for repo in ("models", "baselines")
     for name, versions in find_model_dirs(ROOT / repo).items()
 ]
-POINT_MAZES = [param for param in SHIPPED if read_manifest(param.values[0]).data.env == "pointmaze"]
+
+
+def _has_walls(directory: Path) -> bool:
+    data = read_manifest(directory).data
+    return get_env(data.env).walls(data) is not None
+
+
+MAZES = [param for param in SHIPPED if _has_walls(param.values[0])]  # the point's and the ant's
 
 
 def test_the_default_model_of_the_quick_start_is_shipped():
@@ -60,11 +68,11 @@ def test_a_shipped_model_plans_a_task_of_its_env(directory: Path):
     assert np.isfinite(result.trajectory).all() and np.isfinite(result.actions).all()
     np.testing.assert_allclose(result.trajectory[0], start, atol=1e-4)
     np.testing.assert_allclose(result.trajectory[-1], goal, atol=1e-4)
-    assert np.abs(result.actions).max() <= 1.0
+    assert np.all(np.abs(result.actions) <= 1.0)  # none where the model acts only closed loop (the ant)
 
 
 ROUTED = [param for param in SHIPPED if (param.values[0] / "routes.safetensors").exists()]
-ROUTED_MAZES = [param for param in ROUTED if param in POINT_MAZES]  # where a wall map exists to check against
+ROUTED_MAZES = [param for param in ROUTED if param in MAZES]  # where a wall map exists to check against
 
 
 def test_the_giant_model_ships_with_a_route_graph():
