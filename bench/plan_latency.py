@@ -5,7 +5,8 @@ speed-up over a reference-size network on the same plan — all measured side by
 
 1. For every model and mode: latency over num_chunks 1…16 at the model's default candidates and steps,
    median and p95 over interleaved repetitions, and the least-squares slope (seconds per extra chunk).
-2. For every model's default mode and chunk count: candidates {1, 5, 10, 40} × denoising steps {10, 20, 50}.
+2. For every model's default mode and chunk count: candidates {1, 5, 10, 40} × denoising steps {10, 20, 50},
+   in plain composition (route off: a model whose default route is direct samples nothing, and refuses both).
 3. Achieved FLOP/s of the denoiser during a default plan against this CPU's fp32 matmul peak, sampled in
    the same interleaved rounds as each model's plans (utilisation %), with eager trunks and with the model's
    compiled build (compdiffuser.compiled) side by side, and the default plan in float32 against bfloat16
@@ -294,7 +295,8 @@ def shortcuts_section(planners: list[Planner], report: dict, repeats: int) -> No
 
 
 def sweeps_section(planner: Planner, entry: dict, args: argparse.Namespace) -> None:
-    """p50 by mode × number of chunks (plain composition), then the default plan by candidates × steps."""
+    """p50 by mode × number of chunks, then the default mode and chunk count by candidates × steps, all in plain
+    composition: what these options change is sampling, which a direct route (some models' default) skips."""
     configs = [(planner, {"mode": m, "num_chunks": n, "route": "off"}) for m in planner.modes for n in args.chunks]
     for (_, s), samples in zip(configs, measure(configs, args.repeats), strict=True):
         entry["chunks"].setdefault(s["mode"], {})[s["num_chunks"]] = summary(samples)
@@ -310,18 +312,15 @@ def sweeps_section(planner: Planner, entry: dict, args: argparse.Namespace) -> N
         print(f"{mode:<24}" + "".join(f"{v:>8.3f}" for v in p50) + f"{slope:>10.4f}")
 
     grid = [
-        (planner, {"num_candidates": c, "denoise_steps": k})  # the default plan: the default route and mode
+        (planner, {"num_candidates": c, "denoise_steps": k, "route": "off"})  # the default mode and chunk count
         for c in args.candidates
         for k in args.steps
         if c <= planner.candidate_limits[1]
     ]
     for (_, s), samples in zip(grid, measure(grid, args.repeats), strict=True):
         entry["grid"][f"{s['num_candidates']}x{s['denoise_steps']}"] = summary(samples)
-    default = planner.settings()
-    print(
-        f"default plan ({default.mode}, route {default.route}, n = {default.num_chunks}): p50 seconds, "
-        "candidates × denoising steps"
-    )
+    plain = planner.settings(route="off")
+    print(f"plain composition ({plain.mode}, n = {plain.num_chunks}): p50 seconds, candidates × denoising steps")
     print(f"{'candidates':<12}" + "".join(f"{k:>8}" for k in args.steps))
     for c in args.candidates:
         row = [entry["grid"].get(f"{c}x{k}", {}).get("p50_s") for k in args.steps]

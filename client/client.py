@@ -31,7 +31,8 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.types import PlanOptions, PlanResult
-from compdiffuser_api.convert import from_tensor, plan_request, plan_result, to_tensor
+from compdiffuser_api.convert import from_tensor, local_inverse_dynamics, plan_request, plan_result, to_tensor
+from compdiffuser_api.invdyn import LocalInverseDynamics
 from compdiffuser_api.status import (
     DeadlineExceeded,
     InvalidArgument,
@@ -261,6 +262,15 @@ class PlannerClient:
             targets=to_tensor(targets),
         )
         return from_tensor(self._call(self._stub.Act, request, timeout).actions)
+
+    def inverse_dynamics(self, model: str | None = None, version: str | None = None) -> LocalInverseDynamics:
+        """The served model's inverse dynamics in NumPy alone (``compdiffuser_api.invdyn``), fetched once: its
+        ``act(states, targets)`` gives ``act``'s actions (to float32 rounding) on the caller's thread, with no
+        call per control step. Its ``version`` is the one fetched; after a reload, fetch again."""
+        request = pb.GetModelRequest(
+            model=self.model if model is None else model, version=self.version if version is None else version
+        )
+        return local_inverse_dynamics(self._call(self._stub.GetInverseDynamics, request))
 
     def list_models(self) -> list[pb.ModelInfo]:
         return list(self._call(self._stub.ListModels, pb.ListModelsRequest()).models)

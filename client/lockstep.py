@@ -58,10 +58,39 @@ class _WorkerPlanner:
         return self._lockstep.request(self._worker, _Request(start, goal, options, seed))
 
 
+@dataclass
+class _Round:
+    """What the calling thread takes each time it wakes: the jobs finished since it last woke, a worker's error,
+    the requests to plan now (every running worker waits for one) and whether every worker has gone."""
+
+    finished: list[tuple[int, Any]]
+    error: BaseException | None
+    batch: dict[int, _Request]
+    done: bool
+
+
+class _InOrder:
+    """Hands results to ``on_result`` in the jobs' order, however the workers finish them."""
+
+    def __init__(self, on_result: Callable[[int, Any], None]):
+        self.on_result = on_result
+        self.pending: dict[int, Any] = {}
+        self.delivered = 0
+
+    def add(self, index: int, result: Any) -> None:
+        self.pending[index] = result
+
+    def deliver(self) -> None:
+        while self.delivered in self.pending:
+            self.on_result(self.delivered, self.pending.pop(self.delivered))
+            self.delivered += 1
+
+
 class _Lockstep:
     def __init__(self, planner, workers: int):
         self.planner = planner
         self.cond = threading.Condition()
+        self.workers = workers
         self.live = workers  # workers that still have episodes to run
         self.waiting: dict[int, _Request] = {}
         self.answers: dict[int, Any] = {}
@@ -132,6 +161,54 @@ class _Lockstep:
             answers.update((worker, plan) for (worker, _), plan in zip(members, plans, strict=True))
         return answers
 
+    def answer(self, batch: dict[int, _Request]) -> None:
+        """Plan for every waiting worker, outside the lock (they all wait for this thread), then wake them."""
+        answers = self.compute(batch)
+        with self.cond:
+            self.answers.update(answers)
+            self.cond.notify_all()
+
+    def _all_waiting(self) -> bool:
+        return bool(self.waiting) and len(self.waiting) == self.live
+
+    def _ready(self) -> bool:
+        return self.error is not None or bool(self.finished) or self.live == 0 or self._all_waiting()
+
+    def next_round(self, idle_timeout: float) -> _Round:
+        """Wait until a job finished, a worker failed or left, or every running worker waits for a plan; take
+        what there is. ``TimeoutError`` when nothing happens for ``idle_timeout`` seconds."""
+        with self.cond:
+            if not self.cond.wait_for(self._ready, timeout=idle_timeout):
+                raise TimeoutError(f"no episode made progress for {idle_timeout:.0f} s")
+            finished, self.finished = self.finished, []
+            batch: dict[int, _Request] = {}
+            if self.error is None and self._all_waiting():
+                batch, self.waiting = self.waiting, {}
+            return _Round(finished, self.error, batch, done=self.live == 0 and not batch)
+
+    # ---------------------------------------------------------------- the workers' threads
+    def start(self, jobs: list[tuple[int, Any]], run_one: Callable, resource: Callable) -> list[threading.Thread]:
+        """One thread per worker, the jobs dealt round-robin in the order given (module docstring)."""
+        threads = [
+            threading.Thread(
+                target=self.work, args=(w, jobs[w :: self.workers], run_one, resource), name=f"episode-{w}", daemon=True
+            )
+            for w in range(self.workers)
+        ]
+        for thread in threads:
+            thread.start()
+        return threads
+
+    def stop(self, threads: list[threading.Thread]) -> None:
+        """Stop the workers at their next plan or job, whatever ended the calling thread's loop, and join them."""
+        with self.cond:
+            if self.live:
+                self.error = self.error or _Abandoned()
+            self.cond.notify_all()
+        deadline = time.monotonic() + 30
+        for thread in threads:
+            thread.join(timeout=max(0.0, deadline - time.monotonic()))
+
 
 def run_lockstep(
     planner,
@@ -156,63 +233,36 @@ def run_lockstep(
     jobs = list(enumerate(jobs))
     if not jobs:
         return {"passes": 0, "problems": 0}
-    workers = min(workers, len(jobs))
-    lockstep = _Lockstep(planner, workers)
-    threads = [
-        threading.Thread(
-            target=lockstep.work, args=(w, jobs[w::workers], run_one, resource), name=f"episode-{w}", daemon=True
-        )
-        for w in range(workers)
-    ]
-    for thread in threads:
-        thread.start()
-    pending: dict[int, Any] = {}
-    next_index = 0
-    cond = lockstep.cond
-
-    def ready() -> bool:
-        return bool(
-            lockstep.error is not None
-            or lockstep.finished
-            or lockstep.live == 0
-            or (lockstep.waiting and len(lockstep.waiting) == lockstep.live)
-        )
-
+    lockstep = _Lockstep(planner, min(workers, len(jobs)))
+    threads = lockstep.start(jobs, run_one, resource)
     try:
-        while True:
-            with cond:
-                if not cond.wait_for(ready, timeout=idle_timeout):
-                    raise TimeoutError(f"no episode made progress for {idle_timeout:.0f} s")
-                finished, lockstep.finished = lockstep.finished, []
-                error = lockstep.error
-                batch = {}
-                if error is None and lockstep.waiting and len(lockstep.waiting) == lockstep.live:
-                    batch, lockstep.waiting = lockstep.waiting, {}
-                done = lockstep.live == 0 and not batch
-            for index, result in finished:
-                if on_finished is not None:
-                    on_finished(index, result)
-                pending[index] = result
-            if error is not None:
-                raise error
-            if batch:  # every running episode waits for this thread: compute outside the lock
-                answers = lockstep.compute(batch)
-                with cond:
-                    lockstep.answers.update(answers)
-                    cond.notify_all()
-            while next_index in pending:
-                on_result(next_index, pending.pop(next_index))
-                next_index += 1
-            if done and next_index == len(jobs):
-                break
-            if done and not finished:  # every worker gone, yet results are missing: cannot happen
-                raise RuntimeError(f"episodes stopped after {next_index} of {len(jobs)} results")
+        _serve(lockstep, len(jobs), _InOrder(on_result), on_finished, idle_timeout)
     finally:
-        with cond:
-            if lockstep.live:  # stop the workers at their next plan or job, whatever ended this loop
-                lockstep.error = lockstep.error or _Abandoned()
-            cond.notify_all()
-        deadline = time.monotonic() + 30
-        for thread in threads:
-            thread.join(timeout=max(0.0, deadline - time.monotonic()))
+        lockstep.stop(threads)
     return {"passes": lockstep.passes, "problems": lockstep.batched_problems}
+
+
+def _serve(
+    lockstep: _Lockstep,
+    total: int,
+    in_order: _InOrder,
+    on_finished: Callable[[int, Any], None] | None,
+    idle_timeout: float,
+) -> None:
+    """The calling thread's loop: hand finished jobs on, plan whenever every running worker waits, raise a
+    worker's error; until all ``total`` results have gone to ``on_result``."""
+    while True:
+        found = lockstep.next_round(idle_timeout)
+        for index, result in found.finished:
+            if on_finished is not None:
+                on_finished(index, result)
+            in_order.add(index, result)
+        if found.error is not None:
+            raise found.error
+        if found.batch:
+            lockstep.answer(found.batch)
+        in_order.deliver()
+        if found.done and in_order.delivered == total:
+            return
+        if found.done and not found.finished:  # every worker gone, yet results are missing: cannot happen
+            raise RuntimeError(f"episodes stopped after {in_order.delivered} of {total} results")

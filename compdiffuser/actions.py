@@ -2,10 +2,10 @@
 ``inverse_dynamics`` toward a plan's next state, and the Act RPC's closed-loop ``act`` in NumPy.
 
 ``ClosedLoopActions`` is a part of ``Planner`` (its base class), kept apart from planning: it reads the
-planner's ``invdyn``, ``normalizer``, ``act_normalizer``, ``state_dim``, ``action_dim`` and ``_numpy_invdyn`` and
-nothing else. An inverse dynamics that observes the env's whole observation (the ant's: its planned xy says
-nothing of its legs) acts only closed loop, from an observation: its plans carry no actions and ``act``'s states
-are observations (``act_dim`` wide).
+planner's ``invdyn``, ``normalizer``, ``act_normalizer``, ``state_dim``, ``action_dim``, ``_numpy_invdyn``, and
+``name`` and ``version`` (to label ``local_inverse_dynamics``) and nothing else. An inverse dynamics that observes
+the env's whole observation (the ant's: its planned xy says nothing of its legs) acts only closed loop, from an
+observation: its plans carry no actions and ``act``'s states are observations (``act_dim`` wide).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from compdiffuser.errors import PlanArgumentError
+from compdiffuser_api.invdyn import LocalInverseDynamics
 
 
 class ClosedLoopActions:
@@ -82,3 +83,20 @@ class ClosedLoopActions:
             self._numpy_invdyn = self.invdyn.to_numpy()
         raw = self._numpy_invdyn(self.act_normalizer.normalize(rows[0]), self.normalizer.normalize(rows[1]))
         return np.clip(raw, -1.0, 1.0).astype(np.float32)
+
+    def local_inverse_dynamics(self) -> LocalInverseDynamics:
+        """The inverse dynamics as NumPy weights and the bounds ``act`` normalizes with: what ``GetInverseDynamics``
+        sends a controller that computes ``act``'s actions on its own thread, without PyTorch."""
+        linears = [layer for layer in self.invdyn.net if isinstance(layer, torch.nn.Linear)]
+        return LocalInverseDynamics(
+            weights=tuple(layer.weight.detach().numpy().copy() for layer in linears),
+            biases=tuple(layer.bias.detach().numpy().copy() for layer in linears),
+            input_low=np.asarray(self.act_normalizer.low),
+            input_high=np.asarray(self.act_normalizer.high),
+            target_low=np.asarray(self.normalizer.low),
+            target_high=np.asarray(self.normalizer.high),
+            observes=self.invdyn.config.observes,
+            max_ahead=self.invdyn.config.max_ahead,
+            model=self.name,
+            version=self.version,
+        )

@@ -307,8 +307,10 @@ def load_weights(path: Path, module: torch.nn.Module) -> None:
 
 def load_networks(directory: Path) -> tuple[Manifest, torch.nn.Module, InverseDynamics]:
     """The verified manifest of the model version in ``directory`` and its denoiser and inverse dynamics with the
-    stored weights, in eval mode: what every loader shares (``Planner.load``, ``compdiffuser.compiled.build``).
-    Raises ``ModelLoadError`` naming the bad file."""
+    stored weights, in eval mode. ``compdiffuser.loader.load_model`` builds on it (adding the route graph and the
+    checks of the planning defaults), and ``Planner.load`` and ``compdiffuser.compiled.build`` load through that;
+    a training run that starts from a shipped planner (``planner.init_from``) needs only the networks and calls
+    it directly. Raises ``ModelLoadError`` naming the bad file."""
     if not directory.is_dir():
         raise ModelLoadError(f"{directory}: not a directory")
     manifest = read_manifest(directory)

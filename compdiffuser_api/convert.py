@@ -7,6 +7,8 @@ shared by the server and the client (hand-written, unlike v1/). Needs numpy and 
     result = plan_result(response, total_s)                                            # client
     message = model_info_message(info)                                                 # server
     info = model_info(message)                                                         # client
+    message = inverse_dynamics_message(planner.local_inverse_dynamics())               # server
+    local = local_inverse_dynamics(message)                                            # client
 
 Results and model facts cross the wire through one field table (``PLAN_RESULT_FIELDS``, ``MODEL_INFO_FIELDS``):
 a field added to ``PlanResult`` or ``ModelInfo`` and to the proto is added there, once.
@@ -24,6 +26,7 @@ from google.protobuf.message import Message
 
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.types import TIMING_KEYS, Mode, ModelInfo, PlanOptions, PlanResult, Route
+from compdiffuser_api.invdyn import LocalInverseDynamics
 from compdiffuser_api.v1 import planner_pb2 as pb
 
 MODE_TO_NAME = {
@@ -250,3 +253,38 @@ def model_info_message(info: ModelInfo) -> pb.ModelInfo:
 def model_info(message: pb.ModelInfo) -> ModelInfo:
     """The library's ``ModelInfo`` a server's ``ModelInfo`` message carries."""
     return ModelInfo(**_decode(MODEL_INFO_FIELDS, message))
+
+
+# ------------------------------------------------------------------------------------------ inverse dynamics
+def inverse_dynamics_message(local: LocalInverseDynamics) -> pb.InverseDynamicsWeights:
+    """The wire's ``InverseDynamicsWeights`` for a model's NumPy inverse dynamics (``Planner.local_inverse_dynamics``).
+    Weights go as float32, what the network holds; bounds as doubles, what ``act`` normalizes with."""
+    return pb.InverseDynamicsWeights(
+        model=local.model,
+        version=local.version,
+        weights=[to_tensor(weight) for weight in local.weights],
+        biases=[to_tensor(bias) for bias in local.biases],
+        input_low=FLOATS.encode(local.input_low),
+        input_high=FLOATS.encode(local.input_high),
+        target_low=FLOATS.encode(local.target_low),
+        target_high=FLOATS.encode(local.target_high),
+        observes=local.observes,
+        max_ahead=local.max_ahead or 0,
+    )
+
+
+def local_inverse_dynamics(message: pb.InverseDynamicsWeights) -> LocalInverseDynamics:
+    """The NumPy inverse dynamics an ``InverseDynamicsWeights`` message carries; ``ValueError`` where its layers
+    do not chain."""
+    return LocalInverseDynamics(
+        weights=tuple(from_tensor(weight) for weight in message.weights),
+        biases=tuple(from_tensor(bias) for bias in message.biases),
+        input_low=np.asarray(message.input_low, dtype=np.float64),
+        input_high=np.asarray(message.input_high, dtype=np.float64),
+        target_low=np.asarray(message.target_low, dtype=np.float64),
+        target_high=np.asarray(message.target_high, dtype=np.float64),
+        observes=message.observes,
+        max_ahead=message.max_ahead or None,
+        model=message.model,
+        version=message.version,
+    )

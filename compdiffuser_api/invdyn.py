@@ -49,7 +49,9 @@ def gelu(x: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class LocalInverseDynamics:
-    """Weights (out, in) and biases (out,) of each layer, and the min-max bounds of the input and the target."""
+    """Weights (out, in) and biases (out,) of each layer, and the min-max bounds of the input and the target.
+    ``model`` and ``version`` say whose weights these are, so that a controller can tell when a reload served
+    a newer version (``GetModel``) and fetch again."""
 
     weights: tuple[np.ndarray, ...]
     biases: tuple[np.ndarray, ...]
@@ -59,6 +61,32 @@ class LocalInverseDynamics:
     target_high: np.ndarray
     observes: str  # "state" or "observation": what a row of ``act``'s first argument is
     max_ahead: int | None  # targets up to this many env steps ahead (None: one planner frame)
+    model: str = ""
+    version: str = ""
+
+    def __post_init__(self):
+        """Refuse layers that do not chain (from a corrupted message, say) here rather than at the first ``act``."""
+        width = self.input_dim + self.target_dim
+        if not self.weights or len(self.weights) != len(self.biases):
+            raise ValueError(
+                f"layers: expected as many biases as weights (at least one), got {len(self.weights)} "
+                f"weights and {len(self.biases)} biases"
+            )
+        for index, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if weight.ndim != 2 or weight.shape[1] != width or bias.shape != weight.shape[:1]:
+                raise ValueError(
+                    f"layer {index}: expected weights (out, {width}) and biases (out,), got {weight.shape} and "
+                    f"{bias.shape}"
+                )
+            width = weight.shape[0]
+        for side in ("input", "target"):
+            low, high = getattr(self, f"{side}_low"), getattr(self, f"{side}_high")
+            if np.shape(low) != np.shape(high) or not np.all(np.greater(high, low)):
+                raise ValueError(f"{side}_low, {side}_high: expected equal lengths and high > low, got {low}, {high}")
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.biases[-1])
 
     @property
     def input_dim(self) -> int:

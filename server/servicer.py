@@ -11,7 +11,14 @@ import grpc
 from compdiffuser.errors import PlanArgumentError
 from compdiffuser.model_info import describe
 from compdiffuser.planner import Caps
-from compdiffuser_api.convert import from_tensor, model_info_message, plan_options, plan_response, to_tensor
+from compdiffuser_api.convert import (
+    from_tensor,
+    inverse_dynamics_message,
+    model_info_message,
+    plan_options,
+    plan_response,
+    to_tensor,
+)
 from compdiffuser_api.v1 import planner_pb2 as pb
 from compdiffuser_api.v1 import planner_pb2_grpc
 from server.batching import Batcher, PendingPlan
@@ -170,6 +177,17 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
             return model_info(self.repository.get(request.model, request.version), self.settings)
         except Exception as error:
             self._fail(context, error, self._request_id(context), "GetModel")
+
+    def GetInverseDynamics(
+        self, request: pb.GetModelRequest, context: grpc.ServicerContext
+    ) -> pb.InverseDynamicsWeights:
+        """The served version's inverse dynamics as weights (``Planner.local_inverse_dynamics``), for a controller that
+        computes Act's actions itself."""
+        try:
+            planner = self.repository.get(request.model, request.version).planner
+            return inverse_dynamics_message(planner.local_inverse_dynamics())
+        except Exception as error:
+            self._fail(context, error, self._request_id(context), "GetInverseDynamics")
 
     def ReloadModels(self, request: pb.ReloadModelsRequest, context: grpc.ServicerContext) -> pb.ReloadModelsResponse:
         if not self.settings.reload_rpc:

@@ -5,6 +5,7 @@ import shutil
 
 import pytest
 from conftest import build_model_dir
+from test_grid_routes import direct_default_model
 
 from bench import (
     batched_episodes,
@@ -96,6 +97,16 @@ def test_plan_latency_runs_only_the_sections_asked_for(tmp_path, capsys):
     tiny = json.loads(out.read_text())["models"]["tiny"]
     assert "map_aware" in tiny
     assert not tiny["chunks"] and "shortcuts" not in tiny and "utilisation" not in tiny
+
+
+def test_plan_latency_sweeps_sampling_on_a_model_whose_default_route_is_direct(tmp_path):
+    """The candidates × steps grid asks for plain composition: a direct default samples nothing and refuses both."""
+    out = tmp_path / "latency.json"
+    args = ["--models", str(direct_default_model(tmp_path)), "--repeats", "1", "--sections", "sweeps", "--chunks", "1"]
+    assert (
+        plan_latency.main([*args, "--candidates", "1", "2", "--steps", "2", "--no-reference", "--json", str(out)]) == 0
+    )
+    assert set(json.loads(out.read_text())["models"]["tiny"]["grid"]) == {"1x2", "2x2"}
 
 
 @pytest.mark.parametrize("bench", ["service_overhead", "throughput"])

@@ -149,6 +149,30 @@ class ActResponse(_message.Message):
     version: str
     def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., model: _Optional[str] = ..., version: _Optional[str] = ...) -> None: ...
 
+class InverseDynamicsWeights(_message.Message):
+    __slots__ = ("model", "version", "weights", "biases", "input_low", "input_high", "target_low", "target_high", "observes", "max_ahead")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    WEIGHTS_FIELD_NUMBER: _ClassVar[int]
+    BIASES_FIELD_NUMBER: _ClassVar[int]
+    INPUT_LOW_FIELD_NUMBER: _ClassVar[int]
+    INPUT_HIGH_FIELD_NUMBER: _ClassVar[int]
+    TARGET_LOW_FIELD_NUMBER: _ClassVar[int]
+    TARGET_HIGH_FIELD_NUMBER: _ClassVar[int]
+    OBSERVES_FIELD_NUMBER: _ClassVar[int]
+    MAX_AHEAD_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    version: str
+    weights: _containers.RepeatedCompositeFieldContainer[Tensor]
+    biases: _containers.RepeatedCompositeFieldContainer[Tensor]
+    input_low: _containers.RepeatedScalarFieldContainer[float]
+    input_high: _containers.RepeatedScalarFieldContainer[float]
+    target_low: _containers.RepeatedScalarFieldContainer[float]
+    target_high: _containers.RepeatedScalarFieldContainer[float]
+    observes: str
+    max_ahead: int
+    def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ..., weights: _Optional[_Iterable[_Union[Tensor, _Mapping]]] = ..., biases: _Optional[_Iterable[_Union[Tensor, _Mapping]]] = ..., input_low: _Optional[_Iterable[float]] = ..., input_high: _Optional[_Iterable[float]] = ..., target_low: _Optional[_Iterable[float]] = ..., target_high: _Optional[_Iterable[float]] = ..., observes: _Optional[str] = ..., max_ahead: _Optional[int] = ...) -> None: ...
+
 class ListModelsRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...

@@ -60,6 +60,11 @@ class PlannerStub:
                 request_serializer=compdiffuser_dot_v1_dot_planner__pb2.ActRequest.SerializeToString,
                 response_deserializer=compdiffuser_dot_v1_dot_planner__pb2.ActResponse.FromString,
                 _registered_method=True)
+        self.GetInverseDynamics = channel.unary_unary(
+                '/compdiffuser.v1.Planner/GetInverseDynamics',
+                request_serializer=compdiffuser_dot_v1_dot_planner__pb2.GetModelRequest.SerializeToString,
+                response_deserializer=compdiffuser_dot_v1_dot_planner__pb2.InverseDynamicsWeights.FromString,
+                _registered_method=True)
 
 
 class PlannerServicer:
@@ -103,6 +108,15 @@ class PlannerServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def GetInverseDynamics(self, request, context):
+        """The served version's inverse dynamics as weights, for a controller that would rather compute Act's actions
+        on its own thread (client: PlannerClient.inverse_dynamics(), NumPy only); `version`, if given, must be the
+        served one. The same actions as Act to float32 rounding.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_PlannerServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -130,6 +144,11 @@ def add_PlannerServicer_to_server(servicer, server):
                     servicer.Act,
                     request_deserializer=compdiffuser_dot_v1_dot_planner__pb2.ActRequest.FromString,
                     response_serializer=compdiffuser_dot_v1_dot_planner__pb2.ActResponse.SerializeToString,
+            ),
+            'GetInverseDynamics': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetInverseDynamics,
+                    request_deserializer=compdiffuser_dot_v1_dot_planner__pb2.GetModelRequest.FromString,
+                    response_serializer=compdiffuser_dot_v1_dot_planner__pb2.InverseDynamicsWeights.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -267,6 +286,33 @@ class Planner:
             '/compdiffuser.v1.Planner/Act',
             compdiffuser_dot_v1_dot_planner__pb2.ActRequest.SerializeToString,
             compdiffuser_dot_v1_dot_planner__pb2.ActResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetInverseDynamics(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/compdiffuser.v1.Planner/GetInverseDynamics',
+            compdiffuser_dot_v1_dot_planner__pb2.GetModelRequest.SerializeToString,
+            compdiffuser_dot_v1_dot_planner__pb2.InverseDynamicsWeights.FromString,
             options,
             channel_credentials,
             insecure,
