@@ -26,6 +26,8 @@ import numpy as np
 
 from compdiffuser import ant_episodes, antmaze
 from compdiffuser import data as datasets
+from compdiffuser.envs import get_env
+from compdiffuser.envs.antmaze import ANT_MAZE
 
 FOLLOWED_WITHIN = 1.0  # units: an episode "followed" its recording if it ends this close to the recorded end
 
@@ -112,8 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     planner = Planner.load(args.model)
     data = planner.manifest.data
-    if data.env != "antmaze":
-        parser.error(f"--model: expected an antmaze model, got env {data.env!r}")
+    if get_env(data.env) is not ANT_MAZE:
+        parser.error(f"--model: expected a model of the ant's env family, got env {data.env!r}")
     dataset = args.dataset or antmaze.default_dataset_path(data.maze, data.seed)
     path = dataset.with_name(dataset.stem + "-val.npz")  # OGBench's layout: the validation episodes beside
     validation = datasets.load(path)

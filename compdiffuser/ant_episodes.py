@@ -107,91 +107,86 @@ def run_episode(
         observation, goal_observation = reset_task(env, maze, task_id, seed)
         start, goal = state_of(observation), state_of(goal_observation)
         record = PlanRecord(planner, goal, options, seed, replan)
-        return _drive(
-            env.unwrapped,
-            planner,
-            maze,
-            task_id,
-            seed,
-            observation,
-            start,
-            goal,
-            record,
-            replan,
-            tracking,
-            max_steps,
-            options,
-            state_of,
-        )
+        episode = _AntEpisode(planner, record, replan, tracking, options, state_of, start, observation)
+        return episode.drive(env.unwrapped, max_steps).result(maze, task_id, seed, goal)
     finally:
         if own_env:
             env.close()
 
 
-def _drive(
-    unwrapped,
-    planner,
-    maze,
-    task_id,
-    seed,
-    observation,
-    start,
-    goal,
-    record,
-    replan,
-    tracking,
-    max_steps,
-    options,
-    state_of,
-) -> AntEpisodeResult:
-    """The closed loop: track the plan with the inverse dynamics, replan on drift or overtime."""
-    fused, _, _, chunks_used = record.make(0, start, options.num_chunks)  # one xy per env step
-    plan_step, plan_length, progress, arc = 0, len(fused), 0, arc_length(fused)
-    xy, path, heights = start, [start], [float(observation[2])]
-    previous_target = fused[0]
-    success_step: int | None = None
-    steps = 0
-    for step in range(max_steps):
-        if step > 0 and len(record.plans) - 1 < replan.max_replans:
-            drifted = np.linalg.norm(xy - previous_target) > replan.distance_threshold
-            overdue = (step - plan_step - replan.overtime) > plan_length
-            if drifted or overdue:
-                done = max(0, step - plan_step - replan.waypoint_discount) / plan_length
-                chunks = options.num_chunks if record.routed else max(1, math.ceil((1 - done) * chunks_used))
-                fused, _, _, chunks_used = record.make(step, xy, chunks)
-                plan_step, plan_length, progress, arc = step, len(fused), 0, arc_length(fused)
-        progress = progress_along(fused, xy, progress, tracking.search)
-        target = tracking.target(fused, arc, progress)
-        action = np.asarray(planner.act(observation, target), dtype=np.float64).reshape(-1)
-        observation, _, _, _, info = unwrapped.step(np.clip(action, -1.0, 1.0))
-        observation = np.asarray(observation, dtype=np.float64)
-        xy = state_of(observation)
-        path.append(xy)
-        heights.append(float(observation[2]))
-        previous_target = target
-        steps = step + 1
-        if success_step is None and info["success"]:
-            success_step = steps
-        if success_step is not None and steps >= success_step + STEPS_AFTER_SUCCESS:
-            break
-    path_array, height_array = np.stack(path), np.asarray(heights)
-    recent = path_array[-STUCK_STEPS:]
-    moved = float(np.linalg.norm(recent[-1] - recent[0])) if len(recent) > 1 else 0.0
-    return AntEpisodeResult(
-        maze=maze,
-        task_id=task_id,
-        seed=seed,
-        success=success_step is not None,
-        success_step=success_step,
-        steps=steps,
-        start=start,
-        goal=goal,
-        path=path_array,
-        plans=record.plans,
-        plan_seconds=record.seconds,
-        plan_waypoints=record.waypoints,
-        settings={**record.settings, "aim": tracking.distance},
-        heights=height_array,
-        fell=bool(np.any(height_array < FALLEN_HEIGHT)),
-        stuck=success_step is None and len(recent) >= STUCK_STEPS and moved < STUCK_DISTANCE,
-    )
+class _AntEpisode:
+    """One episode's closed loop: the current plan (one xy per env step), the ant's progress along it, the
+    replanning rule, and what the result keeps."""
+
+    def __init__(self, planner, record, replan, tracking, options, state_of, start, observation):
+        self.planner, self.record, self.replan, self.tracking = planner, record, replan, tracking
+        self.options, self.state_of = options, state_of
+        self.xy, self.observation = start, observation
+        self.path, self.heights = [start], [float(observation[2])]
+        self.success_step: int | None = None
+        self.steps = 0
+        self._adopt(0, record.make(0, start, options.num_chunks))
+        self.previous_target = self.plan[0]
+
+    def _adopt(self, step: int, made) -> None:
+        self.plan, _, _, self.chunks_used = made  # the plan densified to one xy per env step; no actions used
+        self.plan_step, self.plan_length, self.progress = step, len(self.plan), 0
+        self.arc = arc_length(self.plan)
+
+    def _maybe_replan(self, step: int) -> None:
+        """The reference's ``ada_dist`` rule: replan from here on drift or overtime, with fewer chunks as the
+        plan is used up (a route plan keeps its chunks per segment: its route is recomputed from here)."""
+        replan = self.replan
+        if step == 0 or len(self.record.plans) - 1 >= replan.max_replans:
+            return
+        drifted = np.linalg.norm(self.xy - self.previous_target) > replan.distance_threshold
+        overdue = (step - self.plan_step - replan.overtime) > self.plan_length
+        if drifted or overdue:
+            done = max(0, step - self.plan_step - replan.waypoint_discount) / self.plan_length
+            chunks = self.options.num_chunks
+            if not self.record.routed:
+                chunks = max(1, math.ceil((1 - done) * self.chunks_used))
+            self._adopt(step, self.record.make(step, self.xy, chunks))
+
+    def drive(self, unwrapped, max_steps: int) -> _AntEpisode:
+        for step in range(max_steps):
+            self._maybe_replan(step)
+            self.progress = progress_along(self.plan, self.xy, self.progress, self.tracking.search)
+            target = self.tracking.target(self.plan, self.arc, self.progress)
+            action = np.asarray(self.planner.act(self.observation, target), dtype=np.float64).reshape(-1)
+            observation, _, _, _, info = unwrapped.step(np.clip(action, -1.0, 1.0))
+            self.observation = np.asarray(observation, dtype=np.float64)
+            self.xy = self.state_of(self.observation)
+            self.path.append(self.xy)
+            self.heights.append(float(self.observation[2]))
+            self.previous_target = target
+            self.steps = step + 1
+            if self.success_step is None and info["success"]:
+                self.success_step = self.steps
+            if self.success_step is not None and self.steps >= self.success_step + STEPS_AFTER_SUCCESS:
+                break
+        return self
+
+    def result(self, maze: str, task_id: int, seed: int, goal: np.ndarray) -> AntEpisodeResult:
+        path, heights = np.stack(self.path), np.asarray(self.heights)
+        recent = path[-STUCK_STEPS:]
+        moved = float(np.linalg.norm(recent[-1] - recent[0])) if len(recent) > 1 else 0.0
+        record = self.record
+        return AntEpisodeResult(
+            maze=maze,
+            task_id=task_id,
+            seed=seed,
+            success=self.success_step is not None,
+            success_step=self.success_step,
+            steps=self.steps,
+            start=path[0],
+            goal=goal,
+            path=path,
+            plans=record.plans,
+            plan_seconds=record.seconds,
+            plan_waypoints=record.waypoints,
+            settings={**record.settings, "aim": self.tracking.distance},
+            heights=heights,
+            fell=bool(np.any(heights < FALLEN_HEIGHT)),
+            stuck=self.success_step is None and len(recent) >= STUCK_STEPS and moved < STUCK_DISTANCE,
+        )
