@@ -451,7 +451,9 @@ class Trainer:
             + f"- geometry: chunk {cfg.geometry.horizon} frames, overlap {cfg.geometry.overlap}, "
             f"stride {cfg.geometry.stride} env steps per frame\n"
             f"- planner: {count_parameters(self.ema):,} parameters, {self.planner_step:,} steps × batch "
-            f"{cfg.planner.batch_size}, {self.seconds['planner'] / 60:.1f} min\n"
+            f"{cfg.planner.batch_size}, {self.seconds['planner'] / 60:.1f} min"
+            + ("" if cfg.planner.init_from is None else f", started from the planner of `{cfg.planner.init_from}`")
+            + "\n"
             f"- inverse dynamics: {count_parameters(self.invdyn):,} parameters, {self.invdyn_step:,} steps × batch "
             f"{cfg.invdyn.batch_size}, {self.seconds['invdyn'] / 60:.1f} min\n"
             f"- total training time {hours:.2f} h on {' then '.join(dict.fromkeys(self.hardware))}; "
