@@ -75,24 +75,28 @@ class PlayRecipe:
 
 
 SEEDED_ENV_ID = "compdiffuser/cube-single-v0"
+# Our registration of each of OGBench's cube envs used here: its id and OGBench's max_episode_steps.
+SEEDED_ENVS = {"single": (SEEDED_ENV_ID, 200), "double": ("compdiffuser/cube-double-v0", 500)}
 
 
-def _register_seeded_env() -> None:
-    """Register OGBench's cube-single env with one fix: a single, seedable action space.
+def _register_seeded_env(env_type: str = "single") -> str:
+    """Register OGBench's cube env of ``env_type`` with one fix: a single, seedable action space; its id.
 
     OGBench's ``ManipSpaceEnv.action_space`` builds a new ``Box`` on every access, so
     ``env.action_space.seed(s)`` is lost, and the two random settling actions of a task reset (which move
     the arm of the goal observation) come from OS entropy: the same reset seed gave different goals. The
     subclass keeps one ``Box`` per env; everything else is OGBench's ``CubeEnv`` with its registered
-    settings (``env_type='single'``, 200 steps)."""
+    settings (``env_type``, and its episode length: 200 steps for one cube, 500 for two)."""
     import gymnasium
 
-    if SEEDED_ENV_ID in gymnasium.registry:
-        return
-    gymnasium.register(id=SEEDED_ENV_ID, entry_point=_seeded_cube_env, max_episode_steps=200)
+    env_id, steps = SEEDED_ENVS[env_type]
+    if env_id not in gymnasium.registry:
+        entry = functools.partial(_seeded_cube_env, env_type)
+        gymnasium.register(id=env_id, entry_point=entry, max_episode_steps=steps)
+    return env_id
 
 
-def _seeded_cube_env(**kwargs):
+def _seeded_cube_env(env_type: str, **kwargs):
     import gymnasium
     from ogbench.manipspace.envs.cube_env import CubeEnv
 
@@ -107,24 +111,25 @@ def _seeded_cube_env(**kwargs):
                 self.__dict__["_one_action_space"] = space
             return space
 
-    return SeededCubeEnv(env_type="single", **kwargs)
+    return SeededCubeEnv(env_type=env_type, **kwargs)
 
 
-def make_env(*, mode: str = "task", max_episode_steps: int | None = None, **kwargs):
-    """Build OGBench's cube-single env (``cube-single-v0``; ``mode='data_collection'`` for play data,
-    ``'task'`` for its five evaluation tasks) with a seedable action space (``_register_seeded_env``)."""
+def make_env(*, mode: str = "task", max_episode_steps: int | None = None, env_type: str = "single", **kwargs):
+    """Build OGBench's cube env (``cube-single-v0``, or ``cube-double-v0`` with ``env_type='double'``;
+    ``mode='data_collection'`` for play data, ``'task'`` for its five evaluation tasks) with a seedable
+    action space (``_register_seeded_env``)."""
     import gymnasium
 
     with warnings.catch_warnings():  # glfw complains that there is no display; states need none
         warnings.simplefilter("ignore")
         import ogbench.manipspace  # noqa: F401  (the env's module and its assets)
-    _register_seeded_env()
+    env_id = _register_seeded_env(env_type)
     options = {"terminate_at_goal": False, "mode": mode, **kwargs}
     if max_episode_steps is not None:
         options["max_episode_steps"] = max_episode_steps
     with warnings.catch_warnings():  # gymnasium's passive checker warns about float32 bounds
         warnings.simplefilter("ignore")
-        return gymnasium.make(SEEDED_ENV_ID, **options)
+        return gymnasium.make(env_id, **options)
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -132,18 +137,25 @@ def episode_seed(seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
 
 
-def play_episode(env, oracle, seed: int, steps: int) -> dict[str, np.ndarray]:
-    """One play episode of ``steps`` rows with OGBench's keys (the last row is the terminal)."""
+def play_episode(
+    env, oracle, seed: int, steps: int, p_stack_range: tuple[float, float] | None = None
+) -> dict[str, np.ndarray]:
+    """One play episode of ``steps`` rows with OGBench's keys (the last row is the terminal).
+
+    ``p_stack_range``: with several cubes, the episode draws its chance of stacking a cube on another
+    (OGBench: U(0, 0.25) for two) from NumPy's global RNG after the reset, in OGBench's order; None (one cube)
+    draws nothing and never stacks."""
     rows: dict[str, list] = {key: [] for key in DATASET_KEYS}
     with seeded_global_numpy(seed):  # the oracle's plan noise is drawn from NumPy's global RNG
         env.action_space.seed(seed)  # random actions, where a reset draws them (task resets do; see make_env)
         ob, info = env.reset(seed=seed)
+        p_stack = 0.0 if p_stack_range is None else np.random.uniform(*p_stack_range)
         oracle.reset(ob, info)
         for step in range(steps):
             action = np.clip(np.asarray(oracle.select_action(ob, info), dtype=np.float64), -1.0, 1.0)
             next_ob, _, _, _, info = env.step(action)
-            if oracle.done:  # the oracle placed the cube: a new random target (OGBench: p_stack = 0 for one cube)
-                target_ob, target_info = env.unwrapped.set_new_target(p_stack=0.0)
+            if oracle.done:  # the oracle placed its cube: a new target (a stack with chance p_stack)
+                target_ob, target_info = env.unwrapped.set_new_target(p_stack=p_stack)
                 oracle.reset(target_ob, target_info)
             rows["observations"].append(ob)
             rows["actions"].append(action)

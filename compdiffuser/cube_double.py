@@ -30,7 +30,6 @@ import dataclasses
 import functools
 import sys
 import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,7 +37,6 @@ import numpy as np
 
 from compdiffuser import cube, sharding
 from compdiffuser.data import DATASET_KEYS, load, split_episodes
-from compdiffuser.mazes import seeded_global_numpy
 
 ENV_ID = "cube-double-v0"
 CUBES = 2
@@ -94,83 +92,13 @@ class PlayRecipe(cube.PlayRecipe):
     p_stack_high: float = P_STACK_RANGE[1]
 
 
-SEEDED_ENV_ID = "compdiffuser/cube-double-v0"
-
-
-def _register_seeded_env() -> None:
-    """Register OGBench's cube-double env with cube-single's fix (``cube._register_seeded_env``): one
-    seedable action space, so a task reset's two random settling actions follow the reset seed. Play data
-    draws none (a ``data_collection`` reset samples no action); the tasks do. Everything else is OGBench's
-    ``CubeEnv`` with its registered settings (``env_type='double'``, 500 steps)."""
-    import gymnasium
-
-    if SEEDED_ENV_ID in gymnasium.registry:
-        return
-    gymnasium.register(id=SEEDED_ENV_ID, entry_point=_seeded_cube_double_env, max_episode_steps=TASK_STEPS)
-
-
-def _seeded_cube_double_env(**kwargs):
-    import gymnasium
-    from ogbench.manipspace.envs.cube_env import CubeEnv
-
-    class SeededCubeDoubleEnv(CubeEnv):
-        @property
-        def action_space(self):
-            space = self.__dict__.get("_one_action_space")
-            if space is None:
-                with warnings.catch_warnings():  # the float64 bounds become float32, as OGBench's do
-                    warnings.simplefilter("ignore")
-                    space = gymnasium.spaces.Box(low=-np.ones(5), high=np.ones(5), shape=(5,), dtype=np.float32)
-                self.__dict__["_one_action_space"] = space
-            return space
-
-    return SeededCubeDoubleEnv(env_type="double", **kwargs)
-
-
 def make_env(*, mode: str = "task", max_episode_steps: int | None = None, **kwargs):
-    """Build OGBench's cube-double env (``cube-double-v0``; ``mode='data_collection'`` for play data,
-    ``'task'`` for its five evaluation tasks) with a seedable action space (``_register_seeded_env``)."""
-    import gymnasium
-
-    with warnings.catch_warnings():  # glfw complains that there is no display; states need none
-        warnings.simplefilter("ignore")
-        import ogbench.manipspace  # noqa: F401  (the env's module and its assets)
-    _register_seeded_env()
-    options = {"terminate_at_goal": False, "mode": mode, **kwargs}
-    if max_episode_steps is not None:
-        options["max_episode_steps"] = max_episode_steps
-    with warnings.catch_warnings():  # gymnasium's passive checker warns about float32 bounds
-        warnings.simplefilter("ignore")
-        return gymnasium.make(SEEDED_ENV_ID, **options)
+    """OGBench's cube-double env (``cube-double-v0``) with cube-single's seedable action space
+    (``cube.make_env``: a task reset's two random settling actions then follow the reset seed)."""
+    return cube.make_env(mode=mode, max_episode_steps=max_episode_steps, env_type="double", **kwargs)
 
 
 episode_seed = cube.episode_seed  # the same (seed, episode) -> reset seed function as cube-single's
-
-
-def play_episode(env, oracle, seed: int, steps: int, recipe: PlayRecipe = PlayRecipe()) -> dict[str, np.ndarray]:
-    """One play episode of ``steps`` rows with OGBench's keys (the last row is the terminal).
-
-    The draws come in OGBench's order: the reset (env RNG: arm pose, both cubes, the first target), then
-    the episode's ``p_stack`` (global RNG), then the oracle's plan noise (global RNG)."""
-    rows: dict[str, list] = {key: [] for key in DATASET_KEYS}
-    with seeded_global_numpy(seed):
-        env.action_space.seed(seed)  # no draw in data_collection, but kept seeded as cube-single's is
-        ob, info = env.reset(seed=seed)
-        p_stack = np.random.uniform(recipe.p_stack_low, recipe.p_stack_high)
-        oracle.reset(ob, info)
-        for step in range(steps):
-            action = np.clip(np.asarray(oracle.select_action(ob, info), dtype=np.float64), -1.0, 1.0)
-            next_ob, _, _, _, info = env.step(action)
-            if oracle.done:  # the oracle placed its cube: a new target cube and target (maybe a stack)
-                target_ob, target_info = env.unwrapped.set_new_target(p_stack=p_stack)
-                oracle.reset(target_ob, target_info)
-            rows["observations"].append(ob)
-            rows["actions"].append(action)
-            rows["terminals"].append(step == steps - 1)
-            rows["qpos"].append(info["prev_qpos"])
-            rows["qvel"].append(info["prev_qvel"])
-            ob = next_ob
-    return {k: np.asarray(v, dtype=bool if k == "terminals" else np.float32) for k, v in rows.items()}
 
 
 def generate_episodes(seed: int, episodes: range, recipe: PlayRecipe = PlayRecipe()) -> dict[str, np.ndarray]:
@@ -179,7 +107,8 @@ def generate_episodes(seed: int, episodes: range, recipe: PlayRecipe = PlayRecip
 
     env = make_env(mode="data_collection", max_episode_steps=recipe.episode_steps)
     oracle = CubePlanOracle(env=env, noise=recipe.noise, noise_smoothing=recipe.noise_smoothing)
-    parts = [play_episode(env, oracle, episode_seed(seed, e), recipe.episode_steps, recipe) for e in episodes]
+    stack = (recipe.p_stack_low, recipe.p_stack_high)
+    parts = [cube.play_episode(env, oracle, episode_seed(seed, e), recipe.episode_steps, stack) for e in episodes]
     env.close()
     return {k: np.concatenate([p[k] for p in parts]) for k in DATASET_KEYS}
 
