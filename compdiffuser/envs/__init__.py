@@ -212,6 +212,29 @@ def planned_part(data: DataFacts, observations: list[np.ndarray]) -> list[np.nda
     return [episode[:, indices] for episode in observations]
 
 
+def check_observed_part(env: Env, data: Any, extra: dict | None = None) -> None:
+    """Refuse a manifest's ``data`` of a family whose planned state is named fields of its observation (the
+    cube's, the ant's): ``state_fields``, ``state_indices`` and ``observation_dim`` (and any ``extra`` facts the
+    family needs, e.g. its maze) must be given, the indices must be the fields' (``env.state_indices``) and lie
+    within the observation."""
+    given = {**(extra or {}), "state_indices": data.state_indices, "state_fields": data.state_fields}
+    given["observation_dim"] = data.observation_dim
+    if any(value is None for value in given.values()):
+        raise ValueError(
+            f"data: expected {', '.join(given)} for env {env.name!r} (its state is part of the observation), "
+            f"got {given}"
+        )
+    expected = env.state_indices(data.state_fields)
+    if expected != data.state_indices:
+        raise ValueError(
+            f"data.state_indices: expected {expected} (the indices of state_fields {data.state_fields}), got "
+            f"{data.state_indices}"
+        )
+    if not all(0 <= i < data.observation_dim for i in data.state_indices):
+        below = data.observation_dim
+        raise ValueError(f"data.state_indices: expected indices below {below}, got {data.state_indices}")
+
+
 def choose_control(env: Env, control: str | None) -> str:
     """``control``, or the family's default where None; ``ValueError`` for one its episodes cannot act with."""
     control = control or env.default_control

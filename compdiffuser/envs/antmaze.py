@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from compdiffuser import ant_episodes, antmaze
-from compdiffuser.envs import DataFacts, choose_control, observed_state, register
+from compdiffuser.envs import DataFacts, check_observed_part, choose_control, observed_state, register
 from compdiffuser.envs.pointmaze import MazeFamily
 
 
@@ -54,18 +54,7 @@ class AntMaze(MazeFamily):
         antmaze.state_indices(data.state)  # names every unknown field
 
     def check_data(self, data: Any) -> None:
-        given = {"maze": data.maze, "state_fields": data.state_fields, "state_indices": data.state_indices}
-        given["observation_dim"] = data.observation_dim
-        if any(value is None for value in given.values()):
-            raise ValueError(
-                f"data: expected maze, state_fields, state_indices and observation_dim for env "
-                f"{self.name!r}, got {given}"
-            )
-        if antmaze.state_indices(data.state_fields) != data.state_indices:
-            raise ValueError(
-                f"data.state_indices: expected {antmaze.state_indices(data.state_fields)} (the indices of "
-                f"state_fields {data.state_fields}), got {data.state_indices}"
-            )
+        check_observed_part(self, data, {"maze": data.maze})
         if data.observation_dim != antmaze.OBSERVATION_DIM:
             raise ValueError(f"data.observation_dim: expected {antmaze.OBSERVATION_DIM}, got {data.observation_dim}")
 

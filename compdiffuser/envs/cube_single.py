@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from compdiffuser import cube, cube_episodes
-from compdiffuser.envs import DataFacts, choose_control, observed_state, planned_part, register
+from compdiffuser.envs import DataFacts, check_observed_part, choose_control, observed_state, planned_part, register
 from compdiffuser.manip_routes import ManipulationGraph, ManipulationSpec, build_manipulation_graph
 from compdiffuser.routes import GraphSpec
 
@@ -58,21 +58,7 @@ class CubeSingle:
         cube.state_indices(data.state)  # names every unknown field
 
     def check_data(self, data: Any) -> None:
-        given = {"state_indices": data.state_indices, "state_fields": data.state_fields}
-        given["observation_dim"] = data.observation_dim
-        if any(value is None for value in given.values()):
-            raise ValueError(
-                f"data: expected state_indices, state_fields and observation_dim for env {self.name!r} (its state is "
-                f"part of the observation), got {given}"
-            )
-        if cube.state_indices(data.state_fields) != data.state_indices:
-            raise ValueError(
-                f"data.state_indices: expected {cube.state_indices(data.state_fields)} (the indices of state_fields "
-                f"{data.state_fields}), got {data.state_indices}"
-            )
-        if not all(0 <= i < data.observation_dim for i in data.state_indices):
-            below = data.observation_dim
-            raise ValueError(f"data.state_indices: expected indices below {below}, got {data.state_indices}")
+        check_observed_part(self, data)
 
     def state_indices(self, fields: Sequence[str]) -> list[int]:
         return cube.state_indices(fields)
