@@ -75,6 +75,7 @@ class ModelFacts:
     state_indices: tuple[int, ...] = ()  # observation indices of the planned state (empty: all of it)
     state_fields: tuple[str, ...] = ()
     default_route: str = "off"
+    act_aim: float | None = None  # the aim the model was evaluated at (ModelInfo.act_aim), for an ant's closed loop
 
     @classmethod
     def of(cls, planner) -> ModelFacts:
@@ -90,7 +91,7 @@ class ModelFacts:
     def of_model(cls, info: ModelInfo) -> ModelFacts:
         """From a model's ``ModelInfo``, in process or decoded from the wire."""
         fields = (info.name, info.version, info.maze, info.env, info.state_indices, info.state_fields)
-        return cls(*fields, info.default_route.value)
+        return cls(*fields, info.default_route.value, info.act_aim or None)
 
     @property
     def family(self) -> Env:
@@ -265,7 +266,7 @@ def run_model_episode(
     """One episode on the model's env with its family's runner (``control``: the family's default when None;
     ``replan``: the family's default for the route in effect)."""
     routed = Route(getattr(options, "route", None) or facts.default_route) != Route.OFF
-    control, default_replan = facts.family.episode_settings(facts, control, routed)
+    control, default_replan = facts.family.episode_settings(facts, control, routed, aim=facts.act_aim)
     replan = default_replan if replan is None else replan
     return facts.family.run_episode(planner, facts, task, seed, options, control=control, replan=replan, env=env)
 
@@ -453,8 +454,9 @@ def _parser() -> argparse.ArgumentParser:
         "--aim",
         type=float,
         default=None,
-        help=f"ant: how far along the plan (units of path) the inverse dynamics is aimed every step (default "
-        f"{AntReplan.aim:g}; further walks faster and cuts corners closer)",
+        help="ant: how far along the plan (units of path) the inverse dynamics is aimed every step (default: the "
+        f"model's act_aim where its manifest sets one, else {AntReplan.aim:g}; further walks faster and cuts corners "
+        "closer)",
     )
     parser.add_argument("--tasks", type=int, nargs="+", default=None, help="task ids (default: all five)")
     parser.add_argument(
@@ -616,7 +618,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--batch-episodes: not for {facts.env} models (their episodes do not run in lockstep)")
     try:
         args.control, replan = facts.family.episode_settings(
-            facts, args.control, args.route != "off", args.replan_every, args.max_replans, args.replan_drift, args.aim
+            facts,
+            args.control,
+            args.route != "off",
+            args.replan_every,
+            args.max_replans,
+            args.replan_drift,
+            facts.act_aim if args.aim is None else args.aim,
         )
     except ValueError as error:
         parser.error(str(error))  # a flag or a model the family's episodes cannot take

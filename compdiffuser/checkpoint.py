@@ -93,6 +93,12 @@ class PlanningDefaults(BaseModel):
         70.0, gt=0.0, description="route cost (env steps) between waypoints, per chunk of a segment"
     )
     route_speed: float = Field(0.15, gt=0.0, description="route plans are re-timed to this speed (units per env step)")
+    act_aim: float | None = Field(
+        None,
+        gt=0.0,
+        description="how far along a plan (units of path length) a closed-loop controller aims the inverse "
+        "dynamics' target, where it takes one ahead (invdyn.max_ahead); unset: the controller's default",
+    )
 
 
 class DataInfo(BaseModel):
@@ -163,6 +169,11 @@ class Manifest(BaseModel):
             raise ValueError(
                 f"observation_normalizer: expected {self.data.observation_dim if observes else 'none'} bounds per "
                 f"side where invdyn.observes is {self.invdyn.observes!r}, got {self.observation_normalizer}"
+            )
+        if self.planning.act_aim is not None and self.invdyn.max_ahead is None:
+            raise ValueError(
+                f"planning.act_aim: only for an inverse dynamics that takes a target ahead (invdyn.max_ahead), "
+                f"got {self.planning.act_aim} with max_ahead unset"
             )
         if self.data.state_indices is not None and len(self.data.state_indices) != self.state_dim:
             raise ValueError(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -63,6 +64,33 @@ class PhaseConfig(_Strict):
     learning_rate: float = Field(2e-4, gt=0)
     checkpoint_every: int = Field(1000, ge=1)
     log_every: int = Field(100, ge=1)
+    decay_from: int | None = Field(
+        None,
+        ge=0,
+        description="the step from which the learning rate falls along a half cosine to final_learning_rate at "
+        "the last step; unset: constant",
+    )
+    final_learning_rate: float = Field(0.0, ge=0)
+
+    @model_validator(mode="after")
+    def _decay_within_steps(self) -> PhaseConfig:
+        if self.decay_from is not None and self.decay_from >= self.steps:
+            raise ValueError(f"decay_from: expected a step below steps ({self.steps}), got {self.decay_from}")
+        if self.decay_from is not None and self.final_learning_rate > self.learning_rate:
+            raise ValueError(
+                f"final_learning_rate: expected at most learning_rate ({self.learning_rate}), "
+                f"got {self.final_learning_rate}"
+            )
+        return self
+
+    def learning_rate_at(self, step: int) -> float:
+        """The learning rate of the update that takes the phase from ``step`` to ``step + 1``."""
+        if self.decay_from is None or step < self.decay_from:
+            return self.learning_rate
+        done = min((step - self.decay_from) / (self.steps - self.decay_from), 1.0)
+        return self.final_learning_rate + (self.learning_rate - self.final_learning_rate) * 0.5 * (
+            1.0 + math.cos(math.pi * done)
+        )
 
 
 class OptimConfig(PhaseConfig):
@@ -120,6 +148,15 @@ class TrainConfig(_Strict):
         multiple = 2 ** (len(mults) - 1)
         if self.geometry.horizon % multiple:
             raise ValueError(f"geometry.horizon: expected a multiple of {multiple}, got {self.geometry.horizon}")
+        return self
+
+    @model_validator(mode="after")
+    def _aim_needs_a_target_ahead(self) -> TrainConfig:
+        if self.planning.act_aim is not None and self.invdyn.network.max_ahead is None:
+            raise ValueError(
+                f"planning.act_aim: only for an inverse dynamics that takes a target ahead "
+                f"(invdyn.network.max_ahead), got {self.planning.act_aim} with max_ahead unset"
+            )
         return self
 
 

@@ -50,4 +50,5 @@ def describe(planner: Planner, caps: Caps | None = None) -> ModelInfo:
         compiled_reason=planner.compiled.reason or "",
         act_input=manifest.invdyn.observes,
         act_max_ahead=manifest.invdyn.max_ahead or 0,
+        act_aim=manifest.planning.act_aim or 0.0,
     )

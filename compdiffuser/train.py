@@ -42,14 +42,32 @@ from compdiffuser.windows import InverseDynamicsPairs, LookaheadPairs, Normalize
 
 STATE_FILE = "state.safetensors"
 LOG_FILE = "train_log.csv"
-# Config fields that may change between a checkpoint and its resumption: none of them alters what is trained.
+# Config fields that may change between a checkpoint and its resumption: none of them alters what was trained
+# before it (a learning-rate schedule may change only where it has not yet begun: _check_schedules).
+SCHEDULE_FIELDS = {"decay_from", "final_learning_rate"}
 RESUMABLE_CHANGES = {
     "version": True,  # a longer continuation of a run is exported as a new version
     "threads": True,
     "planning": True,
-    "planner": {"steps", "log_every", "checkpoint_every"},
-    "invdyn": {"steps", "log_every", "checkpoint_every"},
+    "planner": {"steps", "log_every", "checkpoint_every", *SCHEDULE_FIELDS},
+    "invdyn": {"steps", "log_every", "checkpoint_every", *SCHEDULE_FIELDS},
 }
+
+
+def _check_schedules(saved: TrainConfig, config: TrainConfig, steps: dict[str, int], path: Path) -> None:
+    """A changed learning-rate schedule (or step count under a decay) is refused once the checkpoint is past the
+    step where the old or the new schedule first differs from the constant rate."""
+    for phase in ("planner", "invdyn"):
+        old, new = getattr(saved, phase), getattr(config, phase)
+        same = old.model_dump(include=SCHEDULE_FIELDS) == new.model_dump(include=SCHEDULE_FIELDS)
+        if same and (old.decay_from is None or old.steps == new.steps):
+            continue
+        starts = [c.decay_from for c in (old, new) if c.decay_from is not None]
+        if starts and steps[phase] > min(starts):
+            raise SystemExit(
+                f"{path}: {phase}'s learning-rate schedule changed, but the checkpoint is at step {steps[phase]}, "
+                f"past the decay's start ({min(starts)}); use --fresh or another --run-dir"
+            )
 
 
 def _prefixed(module: torch.nn.Module, prefix: str) -> dict[str, torch.Tensor]:
@@ -262,9 +280,10 @@ class Trainer:
         if saved.model_dump(exclude=RESUMABLE_CHANGES) != self.config.model_dump(exclude=RESUMABLE_CHANGES):
             raise SystemExit(
                 f"{path}: checkpoint was written with a different config (only the version, step counts, threads, "
-                "logging, checkpoint cadence and planning defaults may change); use --fresh to start over or another "
-                "--run-dir"
+                "logging, checkpoint cadence, planning defaults and a learning-rate schedule not yet begun may "
+                "change); use --fresh to start over or another --run-dir"
             )
+        _check_schedules(saved, self.config, {"planner": meta["planner_step"], "invdyn": meta["invdyn_step"]}, path)
         tensors = load_file(str(path))
         self.model.load_state_dict(_unprefixed(tensors, "model"))
         self.ema.load_state_dict(_unprefixed(tensors, "ema"))
@@ -351,6 +370,8 @@ class Trainer:
                     loss = self._invdyn_loss()
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
+                for group in optimizer.param_groups:
+                    group["lr"] = cfg.learning_rate_at(getattr(self, step_attr))
                 optimizer.step()
                 step = getattr(self, step_attr) + 1
                 setattr(self, step_attr, step)

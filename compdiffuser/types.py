@@ -180,3 +180,4 @@ class ModelInfo:
     compiled_reason: str
     act_input: str = "state"  # what Act's states are: planned states, or env observations ("observation")
     act_max_ahead: int = 0  # how many env steps ahead Act's targets may be (0: one planner frame)
+    act_aim: float = 0.0  # how far along a plan a closed loop should aim Act's target (0: the controller's default)

@@ -199,6 +199,7 @@ MODEL_INFO_FIELDS: dict[str, Codec] = {
     "compiled_reason": SAME,
     "act_input": SAME,
     "act_max_ahead": SAME,
+    "act_aim": SAME,
 }
 
 

@@ -261,6 +261,7 @@ def test_served_the_ant_acts_over_grpc_as_in_process_and_says_what_act_takes(ant
             info = client.get_model()
             assert (info.env, info.maze, info.state_dim, info.observation_dim) == ("antmaze", "medium", 2, 29)
             assert (info.act_input, info.act_max_ahead, list(info.state_indices)) == ("observation", 11, [0, 1])
+            assert info.act_aim == 0.0  # unset in this model's manifest: the controller's own default
             observation = _first_observation(ant_model[1])
             target = observation[:2] + np.array([0.5, 0.0])
             np.testing.assert_allclose(client.act(observation, target), ant_planner.act(observation, target), atol=1e-6)
@@ -284,6 +285,50 @@ def test_the_evaluation_reports_falls_and_stalls(ant_model, tmp_path, capsys):
     assert {"fell", "stuck", "min_height"} <= set(record)
     assert report["episodes_fell"] == int(record["fell"]) and report["episodes_stuck"] == int(record["stuck"])
     assert "fell" in capsys.readouterr().out
+
+
+def test_a_model_carries_the_aim_it_was_evaluated_at_and_a_flag_overrides_it(ant_model, tmp_path):
+    """``planning.act_aim`` in the manifest is what ModelInfo says and what an evaluation's closed loop uses when
+    ``--aim`` is not given; the flag wins, and the report's command says which aim ran."""
+    import shutil
+
+    from client import evaluate
+    from compdiffuser.model_info import describe
+    from compdiffuser.planner import Planner
+
+    aimed = tmp_path / "tiny-ant" / "v0"
+    shutil.copytree(ant_model[0], aimed)
+    manifest = json.loads((aimed / "manifest.json").read_text())
+    manifest["planning"]["act_aim"] = 1.7
+    (aimed / "manifest.json").write_text(json.dumps(manifest))
+    planner = Planner.load(aimed)
+    assert describe(planner).act_aim == 1.7 and evaluate.ModelFacts.of(planner).act_aim == 1.7
+    argv = ["--model", str(aimed), "--episodes-per-task", "1", "--seeds", "0", "--tasks", "2", "--no-progress"]
+    for extra, aim in (([], "1.7"), (["--aim", "1.2"], "1.2")):
+        out = tmp_path / f"report-{aim}.json"
+        assert evaluate.main([*argv, *extra, "--json", str(out)]) == 0
+        report = json.loads(out.read_text())
+        assert f"--aim {aim}" in report["command"]
+    manifest["invdyn"]["max_ahead"] = None
+    with pytest.raises(ValueError, match=r"planning\.act_aim: only for an inverse dynamics that takes a target ahead"):
+        Manifest.model_validate(manifest)
+
+
+def test_a_config_may_set_the_aim_only_where_the_inverse_dynamics_takes_a_target_ahead(tmp_path):
+    from compdiffuser.config import TrainConfig
+
+    config = load_config(_write(tmp_path / "c.toml", CONFIG.format(path=tmp_path / "d.npz")))
+    dump = config.model_dump()
+    aimed = TrainConfig.model_validate({**dump, "planning": {**dump["planning"], "act_aim": 1.5}})
+    assert aimed.planning.act_aim == 1.5
+    invdyn = {**dump["invdyn"], "network": {**dump["invdyn"]["network"], "max_ahead": None, "observes": "state"}}
+    with pytest.raises(ValueError, match=r"planning\.act_aim: only for an inverse dynamics that takes a target ahead"):
+        TrainConfig.model_validate({**dump, "invdyn": invdyn, "planning": aimed.planning.model_dump()})
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
 
 
 def test_the_aim_is_the_ants_and_must_be_a_length():

@@ -143,9 +143,10 @@ def model(**changes):
 
 
 MAZE_MODEL = {"maze": "giant", "env": "pointmaze", "state_indices": (), "state_fields": ()}
+ANT_MODEL = {"maze": "giant", "env": "antmaze", "act_input": "observation", "act_max_ahead": 11, "act_aim": 1.5}
 
 
-@pytest.mark.parametrize("changes", [{}, MAZE_MODEL])
+@pytest.mark.parametrize("changes", [{}, MAZE_MODEL, ANT_MODEL])
 def test_model_info_round_trips(changes):
     original = model(**changes)
     message = pb.ModelInfo.FromString(convert.model_info_message(original).SerializeToString())

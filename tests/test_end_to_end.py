@@ -173,6 +173,32 @@ def test_resume_refuses_a_changed_config(trained, tmp_path):
         trainer.load_state()
 
 
+def _with_planner_decay(config: TrainConfig, decay_from: int) -> TrainConfig:
+    dump = config.model_dump()
+    planner = {**dump["planner"], "decay_from": decay_from, "final_learning_rate": 1e-5}
+    return TrainConfig.model_validate({**dump, "planner": planner})
+
+
+def test_a_decay_added_on_resume_where_it_begins_trains_as_if_set_from_the_start(trained):
+    """60 steps with a decay from step 30 equal 30 constant steps, a stop, and a resume with that decay; a
+    decay that would have begun before the checkpoint is refused."""
+    root, dataset = trained
+    decayed = _with_planner_decay(load_config(write_config(root, 60, dataset)), 30)
+    straight = train.Trainer(decayed, root / "decay-straight", progress=False)
+    straight.run()
+    assert straight.optimizer.param_groups[0]["lr"] == pytest.approx(decayed.planner.learning_rate_at(59))
+    assert straight.optimizer.param_groups[0]["lr"] < decayed.planner.learning_rate / 10
+    train.Trainer(load_config(write_config(root, 30, dataset)), root / "decay-split", progress=False).run()
+    resumed = train.Trainer(decayed, root / "decay-split", progress=False)
+    assert resumed.load_state() and resumed.planner_step == 30
+    resumed.run()
+    for key, value in straight.model.state_dict().items():
+        torch.testing.assert_close(resumed.model.state_dict()[key], value, rtol=0, atol=0)
+    too_early = train.Trainer(_with_planner_decay(decayed, 10), root / "decay-split", progress=False)
+    with pytest.raises(SystemExit, match="planner's learning-rate schedule changed, but the checkpoint is at step 60"):
+        too_early.load_state()
+
+
 def test_snapshot_exports_an_unfinished_run_under_its_own_version(trained):
     root, dataset = trained
     train.Trainer(load_config(write_config(root, 20, dataset)), root / "snap", progress=False).run()

@@ -192,7 +192,7 @@ class GetModelRequest(_message.Message):
     def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "architecture", "state_dim", "action_dim", "chunk_frames", "overlap_frames", "stride", "default_num_chunks", "max_num_chunks", "default_num_candidates", "max_num_candidates", "default_denoise_steps", "max_denoise_steps", "modes", "default_mode", "state_low", "state_high", "sha256", "maze", "has_route_graph", "route_graph_nodes", "routes", "default_route", "env", "observation_dim", "state_indices", "state_fields", "compiled_build", "compiled_reason", "act_input", "act_max_ahead")
+    __slots__ = ("name", "version", "architecture", "state_dim", "action_dim", "chunk_frames", "overlap_frames", "stride", "default_num_chunks", "max_num_chunks", "default_num_candidates", "max_num_candidates", "default_denoise_steps", "max_denoise_steps", "modes", "default_mode", "state_low", "state_high", "sha256", "maze", "has_route_graph", "route_graph_nodes", "routes", "default_route", "env", "observation_dim", "state_indices", "state_fields", "compiled_build", "compiled_reason", "act_input", "act_max_ahead", "act_aim")
     class Sha256Entry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -232,6 +232,7 @@ class ModelInfo(_message.Message):
     COMPILED_REASON_FIELD_NUMBER: _ClassVar[int]
     ACT_INPUT_FIELD_NUMBER: _ClassVar[int]
     ACT_MAX_AHEAD_FIELD_NUMBER: _ClassVar[int]
+    ACT_AIM_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     architecture: str
@@ -264,7 +265,8 @@ class ModelInfo(_message.Message):
     compiled_reason: str
     act_input: str
     act_max_ahead: int
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., architecture: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk_frames: _Optional[int] = ..., overlap_frames: _Optional[int] = ..., stride: _Optional[int] = ..., default_num_chunks: _Optional[int] = ..., max_num_chunks: _Optional[int] = ..., default_num_candidates: _Optional[int] = ..., max_num_candidates: _Optional[int] = ..., default_denoise_steps: _Optional[int] = ..., max_denoise_steps: _Optional[int] = ..., modes: _Optional[_Iterable[_Union[Mode, str]]] = ..., default_mode: _Optional[_Union[Mode, str]] = ..., state_low: _Optional[_Iterable[float]] = ..., state_high: _Optional[_Iterable[float]] = ..., sha256: _Optional[_Mapping[str, str]] = ..., maze: _Optional[str] = ..., has_route_graph: _Optional[bool] = ..., route_graph_nodes: _Optional[int] = ..., routes: _Optional[_Iterable[_Union[Route, str]]] = ..., default_route: _Optional[_Union[Route, str]] = ..., env: _Optional[str] = ..., observation_dim: _Optional[int] = ..., state_indices: _Optional[_Iterable[int]] = ..., state_fields: _Optional[_Iterable[str]] = ..., compiled_build: _Optional[str] = ..., compiled_reason: _Optional[str] = ..., act_input: _Optional[str] = ..., act_max_ahead: _Optional[int] = ...) -> None: ...
+    act_aim: float
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., architecture: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk_frames: _Optional[int] = ..., overlap_frames: _Optional[int] = ..., stride: _Optional[int] = ..., default_num_chunks: _Optional[int] = ..., max_num_chunks: _Optional[int] = ..., default_num_candidates: _Optional[int] = ..., max_num_candidates: _Optional[int] = ..., default_denoise_steps: _Optional[int] = ..., max_denoise_steps: _Optional[int] = ..., modes: _Optional[_Iterable[_Union[Mode, str]]] = ..., default_mode: _Optional[_Union[Mode, str]] = ..., state_low: _Optional[_Iterable[float]] = ..., state_high: _Optional[_Iterable[float]] = ..., sha256: _Optional[_Mapping[str, str]] = ..., maze: _Optional[str] = ..., has_route_graph: _Optional[bool] = ..., route_graph_nodes: _Optional[int] = ..., routes: _Optional[_Iterable[_Union[Route, str]]] = ..., default_route: _Optional[_Union[Route, str]] = ..., env: _Optional[str] = ..., observation_dim: _Optional[int] = ..., state_indices: _Optional[_Iterable[int]] = ..., state_fields: _Optional[_Iterable[str]] = ..., compiled_build: _Optional[str] = ..., compiled_reason: _Optional[str] = ..., act_input: _Optional[str] = ..., act_max_ahead: _Optional[int] = ..., act_aim: _Optional[float] = ...) -> None: ...
 
 class ReloadModelsRequest(_message.Message):
     __slots__ = ()
