@@ -33,7 +33,7 @@ from tqdm import tqdm
 from compdiffuser import data as datasets
 from compdiffuser.architectures import architecture
 from compdiffuser.checkpoint import code_commit, load_networks, optimizer_tensors, restore_optimizer, write_model_dir
-from compdiffuser.config import TrainConfig, load_config
+from compdiffuser.config import PhaseConfig, TrainConfig, load_config
 from compdiffuser.diffusion import NoiseSchedule
 from compdiffuser.distributed import DataParallel, threads_per_process
 from compdiffuser.envs import ensure_dataset, get_env
@@ -76,6 +76,16 @@ def _prefixed(module: torch.nn.Module, prefix: str) -> dict[str, torch.Tensor]:
 
 def _unprefixed(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
     return {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
+
+
+def _rate_text(phase: PhaseConfig) -> str:
+    """A card's words for a phase's learning rate and its decay."""
+    decay = (
+        ""
+        if phase.decay_from is None
+        else f", from step {phase.decay_from:,} a half cosine to {phase.final_learning_rate:g}"
+    )
+    return f", learning rate {phase.learning_rate:g}{decay}"
 
 
 def _generate_command(config: TrainConfig) -> str:
@@ -503,11 +513,18 @@ class Trainer:
             + f"- geometry: chunk {cfg.geometry.horizon} frames, overlap {cfg.geometry.overlap}, "
             f"stride {cfg.geometry.stride} env steps per frame\n"
             f"- planner: {count_parameters(self.ema):,} parameters, {self.planner_step:,} steps × batch "
-            f"{cfg.planner.batch_size}, {self.seconds['planner'] / 60:.1f} min"
+            f"{cfg.planner.batch_size}{_rate_text(cfg.planner)}, {self.seconds['planner'] / 60:.1f} min"
             + ("" if cfg.planner.init_from is None else f", started from the planner of `{cfg.planner.init_from}`")
             + "\n"
             f"- inverse dynamics: {count_parameters(self.invdyn):,} parameters, {self.invdyn_step:,} steps × batch "
-            f"{cfg.invdyn.batch_size}, {self.seconds['invdyn'] / 60:.1f} min" + self._invdyn_origin() + "\n"
+            f"{cfg.invdyn.batch_size}{_rate_text(cfg.invdyn)}, {self.seconds['invdyn'] / 60:.1f} min"
+            + self._invdyn_origin()
+            + (
+                ""
+                if cfg.planning.act_aim is None
+                else f"; a closed loop aims it {cfg.planning.act_aim:g} units along the plan (`planning.act_aim`)"
+            )
+            + "\n"
             f"- total training time {hours:.2f} h on {' then '.join(dict.fromkeys(self.hardware))}; "
             f"training seed {cfg.seed}; code {' then '.join(dict.fromkeys(self.code_commits))}\n"
             "- reproduce: `python -m compdiffuser.train --config config.toml` with the config.toml beside "
