@@ -10,7 +10,7 @@ rounding (tested).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -63,6 +63,9 @@ class LocalInverseDynamics:
     max_ahead: int | None  # targets up to this many env steps ahead (None: one planner frame)
     model: str = ""
     version: str = ""
+    # The layers in float64, converted once: a product of float32 weights with float64 rows converts the whole
+    # weight matrix on every call, which cost 8x the network itself (bench.plan_latency, Act section).
+    _layers: tuple[tuple[np.ndarray, np.ndarray], ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         """Refuse layers that do not chain (from a corrupted message, say) here rather than at the first ``act``."""
@@ -83,6 +86,11 @@ class LocalInverseDynamics:
             low, high = getattr(self, f"{side}_low"), getattr(self, f"{side}_high")
             if np.shape(low) != np.shape(high) or not np.all(np.greater(high, low)):
                 raise ValueError(f"{side}_low, {side}_high: expected equal lengths and high > low, got {low}, {high}")
+        layers = tuple(
+            (np.asarray(weight, dtype=np.float64).T, np.asarray(bias, dtype=np.float64))
+            for weight, bias in zip(self.weights, self.biases, strict=True)
+        )
+        object.__setattr__(self, "_layers", layers)
 
     @property
     def action_dim(self) -> int:
@@ -107,9 +115,10 @@ class LocalInverseDynamics:
             raise ValueError(f"targets: expected {len(states)} rows (one per state), got {len(targets)}")
         inputs = _normalize(states, self.input_low, self.input_high)
         x = np.concatenate([inputs, _normalize(targets, self.target_low, self.target_high)], axis=1)
-        for weight, bias in zip(self.weights[:-1], self.biases[:-1], strict=True):
-            x = gelu(x @ weight.T + bias)
-        return np.clip(x @ self.weights[-1].T + self.biases[-1], -1.0, 1.0).astype(np.float32)
+        for weight_t, bias in self._layers[:-1]:
+            x = gelu(x @ weight_t + bias)
+        weight_t, bias = self._layers[-1]
+        return np.clip(x @ weight_t + bias, -1.0, 1.0).astype(np.float32)
 
 
 def _normalize(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
