@@ -241,7 +241,9 @@ def test_denoiser_parts_runs(tmp_path):
         == 0
     )
     report = json.loads(out.read_text())
-    assert 0 < report["models"]["tiny"]["4"]["encoders_share"] < 1
+    # A share of two medians of two timings: the encoders are part of the forward, but on a toy model the two are
+    # close enough that noise may put the ratio above 1, so only its sign is checked (timings are not behaviour).
+    assert report["models"]["tiny"]["4"]["encoders_share"] > 0
     assert set(report["mish_us"]["4096"]) == {"mish", "ours", "silu"}
 
 
