@@ -98,6 +98,19 @@ class ModelFacts:
         """The model's env family (``compdiffuser.envs``): its episodes, tasks and figures."""
         return get_env(self.env)
 
+    def episode_settings(
+        self,
+        control: str | None,
+        routed: bool,
+        every: int | None = None,
+        max_replans: int | None = None,
+        drift: float | None = None,
+        aim: float | None = None,
+    ) -> tuple[str, object]:
+        """The family's (control, replanning) for these flags, the aim defaulting to the one the model carries."""
+        aim = self.act_aim if aim is None else aim
+        return self.family.episode_settings(self, control, routed, every, max_replans, drift, aim)
+
     @property
     def dataset(self) -> str:
         return self.family.dataset_name(self.maze, None)
@@ -266,7 +279,7 @@ def run_model_episode(
     """One episode on the model's env with its family's runner (``control``: the family's default when None;
     ``replan``: the family's default for the route in effect)."""
     routed = Route(getattr(options, "route", None) or facts.default_route) != Route.OFF
-    control, default_replan = facts.family.episode_settings(facts, control, routed, aim=facts.act_aim)
+    control, default_replan = facts.episode_settings(control, routed)
     replan = default_replan if replan is None else replan
     return facts.family.run_episode(planner, facts, task, seed, options, control=control, replan=replan, env=env)
 
@@ -617,14 +630,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.batch_episodes > 1 and not facts.family.lockstep:
         parser.error(f"--batch-episodes: not for {facts.env} models (their episodes do not run in lockstep)")
     try:
-        args.control, replan = facts.family.episode_settings(
-            facts,
-            args.control,
-            args.route != "off",
-            args.replan_every,
-            args.max_replans,
-            args.replan_drift,
-            facts.act_aim if args.aim is None else args.aim,
+        args.control, replan = facts.episode_settings(
+            args.control, args.route != "off", args.replan_every, args.max_replans, args.replan_drift, args.aim
         )
     except ValueError as error:
         parser.error(str(error))  # a flag or a model the family's episodes cannot take

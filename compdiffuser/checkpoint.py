@@ -101,6 +101,16 @@ class PlanningDefaults(BaseModel):
     )
 
 
+def check_aim(planning: PlanningDefaults, invdyn: InverseDynamicsConfig, max_ahead_field: str) -> None:
+    """``planning.act_aim`` only where the inverse dynamics takes a target ahead (its ``max_ahead``, named
+    ``max_ahead_field`` in the error: a manifest's and a training config's differ)."""
+    if planning.act_aim is not None and invdyn.max_ahead is None:
+        raise ValueError(
+            f"planning.act_aim: only for an inverse dynamics that takes a target ahead ({max_ahead_field}), "
+            f"got {planning.act_aim} with max_ahead unset"
+        )
+
+
 class DataInfo(BaseModel):
     """The dataset a model was trained on, and how its planned state is read from an observation. What a
     manifest must say beyond the common fields is its env family's to check (``compdiffuser.envs``)."""
@@ -170,11 +180,7 @@ class Manifest(BaseModel):
                 f"observation_normalizer: expected {self.data.observation_dim if observes else 'none'} bounds per "
                 f"side where invdyn.observes is {self.invdyn.observes!r}, got {self.observation_normalizer}"
             )
-        if self.planning.act_aim is not None and self.invdyn.max_ahead is None:
-            raise ValueError(
-                f"planning.act_aim: only for an inverse dynamics that takes a target ahead (invdyn.max_ahead), "
-                f"got {self.planning.act_aim} with max_ahead unset"
-            )
+        check_aim(self.planning, self.invdyn, "invdyn.max_ahead")
         if self.data.state_indices is not None and len(self.data.state_indices) != self.state_dim:
             raise ValueError(
                 f"data.state_indices: expected {self.state_dim} indices (state_dim), got {len(self.data.state_indices)}"

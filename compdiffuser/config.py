@@ -10,7 +10,7 @@ from typing import Annotated, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from compdiffuser.architectures import architecture
-from compdiffuser.checkpoint import PlanningDefaults
+from compdiffuser.checkpoint import PlanningDefaults, check_aim
 from compdiffuser.envs import LEGACY_ENV, get_env, registered
 from compdiffuser.networks import DenoiserConfig, InverseDynamicsConfig, MonolithicConfig
 
@@ -152,11 +152,7 @@ class TrainConfig(_Strict):
 
     @model_validator(mode="after")
     def _aim_needs_a_target_ahead(self) -> TrainConfig:
-        if self.planning.act_aim is not None and self.invdyn.network.max_ahead is None:
-            raise ValueError(
-                f"planning.act_aim: only for an inverse dynamics that takes a target ahead "
-                f"(invdyn.network.max_ahead), got {self.planning.act_aim} with max_ahead unset"
-            )
+        check_aim(self.planning, self.invdyn.network, "invdyn.network.max_ahead")
         return self
 
 

@@ -59,8 +59,8 @@ def _check_schedules(saved: TrainConfig, config: TrainConfig, steps: dict[str, i
     step where the old or the new schedule first differs from the constant rate."""
     for phase in ("planner", "invdyn"):
         old, new = getattr(saved, phase), getattr(config, phase)
-        same = old.model_dump(include=SCHEDULE_FIELDS) == new.model_dump(include=SCHEDULE_FIELDS)
-        if same and (old.decay_from is None or old.steps == new.steps):
+        moved = old.decay_from is not None and old.steps != new.steps  # a decay ends at the last step
+        if old.model_dump(include=SCHEDULE_FIELDS) == new.model_dump(include=SCHEDULE_FIELDS) and not moved:
             continue
         starts = [c.decay_from for c in (old, new) if c.decay_from is not None]
         if starts and steps[phase] > min(starts):

@@ -317,18 +317,15 @@ def test_a_model_carries_the_aim_it_was_evaluated_at_and_a_flag_overrides_it(ant
 def test_a_config_may_set_the_aim_only_where_the_inverse_dynamics_takes_a_target_ahead(tmp_path):
     from compdiffuser.config import TrainConfig
 
-    config = load_config(_write(tmp_path / "c.toml", CONFIG.format(path=tmp_path / "d.npz")))
+    path = tmp_path / "c.toml"
+    path.write_text(CONFIG.format(path=tmp_path / "d.npz"))
+    config = load_config(path)
     dump = config.model_dump()
     aimed = TrainConfig.model_validate({**dump, "planning": {**dump["planning"], "act_aim": 1.5}})
     assert aimed.planning.act_aim == 1.5
     invdyn = {**dump["invdyn"], "network": {**dump["invdyn"]["network"], "max_ahead": None, "observes": "state"}}
     with pytest.raises(ValueError, match=r"planning\.act_aim: only for an inverse dynamics that takes a target ahead"):
         TrainConfig.model_validate({**dump, "invdyn": invdyn, "planning": aimed.planning.model_dump()})
-
-
-def _write(path: Path, text: str) -> Path:
-    path.write_text(text)
-    return path
 
 
 def test_the_aim_is_the_ants_and_must_be_a_length():
